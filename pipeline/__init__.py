@@ -1,0 +1,29 @@
+"""fourbar: optimal four-bar motion synthesis by evolution, verified in MuJoCo.
+
+Public API (stable names):
+
+* :class:`FourBar` (``from_json`` / ``to_json``), :class:`Metric` (``from_points``),
+  :func:`closest_poses`, :func:`load_task`, :func:`synthesize`.
+"""
+
+from .closest import ClosestPoses, closest_poses
+from .errors import InputError
+from .fourbar import FourBar, Grashof, grashof
+from .metric import Metric
+from .task import Task, load_fourbar, load_task
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ClosestPoses",
+    "FourBar",
+    "Grashof",
+    "InputError",
+    "Metric",
+    "closest_poses",
+    "load_fourbar",
+    "load_task",
+    "Task",
+    "grashof",
+    "__version__",
+]

@@ -1,0 +1,61 @@
+"""The ``fourbar`` command: the only layer that prints or exits.
+
+Each subcommand lives in its own module here with ``add_parser(subparsers)`` and ``run(args) -> int``.
+Bad input (:class:`pipeline.InputError`) becomes one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ..errors import InputError
+
+#: Subcommand modules, in the order ``--help`` lists them.
+COMMANDS = ("run", "check", "inspect", "batch", "bench")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fourbar",
+        description="Optimal four-bar motion synthesis by evolution, verified by a MuJoCo simulation.",
+    )
+    from .. import __version__
+
+    parser.add_argument("--version", action="version", version=f"fourbar {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"{__name__}.{name}":
+                raise
+            continue
+        p = mod.add_parser(sub)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except InputError as e:
+        print(f"fourbar {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"fourbar {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""The object-oriented metric on affine displacements (SPEC §2, seed paper §2).
+
+Feature points ``m_1 … m_K`` of the end-effector (coupler frame) with weights ``w_k ≥ 0`` give
+
+    dist²(X, Y) = Σ_k w_k ‖X(m_k) − Y(m_k)‖² = tr(D G Dᵀ),   D = X − Y,
+    G = Σ_k w_k [m_k; 1][m_k; 1]ᵀ   (3×3, positive definite unless the points are collinear).
+
+With ``G = L Lᵀ`` (Cholesky), ``X ↦ X L`` is an isometry of GA⁺(2) onto Euclidean R⁶. G depends only on
+the total mass, the barycenter and the inertia of the points, and four points of equal mass reproduce it
+(:meth:`Metric.four_points`). The metric is left-invariant: a rigid motion of the world frame changes
+no distance.
+
+For two poses in SE(2) only the total mass ``M``, the barycenter ``c`` and the polar moment ``J`` about
+it matter: ``dist² = M ‖Δ(barycenter in the world)‖² + 2 J (1 − cos Δθ)``. :meth:`Metric.embed` maps
+poses to the four coordinates ``(√M c_x, √M c_y, √J cos θ, √J sin θ)`` where that is a plain Euclidean
+distance; the closest-pose search works there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .errors import InputError
+from .se2 import Array, apply, to_affine
+
+#: Feature points whose Gram matrix has a smallest eigenvalue below this fraction of its largest
+#: are rejected as collinear.
+COLLINEAR_TOL = 1e-10
+
+#: The default feature points form a square centred at the coupler origin whose side is this
+#: fraction of the spread of the target positions.
+DEFAULT_SQUARE_FRACTION = 0.25
+
+
+@dataclass(frozen=True, eq=False)
+class Metric:
+    """A feature-point metric: its Gram matrix ``G`` (3×3) and the points that defined it."""
+
+    G: Array
+    points: Array
+    weights: Array
+
+    @staticmethod
+    def from_points(points: ArrayLike, weights: ArrayLike | None = None) -> Metric:
+        """The metric of feature points ``(K, 2)`` (coupler frame) with optional weights ``(K,)``.
+
+        Raises :class:`InputError` for an empty, non-finite or collinear set, or negative weights.
+        """
+        try:
+            m = np.asarray(points, dtype=float)
+        except (TypeError, ValueError):
+            raise InputError("feature_points", "must be a list of [x, y] pairs of numbers") from None
+        if m.ndim != 2 or m.shape[1] != 2:
+            raise InputError("feature_points", "must be a list of [x, y] pairs")
+        if len(m) == 0:
+            raise InputError("feature_points", "is empty; give at least 3 non-collinear points")
+        if not np.all(np.isfinite(m)):
+            raise InputError("feature_points", "must be finite numbers (no NaN or infinity)")
+        if weights is None:
+            w = np.ones(len(m))
+        else:
+            try:
+                w = np.asarray(weights, dtype=float).reshape(-1)
+            except (TypeError, ValueError):
+                raise InputError("feature_weights", "must be a list of numbers") from None
+            if w.shape != (len(m),):
+                raise InputError("feature_weights", f"needs one weight per feature point ({len(m)})")
+            if not np.all(np.isfinite(w)) or np.any(w < 0):
+                raise InputError("feature_weights", "must be finite and ≥ 0")
+        h = np.concatenate([m, np.ones((len(m), 1))], axis=1)
+        G = (h * w[:, None]).T @ h
+        ev = np.linalg.eigvalsh(G)
+        if ev[-1] <= 0 or ev[0] <= COLLINEAR_TOL * ev[-1]:
+            raise InputError(
+                "feature_points",
+                "are collinear (or carry no weight); give at least 3 points not on one line",
+            )
+        return Metric(G=G, points=m, weights=w)
+
+    @staticmethod
+    def default_for(poses: ArrayLike) -> Metric:
+        """The documented default when a task gives no feature points.
+
+        A square centred at the coupler origin, side ``DEFAULT_SQUARE_FRACTION`` times the spread of
+        the target positions (the larger side of their bounding box; 1 if they all coincide).
+        """
+        p = np.asarray(poses, dtype=float)
+        spread = float(np.max(np.ptp(p[:, :2], axis=0))) if len(p) else 0.0
+        half = 0.5 * DEFAULT_SQUARE_FRACTION * (spread if spread > 0 else 1.0)
+        square = half * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+        return Metric.from_points(square)
+
+    # --- derived quantities (never stored twice) -------------------------------------------------
+    @property
+    def L(self) -> Array:
+        """Lower Cholesky factor, ``G = L Lᵀ``; ``X ↦ X L`` is an isometry onto R⁶."""
+        return np.linalg.cholesky(self.G)
+
+    @property
+    def mass(self) -> float:
+        """Total weight ``M = Σ w_k``."""
+        return float(self.G[2, 2])
+
+    @property
+    def barycenter(self) -> Array:
+        """Barycenter of the feature points in the coupler frame, ``(2,)``."""
+        return self.G[:2, 2] / self.G[2, 2]
+
+    @property
+    def polar_moment(self) -> float:
+        """Polar moment ``J = Σ w_k ‖m_k − c‖²`` about the barycenter."""
+        c = self.barycenter
+        return float(np.trace(self.G[:2, :2]) - self.mass * c @ c)
+
+    @property
+    def scale(self) -> float:
+        """A length: the radius of gyration of the feature points about their barycenter."""
+        return float(np.sqrt(self.polar_moment / self.mass))
+
+    def four_points(self) -> Array:
+        """Four points of equal mass ``M/4`` with the same Gram matrix, ``(4, 2)``."""
+        c = self.barycenter
+        cov = self.G[:2, :2] / self.mass - np.outer(c, c)
+        lam, V = np.linalg.eigh(cov)
+        r = np.sqrt(2.0 * np.clip(lam, 0.0, None))
+        d = (V * r).T
+        return np.array([c + d[0], c - d[0], c + d[1], c - d[1]])
+
+    def with_scale(self, factor: float) -> Metric:
+        """The same metric with every weight multiplied by ``factor``."""
+        return Metric(G=self.G * factor, points=self.points, weights=self.weights * factor)
+
+    # --- distances -------------------------------------------------------------------------------
+    def coords(self, X: ArrayLike) -> Array:
+        """Affine displacements ``(..., 2, 3)`` → Euclidean coordinates ``(..., 6)`` (``vec(X L)``)."""
+        X = np.asarray(X, dtype=float)
+        return (X @ self.L).reshape(*X.shape[:-2], 6)
+
+    def distance_affine(self, X: ArrayLike, Y: ArrayLike) -> Array:
+        """``dist(X, Y)`` for affine displacements ``(..., 2, 3)`` (broadcast): ``√tr(D G Dᵀ)``."""
+        D = np.asarray(X, dtype=float) - np.asarray(Y, dtype=float)
+        return np.sqrt(np.maximum(np.einsum("...ij,jk,...ik->...", D, self.G, D), 0.0))
+
+    def distance(self, p: ArrayLike, q: ArrayLike) -> Array:
+        """``dist`` between poses ``(..., 3)`` (broadcast)."""
+        return self.distance_affine(to_affine(p), to_affine(q))
+
+    def distance_by_points(self, p: ArrayLike, q: ArrayLike) -> Array:
+        """The defining sum ``√Σ w_k ‖p(m_k) − q(m_k)‖²`` (a slow reference for tests)."""
+        p, q = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+        d = apply(p[..., None, :], self.points) - apply(q[..., None, :], self.points)
+        return np.sqrt(np.einsum("...k,...k->...", (d**2).sum(-1), self.weights))
+
+    def embed(self, poses: ArrayLike) -> Array:
+        """Poses ``(..., 3)`` → ``(..., 4)`` where the metric is Euclidean on SE(2) (module doc)."""
+        p = np.asarray(poses, dtype=float)
+        c = apply(p, self.barycenter)
+        sm, sj = np.sqrt(self.mass), np.sqrt(self.polar_moment)
+        return np.concatenate(
+            [sm * c, sj * np.cos(p[..., 2:3]), sj * np.sin(p[..., 2:3])], axis=-1
+        )

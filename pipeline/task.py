@@ -1,0 +1,233 @@
+"""Reading and validating task and four-bar files (SPEC §1).
+
+A task is JSON (or TOML)::
+
+    {"name": "...", "angle_unit": "deg" | "rad", "poses": [[x, y, θ], ...], "ordered": true | false,
+     "feature_points": [[x, y], ...], "feature_weights": [...], "units": "mm", "source": "...",
+     "published_solution": {four-bar}, "penalties": {...}}
+
+Only ``poses`` is required. ``angle_unit`` defaults to ``"rad"``, ``ordered`` to ``false``; without
+feature points the metric is :meth:`pipeline.Metric.default_for` the target positions. Every malformed
+field raises :class:`pipeline.InputError` naming the field and what would be valid.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+from .fourbar import MAX_MAGNITUDE, FourBar
+from .metric import Metric
+from .se2 import Array, wrap
+
+#: Fewest target poses a task may have.
+MIN_POSES = 3
+#: Two poses closer than this (relative to the spread of the positions, and in radians) are duplicates.
+DUPLICATE_TOL = 1e-9
+#: Largest task file read.
+MAX_FILE_BYTES = 16 * 1024 * 1024
+
+TASK_KEYS = {
+    "name": "a short name (string)",
+    "source": "where the poses come from (string or object)",
+    "units": "the length unit (string)",
+    "angle_unit": '"deg" or "rad"',
+    "ordered": "true if the poses must be met in this order",
+    "poses": "a list of [x, y, angle]",
+    "feature_points": "a list of [x, y] in the coupler frame",
+    "feature_weights": "one weight ≥ 0 per feature point",
+    "published_solution": "a four-bar to compare with",
+    "penalties": "penalty settings (see the README)",
+    "notes": "free text",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """A validated task: poses in radians ``(n, 3)``, the metric, and the options as given."""
+
+    name: str
+    poses: Array
+    metric: Metric
+    ordered: bool = False
+    units: str = ""
+    feature_points_default: bool = True
+    penalties: dict[str, Any] = field(default_factory=dict)
+    published_solution: FourBar | None = None
+    source: Any = None
+
+    @property
+    def scale(self) -> float:
+        """A length scale of the task: the larger side of the targets' bounding box (≥ tiny)."""
+        s = float(np.max(np.ptp(self.poses[:, :2], axis=0)))
+        return s if s > 0 else 1.0
+
+    def to_json(self) -> dict[str, Any]:
+        """The task as run, defaults resolved (angles in radians)."""
+        out: dict[str, Any] = {
+            "name": self.name,
+            "angle_unit": "rad",
+            "ordered": self.ordered,
+            "units": self.units,
+            "poses": self.poses.tolist(),
+            "feature_points": self.metric.points.tolist(),
+            "feature_weights": self.metric.weights.tolist(),
+            "feature_points_default": self.feature_points_default,
+            "penalties": self.penalties,
+        }
+        if self.published_solution is not None:
+            out["published_solution"] = self.published_solution.to_json()
+        if self.source is not None:
+            out["source"] = self.source
+        return out
+
+
+def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
+    """Parse a JSON or TOML file; unreadable, empty or malformed files raise :class:`InputError`."""
+    p = os.fspath(path)
+    try:
+        if os.path.isdir(p):
+            raise InputError(what, f"{p} is a directory, not a file")
+        size = os.path.getsize(p)
+        if size > MAX_FILE_BYTES:
+            raise InputError(what, f"{p} is larger than {MAX_FILE_BYTES // 2**20} MiB")
+        with open(p, "rb") as fh:
+            raw = fh.read()
+    except InputError:
+        raise
+    except OSError as e:
+        raise InputError(what, f"cannot read {p}: {e.strerror or e}") from None
+    if not raw.strip():
+        raise InputError(what, f"{p} is empty; expected a JSON object with a 'poses' list")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(what, f"{p} is not UTF-8 text") from None
+    if p.endswith(".toml"):
+        try:
+            return tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise InputError(what, f"{p} is not valid TOML ({e})") from None
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except InputError:
+        raise
+    except (json.JSONDecodeError, RecursionError) as e:
+        msg = f"line {e.lineno} column {e.colno}: {e.msg}" if isinstance(e, json.JSONDecodeError) else str(e)
+        raise InputError(what, f"{p} is not valid JSON ({msg})") from None
+
+
+def _reject_constant(name: str) -> float:
+    raise InputError("task", f"contains {name}; only finite numbers are allowed")
+
+
+def load_task(path: str | os.PathLike[str]) -> Task:
+    """Read and validate a task file (JSON, or TOML by the ``.toml`` ending)."""
+    obj = read_document(path, "task")
+    default_name = os.path.splitext(os.path.basename(os.fspath(path)))[0]
+    return task_from_json(obj, default_name=default_name)
+
+
+def task_from_json(obj: Any, default_name: str = "task") -> Task:
+    """Validate a parsed task document (see the module doc for the format)."""
+    if not isinstance(obj, dict):
+        raise InputError("task", "must be a JSON object with a 'poses' list")
+    unknown = sorted(set(obj) - set(TASK_KEYS))
+    if unknown:
+        raise InputError(unknown[0], f"is not a task field; valid fields are {', '.join(TASK_KEYS)}")
+    name = obj.get("name", default_name)
+    if not isinstance(name, str) or not name.strip() or len(name) > 200:
+        raise InputError("name", "must be a non-empty string of at most 200 characters")
+    unit = obj.get("angle_unit", "rad")
+    if unit not in ("deg", "rad"):
+        raise InputError("angle_unit", f'must be "deg" or "rad", not {unit!r}')
+    ordered = obj.get("ordered", False)
+    if not isinstance(ordered, bool):
+        raise InputError("ordered", "must be true or false")
+    units = obj.get("units", "")
+    if not isinstance(units, str):
+        raise InputError("units", "must be a string such as \"mm\"")
+    if "poses" not in obj:
+        raise InputError("poses", "is missing; give a list of at least 3 poses [x, y, angle]")
+    poses = _poses(obj["poses"], unit)
+    fp_given = "feature_points" in obj
+    if fp_given:
+        metric = Metric.from_points(_numbers(obj["feature_points"], "feature_points", 2),
+                                    obj.get("feature_weights"))
+    elif "feature_weights" in obj:
+        raise InputError("feature_weights", "needs feature_points")
+    else:
+        metric = Metric.default_for(poses)
+    pens = obj.get("penalties", {})
+    if not isinstance(pens, dict):
+        raise InputError("penalties", "must be an object of penalty settings")
+    pub = obj.get("published_solution")
+    fb = None
+    if pub is not None:
+        if not isinstance(pub, dict):
+            raise InputError("published_solution", "must be a four-bar object")
+        fb = FourBar.from_json({k: pub[k] for k in ("ground", "coupler", "crank", "follower") if k in pub},
+                               field="published_solution")
+    return Task(name=name.strip(), poses=poses, metric=metric, ordered=ordered, units=units,
+                feature_points_default=not fp_given, penalties=dict(pens), published_solution=fb,
+                source=obj.get("source"))
+
+
+def _numbers(value: Any, fld: str, width: int) -> Array:
+    if not isinstance(value, list) or not value:
+        raise InputError(fld, f"must be a non-empty list of [{', '.join('xyθ'[:width])}] lists")
+    for i, row in enumerate(value):
+        if not isinstance(row, list) or len(row) != width:
+            raise InputError(f"{fld}[{i}]", f"must be a list of {width} numbers")
+        for v in row:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise InputError(f"{fld}[{i}]", f"must hold numbers only, not {v!r}"[:120])
+            if not math.isfinite(float(v)):
+                raise InputError(f"{fld}[{i}]", "must be finite numbers (no NaN or infinity)")
+            if abs(float(v)) > MAX_MAGNITUDE:
+                raise InputError(f"{fld}[{i}]", f"values must be at most {MAX_MAGNITUDE:g} in magnitude")
+    return np.array(value, dtype=float)
+
+
+def _poses(value: Any, unit: str) -> Array:
+    p = _numbers(value, "poses", 3)
+    if len(p) < MIN_POSES:
+        raise InputError("poses", f"has {len(p)}; a task needs at least {MIN_POSES} poses")
+    if unit == "deg":
+        p[:, 2] = np.deg2rad(p[:, 2])
+    p[:, 2] = wrap(p[:, 2])
+    spread = float(np.max(np.ptp(p[:, :2], axis=0))) or 1.0
+    for i in range(len(p)):
+        dt = np.max(np.abs(p[i + 1:, :2] - p[i, :2]), axis=1) / spread if i + 1 < len(p) else np.zeros(0)
+        da = np.abs(wrap(p[i + 1:, 2] - p[i, 2]))
+        same = np.nonzero((dt <= DUPLICATE_TOL) & (da <= DUPLICATE_TOL))[0]
+        if len(same):
+            raise InputError(f"poses[{i + 1 + same[0]}]", f"duplicates poses[{i}]; every pose must differ")
+    return p
+
+
+def load_fourbar(path: str | os.PathLike[str]) -> FourBar:
+    """Read a four-bar file in the JSON form of SPEC §1 (extra keys such as a note are ignored)."""
+    obj = read_document(path, "fourbar")
+    if isinstance(obj, dict) and isinstance(obj.get("fourbar"), dict):
+        obj = obj["fourbar"]  # a report.json or a {"fourbar": …} wrapper
+    if isinstance(obj, dict):
+        obj = {k: obj[k] for k in ("ground", "coupler", "crank", "follower") if k in obj} or obj
+    return FourBar.from_json(obj)
+
+
+def builtin_task_path(name: str) -> str:
+    """Path of a built-in task file in ``pipeline/tasks/`` by name (without ``.json``)."""
+    here = os.path.join(os.path.dirname(__file__), "tasks")
+    path = os.path.join(here, f"{name}.json")
+    if not os.path.exists(path):
+        names = sorted(f[:-5] for f in os.listdir(here) if f.endswith(".json"))
+        raise InputError("task", f"no built-in task {name!r}; built-in tasks are {', '.join(names)}")
+    return path
