@@ -14,6 +14,14 @@ from .task import Task, load_fourbar, load_task
 
 __version__ = "0.1.0"
 
+
+def synthesize(task, **kwargs):  # type: ignore[no-untyped-def]
+    """Multi-start synthesis of a four-bar for a task: see :func:`pipeline.synthesis.synthesize`."""
+    from .synthesis import synthesize as _synthesize
+
+    return _synthesize(task, **kwargs)
+
+
 __all__ = [
     "ClosestPoses",
     "FourBar",
@@ -23,6 +31,7 @@ __all__ = [
     "closest_poses",
     "load_fourbar",
     "load_task",
+    "synthesize",
     "Task",
     "grashof",
     "__version__",

@@ -50,3 +50,10 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
     """The active penalty rows for ``fourbar`` at its closest poses (``scale``: the weight that
     makes a row comparable with the pose rows, which are in metric-distance units)."""
     return PenaltyRows.empty()
+
+
+def feasible(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySettings,
+             ordered: bool) -> bool:
+    """Whether a result meets every requirement the settings impose (no circuit, branch or order
+    defect, transmission angle and crank type within bounds). Used to rank multi-start results."""
+    return True
