@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -48,7 +48,7 @@ PARAM_NAMES = ("a1", "b1", "xi1", "eta1", "rho1", "a2", "b2", "xi2", "eta2", "rh
 MAX_MAGNITUDE = 1e9
 
 
-class Grashof(str, Enum):
+class Grashof(StrEnum):
     """Grashof type of a four-bar with respect to its crank (the link at A0)."""
 
     CRANK_ROCKER = "crank-rocker"
@@ -381,7 +381,7 @@ def sample_motion(fb: FourBar, n: int) -> tuple[Array, Array, Array, Array]:
     """
     lp = loops(fb)
     u = np.arange(n) / n
-    phis, sigmas = zip(*(lo.crank(u) for lo in lp)) if lp else ((), ())
+    phis, sigmas = zip(*(lo.crank(u) for lo in lp), strict=True) if lp else ((), ())
     phi = np.concatenate(phis) if lp else np.zeros(0)
     sigma = np.concatenate(sigmas) if lp else np.zeros(0)
     loop = np.repeat(np.arange(len(lp)), n)
