@@ -1,60 +1,414 @@
 """Executors for independent pieces of work (the starts of a multi-start, the tasks of a batch).
 
-``get_executor("serial" | "processes" | "dask", scheduler=None)`` returns an object with
-``map(fn, items) -> list`` (results in the order of ``items``; ``fn`` and items must pickle for
-anything but serial). Results never depend on the executor: every piece of work carries its own seed.
+``get_executor("serial" | "processes" | "dask", scheduler=None, workers=None)`` returns an object with
+
+* ``map(fn, items) -> list``: the results in the order of ``items``; the first failed item raises (its
+  own exception, or :class:`WorkerLost` when its worker process died more often than the retries allow);
+* ``run(fn, items, on_done=None) -> list[Outcome]``: never raises for an item; every item gets an
+  :class:`Outcome` (value, or error text and exception), so a batch reports every task, none missing;
+* ``close()`` (also a context manager): frees the process pool or the Dask client and local cluster.
+
+Results never depend on the executor: every piece of work carries its own seed, and ``fn`` must be a
+pure function of its item. For anything but serial, ``fn`` and the items must pickle: module-level
+functions or :func:`functools.partial` of them (local processes use the standard pickle; Dask uses
+cloudpickle, which also takes lambdas).
+
+Fault tolerance. *Processes*: when a worker dies (``BrokenProcessPool``) the items without a result are
+rerun in a fresh pool, up to ``retries`` more rounds; the last round runs each remaining item in a pool
+of its own, so one item that keeps killing its worker is reported failed and cannot take the others down.
+*Dask*: the scheduler reschedules the tasks of a dead worker (``distributed.scheduler.allowed-failures``
+times, then ``KilledWorker``, reported as :class:`WorkerLost`); a task that raises is retried ``retries``
+times (``client.map(..., retries=…)``).
+
+Dask is an optional extra (``pip install -e '.[dask]'``), imported only when a Dask executor is made.
+``scheduler="local"`` starts a ``LocalCluster`` with one single-threaded worker process per core (closed
+by ``close()``); any other value is the address of a running scheduler (``tcp://host:8786``).
 """
 
 from __future__ import annotations
 
+import argparse
+import multiprocessing
 import os
+import pickle
+import traceback
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 from .errors import InputError
 
 EXECUTORS = ("serial", "processes", "dask")
+#: The executor the command line uses when none is given.
+DEFAULT_EXECUTOR = "processes"
+#: Extra rounds (processes) or task retries (Dask) after a failure.
+DEFAULT_RETRIES = 2
+#: Times the Dask scheduler of a local cluster reschedules a task whose worker died.
+DASK_ALLOWED_FAILURES = 3
+#: Seconds to wait for a Dask scheduler to answer.
+CONNECT_TIMEOUT_S = 10.0
+#: How local processes are started: a fork server is safe next to threads (a Dask client, a GUI).
+START_METHOD = "forkserver"
+DASK_HINT = "install with pip install -e '.[dask]'"
+
+
+class WorkerLost(RuntimeError):
+    """The worker process running an item died (killed, out of memory) more often than retries allow."""
+
+
+@dataclass(frozen=True, eq=False)
+class Outcome:
+    """What became of one item: ``value`` if ``ok``; otherwise ``error`` (one line: the exception type
+    and message) and ``exception`` (the original exception, or :class:`WorkerLost`). ``attempts``
+    counts how many times the item was started (``> 1`` after a retry)."""
+
+    value: Any = None
+    error: str = ""
+    exception: BaseException | None = None
+    attempts: int = 1
+
+    @property
+    def ok(self) -> bool:
+        return not self.error
+
+
+def _failure(e: BaseException, attempts: int = 1) -> Outcome:
+    text = f"{type(e).__name__}: {e}".strip().splitlines()[0] if str(e) else type(e).__name__
+    return Outcome(error=text[:500], exception=e, attempts=attempts)
+
+
+def _raise_first(outcomes: list[Outcome]) -> list[Any]:
+    for o in outcomes:
+        if not o.ok:
+            assert o.exception is not None
+            raise o.exception
+    return [o.value for o in outcomes]
+
+
+OnDone = Callable[[int, Outcome], None]
 
 
 class Executor(Protocol):
     name: str
+    #: Processes (or threads) working at once; 1 for serial.
+    workers: int
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list[Any]: ...
 
+    def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
+            on_done: OnDone | None = None) -> list[Outcome]: ...
 
-class SerialExecutor:
-    name = "serial"
+    def close(self) -> None: ...
+
+
+class _Base:
+    name = "base"
+    workers = 1
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list[Any]:
-        return [fn(x) for x in items]
+        """``[fn(x) for x in items]`` on this executor; the first failure raises."""
+        return _raise_first(self.run(fn, items))
+
+    def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
+            on_done: OnDone | None = None) -> list[Outcome]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Free the executor's resources (idempotent)."""
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(workers={self.workers})"
 
 
-class ProcessExecutor:
-    """Local processes, one per core by default."""
+class SerialExecutor(_Base):
+    """In this process, one item after the other."""
+
+    name = "serial"
+
+    def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
+            on_done: OnDone | None = None) -> list[Outcome]:
+        out = []
+        for i, x in enumerate(items):
+            try:
+                o = Outcome(value=fn(x))
+            except Exception as e:  # noqa: BLE001 - recorded in the outcome
+                o = _failure(e)
+            out.append(o)
+            if on_done:
+                on_done(i, o)
+        return out
+
+
+def _check_picklable(fn: Callable[[Any], Any]) -> None:
+    try:
+        pickle.dumps(fn)
+    except (pickle.PicklingError, AttributeError, TypeError) as e:
+        raise TypeError(f"the work function {fn!r} does not pickle, so it cannot run in another process: "
+                        f"use a module-level function or functools.partial of one ({e})") from None
+
+
+class ProcessExecutor(_Base):
+    """Local worker processes, one per core by default; the pool lives until :meth:`close`."""
 
     name = "processes"
 
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(self, workers: int | None = None, retries: int = DEFAULT_RETRIES) -> None:
+        if workers is not None and workers < 1:
+            raise InputError("workers", f"must be at least 1, not {workers}")
         self.workers = workers or os.cpu_count() or 1
+        self.retries = retries
+        self._pool: ProcessPoolExecutor | None = None
 
-    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list[Any]:
+    def _new_pool(self, n: int) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context(START_METHOD))
+
+    def _shared_pool(self) -> ProcessPoolExecutor:
+        if self._pool is None:
+            self._pool = self._new_pool(self.workers)
+        return self._pool
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
+            on_done: OnDone | None = None) -> list[Outcome]:
         items = list(items)
-        if len(items) <= 1 or self.workers == 1:
-            return [fn(x) for x in items]
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(items))) as pool:
-            return list(pool.map(fn, items))
+        if not items:
+            return []
+        _check_picklable(fn)
+        results: dict[int, Outcome] = {}
+        attempts = [0] * len(items)
+        todo = list(range(len(items)))
+        for round_ in range(self.retries + 1):
+            if not todo:
+                break
+            last = round_ == self.retries and round_ > 0
+            if last:  # isolate: each remaining item in a pool of its own
+                for i in todo:
+                    attempts[i] += 1
+                    pool = self._new_pool(1)
+                    try:
+                        self._collect(pool, fn, items, [i], attempts, results, on_done)
+                    finally:
+                        pool.shutdown(wait=True, cancel_futures=True)
+                todo = [i for i in todo if i not in results]
+                break
+            for i in todo:
+                attempts[i] += 1
+            broken = self._collect(self._shared_pool(), fn, items, todo, attempts, results, on_done)
+            if broken:
+                self._pool.shutdown(wait=False, cancel_futures=True)  # type: ignore[union-attr]
+                self._pool = None
+            todo = [i for i in todo if i not in results]
+        for i in todo:  # the worker died on every attempt
+            o = _failure(WorkerLost(f"the worker process died {attempts[i]} times running item {i}"),
+                         attempts[i])
+            results[i] = o
+            if on_done:
+                on_done(i, o)
+        return [results[i] for i in range(len(items))]
+
+    @staticmethod
+    def _collect(pool: ProcessPoolExecutor, fn: Callable[[Any], Any], items: list[Any], idx: list[int],
+                 attempts: list[int], results: dict[int, Outcome], on_done: OnDone | None) -> bool:
+        """Run ``items[idx]`` on ``pool``; store finished outcomes; return whether the pool broke."""
+        try:
+            futures: dict[Future[Any], int] = {pool.submit(fn, items[i]): i for i in idx}
+        except BrokenProcessPool:
+            return True
+        broken = False
+        pending = set(futures)
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                i = futures[f]
+                try:
+                    o = Outcome(value=f.result(), attempts=attempts[i])
+                except BrokenProcessPool:
+                    broken = True
+                    continue
+                except Exception as e:  # noqa: BLE001 - recorded in the outcome
+                    o = _failure(e, attempts[i])
+                results[i] = o
+                if on_done:
+                    on_done(i, o)
+        return broken
 
 
-def get_executor(kind: str = "serial", scheduler: str | None = None,
-                 workers: int | None = None) -> Executor:
-    """An executor by name (``scheduler`` implies dask)."""
-    if scheduler is not None:
-        kind = "dask"
+class DaskExecutor(_Base):
+    """Dask distributed: ``scheduler="local"`` starts a ``LocalCluster`` (one single-threaded worker
+    process per core, or ``workers``; ``processes=False`` keeps them as threads of this process, for
+    tests); any other value is the address of a running scheduler. The client is made on first use."""
+
+    name = "dask"
+
+    def __init__(self, scheduler: str = "local", workers: int | None = None,
+                 retries: int = DEFAULT_RETRIES, processes: bool = True) -> None:
+        _import_dask()
+        if not isinstance(scheduler, str) or not scheduler.strip():
+            raise InputError("scheduler", "must be 'local' or a scheduler address such as tcp://host:8786")
+        if workers is not None and workers < 1:
+            raise InputError("workers", f"must be at least 1, not {workers}")
+        if workers is not None and scheduler != "local":
+            raise InputError("workers", "can only be set with scheduler 'local' (a running cluster has its "
+                             "own workers)")
+        self.scheduler = scheduler.strip()
+        self.retries = retries
+        self.processes = processes
+        self._requested = workers or os.cpu_count() or 1
+        self._client: Any = None
+        self._cluster: Any = None
+
+    @property
+    def workers(self) -> int:  # type: ignore[override]
+        if self._client is None:
+            return self._requested
+        return max(1, sum(w.get("nthreads", 1) for w in self._client.scheduler_info()["workers"].values()))
+
+    @property
+    def client(self) -> Any:
+        """The ``distributed.Client`` (started on first use)."""
+        if self._client is None:
+            self._start()
+        return self._client
+
+    def _start(self) -> None:
+        import dask
+        from distributed import Client, LocalCluster
+
+        if self.scheduler == "local":
+            with dask.config.set({"distributed.scheduler.allowed-failures": DASK_ALLOWED_FAILURES}):
+                self._cluster = LocalCluster(n_workers=self._requested, threads_per_worker=1,
+                                             processes=self.processes, dashboard_address=None,
+                                             silence_logs=50)
+            self._client = Client(self._cluster)
+            return
+        try:
+            self._client = Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
+        except (OSError, TimeoutError, ValueError) as e:
+            raise InputError("scheduler", f"cannot reach a Dask scheduler at {self.scheduler!r} ({e}); "
+                             "start one with `dask scheduler` or use 'local'") from None
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
+            on_done: OnDone | None = None) -> list[Outcome]:
+        from distributed import as_completed
+
+        items = list(items)
+        if not items:
+            return []
+        client = self.client
+        futures = client.map(fn, items, pure=False, retries=self.retries)
+        index = {f.key: i for i, f in enumerate(futures)}
+        results: dict[int, Outcome] = {}
+        for f in as_completed(futures):
+            i = index[f.key]
+            try:
+                o = Outcome(value=f.result())
+            except Exception as e:  # noqa: BLE001 - recorded in the outcome
+                o = _dask_failure(e, i, 1)
+            results[i] = o
+            if on_done and not isinstance(o.exception, WorkerLost):  # lost ones are retried below
+                on_done(i, o)
+        for f in futures:
+            f.release()
+        # The scheduler blames every task a dead worker held, the innocent ones queued behind the culprit
+        # too: give each lost item one more try on its own, so only an item that kills its worker fails.
+        for i in [i for i in sorted(results) if isinstance(results[i].exception, WorkerLost)]:
+            f = client.submit(fn, items[i], pure=False, retries=self.retries)
+            try:
+                o = Outcome(value=f.result(), attempts=results[i].attempts + 1)
+            except Exception as e:  # noqa: BLE001 - recorded in the outcome
+                o = _dask_failure(e, i, results[i].attempts + 1)
+            f.release()
+            results[i] = o
+            if on_done:
+                on_done(i, o)
+        return [results[i] for i in range(len(items))]
+
+
+def _dask_failure(e: BaseException, i: int, attempts: int) -> Outcome:
+    """``attempts`` counts the executor's submissions; the scheduler's own reschedulings after a worker
+    died are not visible to the client."""
+    from distributed import KilledWorker
+
+    if isinstance(e, KilledWorker):
+        return _failure(WorkerLost(f"the workers running item {i} died on every attempt"), attempts)
+    return _failure(e, attempts)
+
+
+def _import_dask() -> None:
+    try:
+        import dask  # noqa: F401
+        import distributed  # noqa: F401
+    except ImportError:
+        raise InputError("executor", f"dask needs the optional dask extra; {DASK_HINT}") from None
+
+
+def get_executor(kind: str | None = "serial", scheduler: str | None = None,
+                 workers: int | None = None, **options: Any) -> Executor:
+    """An executor by name (``scheduler`` implies dask; dask without one starts a local cluster).
+
+    ``workers``: processes for ``processes`` and a local Dask cluster (default: one per core).
+    ``options``: ``retries`` for any but serial, ``processes`` for Dask (``False``: threads, for tests).
+    """
+    if kind is None:
+        kind = "dask" if scheduler is not None else DEFAULT_EXECUTOR
+    if scheduler is not None and kind != "dask":
+        raise InputError("scheduler", f"runs on Dask; it cannot be combined with --executor {kind}")
     if kind == "serial":
+        if options:
+            raise InputError("executor", f"serial takes no options ({', '.join(options)})")
         return SerialExecutor()
     if kind == "processes":
-        return ProcessExecutor(workers)
+        return ProcessExecutor(workers, **options)
     if kind == "dask":
-        raise InputError("executor", "dask is not available yet")
+        return DaskExecutor(scheduler or "local", workers, **options)
     raise InputError("executor", f"must be one of {', '.join(EXECUTORS)}, not {kind!r}")
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--executor serial|processes|dask`` and ``--scheduler ADDRESS`` for a subcommand."""
+    g = parser.add_argument_group("execution")
+    g.add_argument("--executor", choices=EXECUTORS, default=None,
+                   help=f"where independent work runs: in this process, in local processes (one per core; "
+                   f"the default) or on Dask ({DASK_HINT})")
+    g.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="run on the Dask cluster at ADDRESS (tcp://host:8786; implies --executor dask), or "
+                   "'local' to start a local Dask cluster with one worker per core")
+
+
+def executor_from_args(args: argparse.Namespace) -> Executor:
+    """The executor chosen by :func:`add_executor_arguments`'s options (the caller closes it)."""
+    return get_executor(getattr(args, "executor", None), scheduler=getattr(args, "scheduler", None))
+
+
+def describe(ex: Executor) -> str:
+    """A short label: ``serial``, ``processes×2``, ``dask local×2``, ``dask tcp://…``."""
+    if isinstance(ex, DaskExecutor):
+        return f"dask {ex.scheduler}" + (f"×{ex._requested}" if ex.scheduler == "local" else "")
+    if isinstance(ex, ProcessExecutor):
+        return f"processes×{ex.workers}"
+    return ex.name
+
+
+def format_traceback(e: BaseException) -> str:
+    """The traceback of ``e`` as text (for a batch's log)."""
+    return "".join(traceback.format_exception(type(e), e, e.__traceback__))
