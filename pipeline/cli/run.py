@@ -1,0 +1,127 @@
+"""``fourbar run [TASK]``: synthesize, analyse, simulate, log and draw one task (see :mod:`pipeline.runner`).
+
+Exit status: 0 when the result is verified defect-free, 1 when the run finished but its result is
+not (the report says why), 2 for bad input (nothing is written then).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Any
+
+from ..errors import InputError
+from ..executors import Executor
+from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS, execute
+from ..task import builtin_task_path
+
+#: The task run when none is named.
+DEFAULT_TASK = "hsieh2017-9"
+
+
+def add_parser(sub: Any) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "run",
+        help="synthesize a four-bar for a task, verify it in MuJoCo, write a run directory",
+        description="Multi-start evolution (penalties on: one circuit, one branch, order kept for "
+        "ordered tasks, transmission angle in [30°, 150°]), analysis, MJCF, MuJoCo simulation and "
+        "verification, MCAP log, figures. Exit status 0: verified defect-free; 1: finished but not; "
+        "2: bad input.",
+    )
+    p.add_argument("task", nargs="?", metavar="TASK",
+                   help=f"a task file (JSON or TOML) or the name of a built-in task (default {DEFAULT_TASK})")
+    p.add_argument("--out", metavar="DIR", default=DEFAULT_OUT,
+                   help=f"folder that receives the run directory (default {DEFAULT_OUT}/)")
+    p.add_argument("--starts", metavar="N", type=_int_arg("--starts"), default=None,
+                   help=f"number of generated starts (default {DEFAULT_STARTS})")
+    p.add_argument("--seed", metavar="S", type=_int_arg("--seed"), default=DEFAULT_SEED,
+                   help=f"seed of the multi-start (default {DEFAULT_SEED})")
+    p.add_argument("--no-penalties", action="store_true",
+                   help="the plain evolution of the seed paper, without defect penalties")
+    p.add_argument("--json", action="store_true", help="print the report (JSON) on stdout, nothing else")
+    p.add_argument("--quiet", action="store_true", help="no progress display and no summary")
+    add_executor_options(p)
+    return p
+
+
+def add_executor_options(p: argparse.ArgumentParser) -> None:
+    """Where the executor options (``--executor``, ``--scheduler``) go; see :func:`executor_from_args`."""
+
+
+def executor_from_args(args: argparse.Namespace) -> Executor | None:
+    """The executor the options ask for, or ``None`` for the synthesis' default."""
+    kind = getattr(args, "executor", None)
+    scheduler = getattr(args, "scheduler", None)
+    if kind is None and scheduler is None:
+        return None
+    from ..executors import get_executor
+
+    return get_executor(kind or "processes", scheduler=scheduler)
+
+
+def _int_arg(name: str) -> Any:
+    def parse(text: str) -> int:
+        try:
+            return int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a whole number, not {text!r}") from None
+
+    return parse
+
+
+def task_path(arg: str | None) -> str:
+    """The task file for the TASK argument: a path, or the name of a built-in task."""
+    if arg is None:
+        return builtin_task_path(DEFAULT_TASK)
+    if os.path.lexists(arg) or os.sep in arg or arg.endswith((".json", ".toml")):
+        return arg
+    try:
+        return builtin_task_path(arg)
+    except InputError as e:
+        raise InputError("task", f"{arg} is neither a file nor a built-in task ({e})") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    show = not args.quiet
+
+    def progress(line: str) -> None:
+        print(f"  {line}", file=sys.stderr, flush=True)
+
+    outcome = execute(task_path(args.task), out=args.out, starts=args.starts, seed=args.seed,
+                      penalties=not args.no_penalties, executor=executor_from_args(args),
+                      progress=progress if show else None)
+    if args.json:
+        from ..report import dumps
+
+        print(dumps(outcome.report))
+    elif show:
+        print("\n".join(summary(outcome.report, outcome.run_dir)))
+    return outcome.exit_code
+
+
+def _num(x: Any, fmt: str = ".4g") -> str:
+    return "—" if x is None else format(x, fmt)
+
+
+def summary(report: dict[str, Any], run_dir: str) -> list[str]:
+    """The few lines ``fourbar run`` prints: errors with units, Grashof type, defects, verdict, files."""
+    t = report.get("task") or {}
+    units = t.get("units") or "length units"
+    e = report.get("errors") or {}
+    d = report.get("defects") or {}
+    sim = report.get("simulation") or {}
+    found = [k for k in ("circuit", "branch", "order") if d.get(k)]
+    lines = [
+        f"task {t.get('name')}: {t.get('poses')} poses; status {report.get('status')}",
+        f"  errors      position RMS {_num(e.get('position_rms'))}, max {_num(e.get('position_max'))} "
+        f"({units}); angle max {_num(e.get('angle_max_deg'), '.3g')}°; "
+        f"metric RMS {_num(e.get('metric_rms'))}",
+        f"  linkage     {report.get('grashof')}; defects: {', '.join(found) if found else 'none'}",
+        f"  simulation  {sim.get('verdict', 'not run')}"
+        + (f" ({sim.get('steps')} steps, max loop gap {_num(sim.get('max_gap'), '.2g')})" if sim else ""),
+    ]
+    if report.get("reasons"):
+        lines.append(f"  why         {'; '.join(report['reasons'])}")
+    lines.append(f"  files       {run_dir}/ ({', '.join(sorted((report.get('files') or {}).values()))})")
+    return lines

@@ -1,0 +1,164 @@
+"""``report.json``: the record of one run, assembled from the results of every stage.
+
+The report is plain JSON (``allow_nan=False``): every number is finite or ``null``. A non-finite
+value anywhere is numerical trouble, and it shows as a status (``"failed"``) and a reason, never as
+a NaN token. The README documents every key; :data:`REPORT_KEYS` lists the top-level ones.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from .closest import ClosestPoses
+from .se2 import angle_difference
+
+#: Version of the report layout (bumped when a key changes meaning).
+REPORT_SCHEMA = "fourbar.report/1"
+
+#: Overall statuses of a run: the result is verified defect-free (exit 0), or it is not (exit 1).
+STATUS_OK = "verified"
+STATUS_DEFECT = "defect"
+STATUS_INCONCLUSIVE = "inconclusive"
+STATUS_FAILED = "failed"
+STATUSES = (STATUS_OK, STATUS_DEFECT, STATUS_INCONCLUSIVE, STATUS_FAILED)
+
+#: Top-level keys of a report, in the order they are written.
+REPORT_KEYS = ("schema", "version", "status", "exit_code", "reasons", "task", "fourbar", "lengths",
+               "grashof", "errors", "closest", "defects", "folding", "analysis", "simulation",
+               "synthesis", "published", "timings", "files")
+
+#: The keys of ``errors``.
+ERROR_KEYS = ("metric_rms", "position_rms", "position_max", "angle_rms_deg", "angle_max_deg")
+
+
+def pose_errors(targets: np.ndarray, closest: ClosestPoses) -> dict[str, float]:
+    """Errors of closest poses against ``targets (n, 3)``: the metric RMS (the evolution's objective),
+    the RMS and max position error of the coupler origin (length units), and the RMS and max angle
+    error in degrees. NaN where the four-bar does not assemble."""
+    q = np.asarray(targets, dtype=float).reshape(-1, 3)
+    p = np.asarray(closest.pose, dtype=float).reshape(-1, 3)
+    d = np.asarray(closest.distance, dtype=float)
+    pos = np.hypot(*(p[:, :2] - q[:, :2]).T)
+    ang = np.degrees(np.abs(angle_difference(p[:, 2], q[:, 2])))
+    return {
+        "metric_rms": float(np.sqrt(np.mean(d**2))),
+        "position_rms": float(np.sqrt(np.mean(pos**2))),
+        "position_max": float(np.max(pos)),
+        "angle_rms_deg": float(np.sqrt(np.mean(ang**2))),
+        "angle_max_deg": float(np.max(ang)),
+    }
+
+
+def to_jsonable(obj: Any) -> Any:
+    """``obj`` with numpy scalars and arrays made plain (lists, floats, ints, bools); objects with a
+    ``to_json()`` method are converted by it. Non-finite floats are kept (see :func:`non_finite`)."""
+    if hasattr(obj, "to_json") and callable(obj.to_json):
+        return to_jsonable(obj.to_json())
+    if isinstance(obj, Mapping):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return float(obj)
+    return obj
+
+
+def non_finite(obj: Any, path: str = "") -> list[str]:
+    """JSON paths (``errors.metric_rms``, ``closest[3].distance``) of the non-finite floats in a plain
+    JSON-like object."""
+    if isinstance(obj, float):
+        return [] if math.isfinite(obj) else [path or "."]
+    if isinstance(obj, dict):
+        return [p for k, v in obj.items() for p in non_finite(v, f"{path}.{k}" if path else str(k))]
+    if isinstance(obj, list):
+        return [p for i, v in enumerate(obj) for p in non_finite(v, f"{path}[{i}]")]
+    return []
+
+
+def finite_or_null(obj: Any) -> Any:
+    """A plain JSON-like object with every non-finite float replaced by ``None``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [finite_or_null(v) for v in obj]
+    return obj
+
+
+def dumps(obj: Any) -> str:
+    """Strict JSON text (no NaN or Infinity tokens; raises ``ValueError`` if one slipped through)."""
+    return json.dumps(obj, indent=1, allow_nan=False, ensure_ascii=False)
+
+
+def write_json(path: str | os.PathLike[str], obj: Any) -> None:
+    """Write ``obj`` as strict JSON (see :func:`dumps`) and fsync it."""
+    text = dumps(obj) + "\n"
+    with open(path, "w", encoding="utf-8") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
+                   simulation: Mapping[str, Any] | None, trouble: list[str]) -> tuple[str, list[str]]:
+    """The run's status and the reasons behind it.
+
+    ``verified`` needs: a four-bar that assembles, finite numbers everywhere, no circuit, branch or
+    order defect, and a simulation verdict of ``verified``. Otherwise the first failing condition
+    decides: ``failed`` (numerical trouble), ``defect`` (a defect found by the analysis or confirmed by
+    the simulation), or ``inconclusive`` (the simulation could not decide).
+    """
+    reasons: list[str] = []
+    if not assembled:
+        reasons.append("the synthesized four-bar does not assemble")
+    reasons += [f"non-finite value at {p}" for p in trouble]
+    if reasons:
+        return STATUS_FAILED, reasons
+    found = [k for k in ("circuit", "branch", "order") if defects and defects.get(k)]
+    reasons += [f"{k} defect" for k in found]
+    sim_verdict = (simulation or {}).get("verdict")
+    if simulation is None:
+        reasons.append("not simulated")
+    elif sim_verdict != "verified":
+        why = simulation.get("reason") or ""
+        reasons.append(f"simulation {sim_verdict}" + (f": {why}" if why else ""))
+    if found or sim_verdict == "defect":
+        return STATUS_DEFECT, reasons
+    if reasons:
+        return STATUS_INCONCLUSIVE, reasons
+    return STATUS_OK, []
+
+
+def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
+    """The report from its parts (any subset of :data:`REPORT_KEYS`; ``status``, ``exit_code`` and
+    ``reasons`` are derived here).
+
+    Every value is made plain JSON; non-finite floats become ``null`` and make the status
+    ``failed``, with the path of each in ``reasons``.
+    """
+    body = {k: to_jsonable(parts.get(k)) for k in REPORT_KEYS if k not in ("status", "exit_code",
+                                                                             "reasons")}
+    body["schema"] = REPORT_SCHEMA
+    # a run that could not simulate or analyse has null there: that is a reason, not trouble
+    trouble = non_finite({k: body[k] for k in ("fourbar", "errors", "closest", "simulation")})
+    status, reasons = overall_status(assembled=bool(parts.get("assembled", True)),
+                                     defects=body.get("defects"), simulation=body.get("simulation"),
+                                     trouble=trouble)
+    body = finite_or_null(body)
+    body["status"] = status
+    body["exit_code"] = 0 if status == STATUS_OK else 1
+    body["reasons"] = reasons
+    return {k: body.get(k) for k in REPORT_KEYS}

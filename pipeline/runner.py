@@ -1,0 +1,396 @@
+"""One end-to-end run: synthesis, analysis, MuJoCo verification, MCAP log, figures, report.
+
+:func:`execute` is the library form of ``fourbar run`` (``fourbar batch`` calls it once per task). It
+prints nothing and never exits: progress goes through the optional ``progress`` callback (one line of
+text per call), bad input raises :class:`pipeline.InputError` before anything is created on disk, and
+the outcome of the computation is a status in the report.
+
+The run directory ``<out>/<timestamp>-<task name>/`` is built under a hidden temporary name
+(``<out>/.tmp-…``) in the same folder and renamed into place only when every file is written, so a
+directory without the ``.tmp-`` prefix is always complete. A run that fails or is interrupted
+(``KeyboardInterrupt`` included) removes its temporary folder; a killed process leaves only the
+hidden ``.tmp-*`` folder, which never counts as a run.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import re
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .closest import closest_poses
+from .errors import InputError
+from .executors import Executor
+from .fourbar import FourBar, grashof
+from .penalties import PenaltySettings
+from .report import assemble, pose_errors, write_json
+from .task import Task, load_task
+
+Progress = Callable[[str], None]
+
+#: Default folder that receives run directories.
+DEFAULT_OUT = "runs"
+#: Prefix of a run directory under construction (hidden; never a complete run).
+TMP_PREFIX = ".tmp-"
+#: Default number of starts of the multi-start.
+DEFAULT_STARTS = 8
+#: Default seed of the multi-start.
+DEFAULT_SEED = 0
+#: Largest number of starts accepted.
+MAX_STARTS = 10_000
+
+#: Penalties of a default run (SPEC §5–6): one circuit, one branch, the task's order kept when it is
+#: ordered, transmission angle within [MIN_TRANSMISSION_DEG, 180° − MIN_TRANSMISSION_DEG]. A task's own
+#: ``penalties`` object overrides these keys.
+MIN_TRANSMISSION_DEG = 30.0
+DEFAULT_PENALTIES: dict[str, Any] = {
+    "circuit": True,
+    "branch": True,
+    "order": True,
+    "transmission_min_deg": MIN_TRANSMISSION_DEG,
+}
+
+#: The files of a complete run directory, by role.
+FILES = {
+    "task": "task.json",
+    "fourbar": "fourbar.json",
+    "report": "report.json",
+    "mjcf": "model.xml",
+    "mcap": "motion.mcap",
+    "figure_poses": "poses.png",
+    "figure_residual": "residual.png",
+    "figure_coupler_curve": "coupler_curve.png",
+    "animation": "motion.gif",
+    "log": "run.log",
+}
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """Where the run went (``run_dir``), its report (the content of ``report.json``) and the exit
+    status it deserves: 0 verified defect-free, 1 finished but not (``report["reasons"]`` says why)."""
+
+    run_dir: str
+    report: dict[str, Any]
+    exit_code: int
+
+
+# --- input -------------------------------------------------------------------------------------------
+def resolve_task(task: Task | str | os.PathLike[str]) -> Task:
+    """A :class:`Task` as given, or loaded and validated from a path (raises :class:`InputError`)."""
+    if isinstance(task, Task):
+        return task
+    if isinstance(task, (str, os.PathLike)):
+        return load_task(task)
+    raise InputError("task", f"must be a Task or the path of a task file, not {type(task).__name__}")
+
+
+def penalty_settings(task: Task, enabled: bool = True) -> PenaltySettings:
+    """The penalties of a run: :data:`DEFAULT_PENALTIES` overridden by the task's ``penalties``
+    object, or none at all (``enabled=False``: the plain evolution of the seed paper)."""
+    if not enabled:
+        return PenaltySettings.off()
+    options = {**DEFAULT_PENALTIES, **task.penalties}
+    if not task.ordered:
+        options["order"] = False if "order" not in task.penalties else options["order"]
+    return PenaltySettings.from_json(options)
+
+
+def _check_options(out: str | os.PathLike[str], starts: int | None, seed: int) -> str:
+    if starts is not None and (isinstance(starts, bool) or not isinstance(starts, (int, np.integer))
+                               or not 1 <= starts <= MAX_STARTS):
+        raise InputError("starts", f"must be a whole number from 1 to {MAX_STARTS}, not {starts!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError("seed", f"must be a whole number ≥ 0, not {seed!r}")
+    out = os.fspath(out)
+    if not out:
+        raise InputError("out", "must name a folder")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise InputError("out", f"{out} exists and is not a folder")
+    parent = os.path.dirname(os.path.abspath(out))
+    probe = out if os.path.isdir(out) else _existing_ancestor(parent)
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise InputError("out", f"cannot write in {probe}")
+    return out
+
+
+def _existing_ancestor(path: str) -> str:
+    while not os.path.isdir(path):
+        up = os.path.dirname(path)
+        if up == path:
+            break
+        path = up
+    return path
+
+
+def safe_name(name: str) -> str:
+    """A task name made safe for a folder name (letters, digits, ``.``, ``_``, ``-``; at most 60)."""
+    s = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.") or "task"
+    return s[:60]
+
+
+# --- the run -----------------------------------------------------------------------------------------
+class _Log:
+    """``run.log`` in the run directory, each line also sent to the progress callback."""
+
+    def __init__(self, path: str, progress: Progress | None, t0: float) -> None:
+        self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        self._progress = progress
+        self._t0 = t0
+
+    def __call__(self, line: str) -> None:
+        self._fh.write(f"[{time.perf_counter() - self._t0:8.3f} s] {line}\n")
+        self._fh.flush()
+        if self._progress is not None:
+            self._progress(line)
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] = DEFAULT_OUT,
+            starts: int | None = None, seed: int = DEFAULT_SEED, penalties: bool = True,
+            executor: Executor | None = None, progress: Progress | None = None) -> RunOutcome:
+    """Run the whole pipeline on ``task`` and write its run directory under ``out``.
+
+    ``starts`` (default :data:`DEFAULT_STARTS`) generated starts with ``seed``; ``penalties=False``
+    turns every penalty off; ``executor`` runs the starts (default: the synthesis' own choice);
+    ``progress(line)`` receives one line per step. Raises :class:`InputError` for bad input, before
+    anything is written.
+    """
+    t0 = time.perf_counter()
+    task = resolve_task(task)
+    out = _check_options(out, starts, seed)
+    n_starts = DEFAULT_STARTS if starts is None else int(starts)
+    settings = penalty_settings(task, penalties)
+    t_load = time.perf_counter() - t0
+
+    os.makedirs(out, exist_ok=True)
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    final_base = f"{stamp}-{safe_name(task.name)}"
+    tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final_base}-", dir=out)
+    log = None
+    try:
+        log = _Log(os.path.join(tmp, FILES["log"]), progress, t0)
+        log(f"fourbar {__version__}: task {task.name!r}, {len(task.poses)} poses"
+            f"{' (ordered)' if task.ordered else ''}, {n_starts} starts, seed {seed}, penalties "
+            f"{'on' if settings.enabled else 'off'}")
+        report = _run(task, tmp, n_starts=n_starts, seed=seed, settings=settings, executor=executor,
+                      log=log, t0=t0, t_load=t_load)
+        log(f"status {report['status']}" + (f": {'; '.join(report['reasons'])}" if report["reasons"]
+                                            else ""))
+        log.close()
+        log = None
+        run_dir = _publish(tmp, out, final_base)
+    except BaseException:
+        if log is not None:
+            log.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return RunOutcome(run_dir=run_dir, report=report, exit_code=int(report["exit_code"]))
+
+
+def _publish(tmp: str, out: str, base: str) -> str:
+    """Rename the finished temporary folder to ``out/base`` (``base-2``, … if taken)."""
+    for k in range(1, 1000):
+        dest = os.path.join(out, base if k == 1 else f"{base}-{k}")
+        if os.path.lexists(dest):
+            continue
+        try:
+            os.rename(tmp, dest)
+        except OSError as e:
+            if e.errno in (errno.EEXIST, errno.ENOTEMPTY):
+                continue
+            raise
+        _fsync_dir(out)
+        return dest
+    raise FileExistsError(f"no free run directory name for {base} in {out}")
+
+
+def _fsync_dir(path: str) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySettings,
+         executor: Executor | None, log: _Log, t0: float, t_load: float) -> dict[str, Any]:
+    """The stages, each writing its files into ``tmp``; returns the report (also written)."""
+    from . import circuits, synthesis
+
+    timings: dict[str, float] = {"load": t_load}
+    path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
+    write_json(path("task"), task.to_json())
+
+    # 1. multi-start evolution
+    t = time.perf_counter()
+    kwargs: dict[str, Any] = {"starts": n_starts, "seed": seed, "penalties": settings, "progress": log}
+    if executor is not None:
+        kwargs["executor"] = executor
+    result = synthesis.synthesize(task, **kwargs)
+    timings["synthesis"] = time.perf_counter() - t
+    fb: FourBar = result.fourbar
+    log(f"synthesis: {result.status} in {timings['synthesis']:.2f} s")
+
+    # 2. analysis at the closest poses of the best four-bar
+    t = time.perf_counter()
+    closest = closest_poses(fb, task.poses, task.metric, warm_start=result.closest)
+    assembled = bool(closest.assembled and fb.is_finite())
+    analysis = circuits.analyse(fb, task, closest).to_json() if assembled else None
+    errors = pose_errors(task.poses, closest)
+    timings["analysis"] = time.perf_counter() - t
+    write_json(path("fourbar"), fb.to_json())
+
+    # 3. MJCF + MuJoCo sweep + verification, 4. MCAP log
+    verification = None
+    simulation = None
+    if assembled:
+        t = time.perf_counter()
+        verification = _simulate(fb, task, closest, path("mjcf"), log)
+        simulation = verification.to_json()
+        timings["simulation"] = time.perf_counter() - t
+        t = time.perf_counter()
+        _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed)
+        timings["recording"] = time.perf_counter() - t
+        log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
+
+    # 5. figures and animation
+    t = time.perf_counter()
+    _figures(tmp, task, fb, closest, result, verification, assembled, log)
+    timings["figures"] = time.perf_counter() - t
+
+    published = _published(task)
+    timings["total"] = time.perf_counter() - t0
+    parts: dict[str, Any] = {
+        "version": __version__,
+        "assembled": assembled,
+        "task": {"name": task.name, "poses": int(len(task.poses)), "ordered": task.ordered,
+                 "units": task.units, "feature_points_default": task.feature_points_default},
+        "fourbar": fb.to_json(),
+        "lengths": fb.lengths,
+        "grashof": str(grashof(fb)),
+        "errors": errors,
+        "closest": analysis["closest"] if analysis else None,
+        "defects": analysis["defects"] if analysis else None,
+        "folding": analysis["folding"] if analysis else None,
+        "analysis": {k: v for k, v in analysis.items() if k not in ("closest", "defects", "folding",
+                                                                     "grashof", "lengths")}
+        if analysis else None,
+        "simulation": simulation,
+        "synthesis": _synthesis_summary(result, n_starts, seed, settings),
+        "published": published,
+        "timings": timings,
+        "files": {role: name for role, name in FILES.items()
+                  if role in ("report", "log") or os.path.exists(path(role))},
+    }
+    report = assemble(parts)
+    write_json(path("report"), report)
+    return report
+
+
+def _synthesis_summary(result: Any, n_starts: int, seed: int, settings: PenaltySettings) -> dict[str, Any]:
+    history = getattr(result, "history", None)
+    hist = None
+    if history is not None:
+        hist = history.to_json() if hasattr(history, "to_json") else history
+    candidates = getattr(result, "candidates", None) or []
+    return {
+        "status": str(result.status),
+        "starts": n_starts,
+        "seed": seed,
+        "penalties": {"enabled": settings.enabled, **settings.options},
+        "history": hist,
+        "candidates": [_candidate(c) for c in candidates],
+    }
+
+
+def _candidate(c: Any) -> Any:
+    if hasattr(c, "to_json"):
+        return c.to_json()
+    out: dict[str, Any] = {}
+    for k in ("status", "errors", "feasible", "seed", "start"):
+        if hasattr(c, k):
+            out[k] = getattr(c, k)
+    if hasattr(c, "fourbar"):
+        out["fourbar"] = c.fourbar.to_json()
+    return out
+
+
+def _simulate(fb: FourBar, task: Task, closest: Any, mjcf_path: str, log: _Log) -> Any:
+    from . import verify
+
+    log("simulating the driven crank in MuJoCo …")
+    v = verify.verify(fb, task, closest=closest, mjcf_path=mjcf_path)
+    sim = v.to_json()
+    log(f"simulation: {sim.get('steps')} steps, max loop gap {sim.get('max_gap', float('nan')):.3g}, "
+        f"verdict {sim.get('verdict')}")
+    return v
+
+
+def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification: Any,
+            analysis: dict[str, Any] | None, errors: dict[str, float], seed: int) -> None:
+    from . import recording
+
+    recording.write_run(mcap_path, verification.trajectory, task=task, fourbar=fb, closest=closest,
+                        mjcf=verification.mjcf,
+                        metadata={"errors": errors, "simulation": verification.to_json(),
+                                  "defects": (analysis or {}).get("defects"), "seed": seed})
+
+
+def _figures(tmp: str, task: Task, fb: FourBar, closest: Any, result: Any, verification: Any,
+             assembled: bool, log: _Log) -> None:
+    from . import animation, plots
+
+    def p(role: str) -> str:
+        return os.path.join(tmp, FILES[role])
+
+    plots.plot_residual(p("figure_residual"), result.history)
+    if not assembled:
+        return
+    plots.plot_poses(p("figure_poses"), fb, task, closest)
+    plots.plot_coupler_curve(p("figure_coupler_curve"), fb, task, closest)
+    traj = getattr(verification, "trajectory", None)
+    if traj is not None and traj.steps:
+        poses = traj.coupler_pose
+    else:  # no simulation: the analytic motion of the circuit of the first target
+        from .fourbar import configuration, loops
+
+        lp = loops(fb)[int(max(closest.circuit[0], 0))]
+        phi, sig = lp.crank(np.linspace(0.0, 1.0, 200, endpoint=False))
+        poses = configuration(fb, phi, sig).pose
+    n = animation.write_gif(p("animation"), fb, poses, task.poses, title=task.name)
+    log(f"figures drawn ({n} animation frames)")
+
+
+def _published(task: Task) -> dict[str, Any] | None:
+    """The published linkage of the task measured the same way (closest poses, same metric)."""
+    fb = task.published_solution
+    if fb is None:
+        return None
+    cp = closest_poses(fb, task.poses, task.metric)
+    out: dict[str, Any] = {"fourbar": fb.to_json(), "grashof": str(grashof(fb)),
+                           "errors": pose_errors(task.poses, cp) if cp.assembled else None}
+    if cp.assembled:
+        from . import circuits
+
+        a = circuits.analyse(fb, task, cp).to_json()
+        out["defects"] = a.get("defects")
+        out["transmission_angle_deg"] = [c.get("transmission_angle_deg") for c in a.get("closest", [])]
+    return out
