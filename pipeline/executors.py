@@ -253,7 +253,8 @@ class DaskExecutor(_Base):
     name = "dask"
 
     def __init__(self, scheduler: str = "local", workers: int | None = None,
-                 retries: int = DEFAULT_RETRIES, processes: bool = True) -> None:
+                 retries: int = DEFAULT_RETRIES, processes: bool = True,
+                 connect_timeout: float = CONNECT_TIMEOUT_S) -> None:
         _import_dask()
         if not isinstance(scheduler, str) or not scheduler.strip():
             raise InputError("scheduler", "must be 'local' or a scheduler address such as tcp://host:8786")
@@ -265,6 +266,7 @@ class DaskExecutor(_Base):
         self.scheduler = scheduler.strip()
         self.retries = retries
         self.processes = processes
+        self.connect_timeout = connect_timeout
         self._requested = workers or os.cpu_count() or 1
         self._client: Any = None
         self._cluster: Any = None
@@ -294,7 +296,7 @@ class DaskExecutor(_Base):
             self._client = Client(self._cluster)
             return
         try:
-            self._client = Client(self.scheduler, timeout=CONNECT_TIMEOUT_S)
+            self._client = Client(self.scheduler, timeout=self.connect_timeout)
         except (OSError, TimeoutError, ValueError) as e:
             raise InputError("scheduler", f"cannot reach a Dask scheduler at {self.scheduler!r} ({e}); "
                              "start one with `dask scheduler` or use 'local'") from None
@@ -367,7 +369,8 @@ def get_executor(kind: str | None = "serial", scheduler: str | None = None,
     """An executor by name (``scheduler`` implies dask; dask without one starts a local cluster).
 
     ``workers``: processes for ``processes`` and a local Dask cluster (default: one per core).
-    ``options``: ``retries`` for any but serial, ``processes`` for Dask (``False``: threads, for tests).
+    ``options``: ``retries`` for any but serial; ``processes`` (``False``: threads, for tests) and
+    ``connect_timeout`` (seconds) for Dask.
     """
     if kind is None:
         kind = "dask" if scheduler is not None else DEFAULT_EXECUTOR

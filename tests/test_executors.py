@@ -1,0 +1,163 @@
+"""Executors: the same answers on serial, local processes and Dask; no item lost when a worker dies."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from pipeline.closest import closest_poses
+from pipeline.errors import InputError
+from pipeline.executors import (
+    DaskExecutor,
+    ProcessExecutor,
+    SerialExecutor,
+    WorkerLost,
+    add_executor_arguments,
+    executor_from_args,
+    get_executor,
+)
+from pipeline.fourbar import FourBar
+from pipeline.metric import Metric
+
+KNOWN = FourBar.from_json({"ground": [[0.0, 0.0], [4.0, 0.0]], "coupler": [[1.0, 0.5], [3.0, 1.5]],
+                           "crank": 1.2, "follower": 3.1})
+
+
+def seeded_work(seed: int) -> tuple[list[float], list[float]]:
+    """A piece of work that carries its own seed: closest poses of a randomly perturbed four-bar."""
+    rng = np.random.default_rng(seed)
+    fb = FourBar.from_params(KNOWN.params * (1 + 0.05 * rng.standard_normal(10)))
+    targets = np.column_stack([rng.uniform(-1, 4, 12), rng.uniform(0, 4, 12), rng.uniform(-np.pi, np.pi, 12)])
+    metric = Metric.from_points(np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]))
+    c = closest_poses(fb, targets, metric)
+    return c.distance.tolist(), c.crank_angle.tolist()
+
+
+def fails_on_three(x: int) -> int:
+    if x == 3:
+        raise ArithmeticError("three is not allowed")
+    return x + 100
+
+
+def kills_worker_once(x: int, marker: str) -> int:
+    """Kills its own worker process the first time it meets item 2 (the marker file says it did)."""
+    if x == 2 and not os.path.exists(marker):
+        with open(marker, "w"):
+            pass
+        os.kill(os.getpid(), signal.SIGKILL)
+    return x * x
+
+
+def always_kills_worker(x: int) -> int:
+    if x == 1:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return x * x
+
+
+@pytest.fixture(scope="module")
+def processes():
+    with ProcessExecutor(workers=2) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def dask_cluster():
+    pytest.importorskip("distributed", reason="the dask extra is not installed")
+    with DaskExecutor("local", workers=2) as ex:
+        yield ex
+
+
+SEEDS = [11, 12, 13, 14, 15]
+
+
+def test_processes_give_the_serial_results_exactly(processes):
+    assert processes.map(seeded_work, SEEDS) == SerialExecutor().map(seeded_work, SEEDS)
+
+
+def test_dask_local_cluster_gives_the_serial_results_exactly(dask_cluster):
+    assert dask_cluster.map(seeded_work, SEEDS) == SerialExecutor().map(seeded_work, SEEDS)
+
+
+@pytest.mark.parametrize("which", ["serial", "processes", "dask"])
+def test_a_failing_item_is_reported_and_the_others_finish(which, processes, dask_cluster):
+    ex = {"serial": SerialExecutor(), "processes": processes, "dask": dask_cluster}[which]
+    seen = []
+    out = ex.run(fails_on_three, range(6), on_done=lambda i, o: seen.append(i))
+    assert [o.value for o in out if o.ok] == [100, 101, 102, 104, 105]
+    assert not out[3].ok and "three is not allowed" in out[3].error
+    assert isinstance(out[3].exception, ArithmeticError)
+    assert sorted(seen) == list(range(6))
+    with pytest.raises(ArithmeticError):
+        ex.map(fails_on_three, range(6))
+
+
+def test_processes_retry_the_items_of_a_killed_worker(processes, tmp_path):
+    marker = str(tmp_path / "killed")
+    out = processes.run(functools.partial(kills_worker_once, marker=marker), range(6))
+    assert os.path.exists(marker)  # the worker really died once
+    assert [o.value for o in out] == [x * x for x in range(6)]
+    assert out[2].attempts == 2
+    again = SEEDS[:2]  # the pool works again after the breakage
+    assert processes.map(seeded_work, again) == SerialExecutor().map(seeded_work, again)
+
+
+def test_processes_report_an_item_that_always_kills_its_worker(tmp_path):
+    with ProcessExecutor(workers=2, retries=1) as ex:
+        out = ex.run(always_kills_worker, range(4))
+    assert [o.value for i, o in enumerate(out) if i != 1] == [0, 4, 9]
+    assert not out[1].ok and isinstance(out[1].exception, WorkerLost)
+
+
+def test_dask_retries_the_items_of_a_killed_worker(dask_cluster, tmp_path):
+    marker = str(tmp_path / "killed")
+    out = dask_cluster.run(functools.partial(kills_worker_once, marker=marker), range(6))
+    assert os.path.exists(marker)
+    assert [o.value for o in out] == [x * x for x in range(6)]
+
+
+def test_unpicklable_work_is_refused_with_a_clear_message(processes):
+    with pytest.raises(TypeError, match="module-level function"):
+        processes.map(lambda x: x, [1, 2])
+
+
+def test_executor_options_from_the_command_line():
+    p = argparse.ArgumentParser()
+    add_executor_arguments(p)
+    assert isinstance(executor_from_args(p.parse_args([])), ProcessExecutor)  # the default
+    assert isinstance(executor_from_args(p.parse_args(["--executor", "serial"])), SerialExecutor)
+    d = executor_from_args(p.parse_args(["--scheduler", "tcp://10.0.0.1:8786"]))
+    assert isinstance(d, DaskExecutor) and d.scheduler == "tcp://10.0.0.1:8786"
+    assert executor_from_args(p.parse_args(["--executor", "dask"])).scheduler == "local"
+    with pytest.raises(InputError, match="scheduler"):
+        executor_from_args(p.parse_args(["--executor", "serial", "--scheduler", "local"]))
+    with pytest.raises(SystemExit):
+        p.parse_args(["--executor", "threads"])
+    with pytest.raises(InputError, match="executor"):
+        get_executor("threads")
+
+
+def test_an_unreachable_scheduler_is_an_input_error():
+    pytest.importorskip("distributed")
+    ex = DaskExecutor("tcp://127.0.0.1:9", connect_timeout=0.5)
+    with pytest.raises(InputError, match="cannot reach"), ex:
+        ex.map(abs, [1])
+
+
+def test_missing_dask_extra_names_the_install_command(monkeypatch):
+    import builtins
+
+    real = builtins.__import__
+
+    def no_dask(name, *a, **k):
+        if name.split(".")[0] in ("dask", "distributed"):
+            raise ImportError(name)
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    with pytest.raises(InputError, match=r"pip install -e '\.\[dask\]'"):
+        get_executor("dask")
