@@ -106,7 +106,8 @@ def penalty_settings(task: Task, enabled: bool = True) -> PenaltySettings:
     return PenaltySettings.from_json(options)
 
 
-def _check_options(out: str | os.PathLike[str], starts: int | None, seed: int) -> str:
+def check_options(out: str | os.PathLike[str], starts: int | None, seed: int) -> str:
+    """Validate the options of :func:`execute` (raises :class:`InputError`); returns ``out`` as a str."""
     if starts is not None and (isinstance(starts, bool) or not isinstance(starts, (int, np.integer))
                                or not 1 <= starts <= MAX_STARTS):
         raise InputError("starts", f"must be a whole number from 1 to {MAX_STARTS}, not {starts!r}")
@@ -170,7 +171,7 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     """
     t0 = time.perf_counter()
     task = resolve_task(task)
-    out = _check_options(out, starts, seed)
+    out = check_options(out, starts, seed)
     n_starts = DEFAULT_STARTS if starts is None else int(starts)
     settings = penalty_settings(task, penalties)
     t_load = time.perf_counter() - t0
@@ -178,9 +179,10 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     os.makedirs(out, exist_ok=True)
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     final_base = f"{stamp}-{safe_name(task.name)}"
-    tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final_base}-", dir=out)
+    tmp = None
     log = None
     try:
+        tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final_base}-", dir=out)
         log = _Log(os.path.join(tmp, FILES["log"]), progress, t0)
         log(f"fourbar {__version__}: task {task.name!r}, {len(task.poses)} poses"
             f"{' (ordered)' if task.ordered else ''}, {n_starts} starts, seed {seed}, penalties "
@@ -195,7 +197,8 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     except BaseException:
         if log is not None:
             log.close()
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     return RunOutcome(run_dir=run_dir, report=report, exit_code=int(report["exit_code"]))
 
@@ -267,7 +270,8 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         simulation = verification.to_json()
         timings["simulation"] = time.perf_counter() - t
         t = time.perf_counter()
-        _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed)
+        _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
+                settings)
         timings["recording"] = time.perf_counter() - t
         log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
@@ -345,13 +349,20 @@ def _simulate(fb: FourBar, task: Task, closest: Any, mjcf_path: str, log: _Log) 
 
 
 def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification: Any,
-            analysis: dict[str, Any] | None, errors: dict[str, float], seed: int) -> None:
+            analysis: dict[str, Any] | None, errors: dict[str, float], seed: int, n_starts: int,
+            settings: PenaltySettings) -> None:
     from . import recording
 
-    recording.write_run(mcap_path, verification.trajectory, task=task, fourbar=fb, closest=closest,
-                        mjcf=verification.mjcf,
-                        metadata={"errors": errors, "simulation": verification.to_json(),
-                                  "defects": (analysis or {}).get("defects"), "seed": seed})
+    sim = verification.to_json()
+    per_target = sim.get("per_target") or []
+    reached = [bool(t.get("reached")) for t in per_target] if len(per_target) == len(task.poses) else None
+    recording.write_motion(
+        mcap_path, verification.trajectory, fourbar=fb, targets=task.poses, closest=closest,
+        mjcf=getattr(verification, "mjcf", None), reached=reached, metric=task.metric,
+        metadata={"task": task.name, "starts": n_starts, "seed": seed,
+                  "penalties": {"enabled": settings.enabled, **settings.options}, "version": __version__},
+        results={"errors": errors, "defects": (analysis or {}).get("defects"),
+                 "verdict": sim.get("verdict"), "max_gap": sim.get("max_gap")})
 
 
 def _figures(tmp: str, task: Task, fb: FourBar, closest: Any, result: Any, verification: Any,

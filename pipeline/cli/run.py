@@ -12,9 +12,9 @@ import sys
 from typing import Any
 
 from ..errors import InputError
-from ..executors import Executor
-from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS, execute
-from ..task import builtin_task_path
+from ..executors import add_executor_arguments, executor_from_args
+from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS, check_options, execute
+from ..task import builtin_task_path, load_task
 
 #: The task run when none is named.
 DEFAULT_TASK = "hsieh2017-9"
@@ -41,23 +41,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="the plain evolution of the seed paper, without defect penalties")
     p.add_argument("--json", action="store_true", help="print the report (JSON) on stdout, nothing else")
     p.add_argument("--quiet", action="store_true", help="no progress display and no summary")
-    add_executor_options(p)
+    add_executor_arguments(p)
     return p
-
-
-def add_executor_options(p: argparse.ArgumentParser) -> None:
-    """Where the executor options (``--executor``, ``--scheduler``) go; see :func:`executor_from_args`."""
-
-
-def executor_from_args(args: argparse.Namespace) -> Executor | None:
-    """The executor the options ask for, or ``None`` for the synthesis' default."""
-    kind = getattr(args, "executor", None)
-    scheduler = getattr(args, "scheduler", None)
-    if kind is None and scheduler is None:
-        return None
-    from ..executors import get_executor
-
-    return get_executor(kind or "processes", scheduler=scheduler)
 
 
 def _int_arg(name: str) -> Any:
@@ -88,9 +73,12 @@ def run(args: argparse.Namespace) -> int:
     def progress(line: str) -> None:
         print(f"  {line}", file=sys.stderr, flush=True)
 
-    outcome = execute(task_path(args.task), out=args.out, starts=args.starts, seed=args.seed,
-                      penalties=not args.no_penalties, executor=executor_from_args(args),
-                      progress=progress if show else None)
+    task = load_task(task_path(args.task))  # bad input stops here, before anything is created
+    check_options(args.out, args.starts, args.seed)
+    with executor_from_args(args) as executor:
+        outcome = execute(task, out=args.out, starts=args.starts, seed=args.seed,
+                          penalties=not args.no_penalties, executor=executor,
+                          progress=progress if show else None)
     if args.json:
         from ..report import dumps
 

@@ -1,0 +1,109 @@
+"""Bad input to ``fourbar run``: every malformed task file or option gives exit status 2, exactly one
+line on stderr that names the problem, no traceback, and nothing created on disk.
+
+The corpus is ``tests/data/malformed/``; ``EXPECTED.json`` maps each file to a piece of text its
+error line must contain (the field, or the kind of problem). Unreadable files, directories and missing
+paths are made in the tests (tests run as root, which reads a ``chmod 000`` file anyway, so that file
+also holds bytes that are not UTF-8: it is bad input either way).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.cli import main
+
+DATA = Path(__file__).parent / "data" / "malformed"
+EXPECTED: dict[str, str] = json.loads((DATA / "EXPECTED.json").read_text())
+#: Fewest malformed files the corpus must hold (issue 7).
+MIN_CORPUS = 40
+
+
+def _bad_run(capsys: pytest.CaptureFixture[str], tmp_path: Path, task: str, *options: str) -> str:
+    """Run ``fourbar run TASK --out OUT`` in-process; assert the bad-input contract; return the line."""
+    out = tmp_path / "out"
+    code = main(["run", task, "--out", str(out), "--quiet", "--executor", "serial", *options])
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert code == 2, captured.err
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("fourbar run: error: ")
+    assert "Traceback" not in captured.err
+    assert captured.out == ""
+    assert not out.exists(), "bad input must not create the output folder"
+    return lines[0]
+
+
+def test_corpus_is_large_and_complete() -> None:
+    files = {p.name for p in DATA.iterdir() if p.name != "EXPECTED.json"}
+    assert len(files) >= MIN_CORPUS
+    assert files == set(EXPECTED), "every corpus file needs an expected message, and back"
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_malformed_task_file(name: str, capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    line = _bad_run(capsys, tmp_path, str(DATA / name))
+    assert EXPECTED[name].lower() in line.lower()
+
+
+def test_unreadable_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    p = tmp_path / "locked.json"
+    p.write_bytes(b'{"name": "caf\xe9", "poses": [[0, 0, 0], [1, 0.5, 0.3], [2, 0.8, 0.6]]}')
+    p.chmod(0)
+    try:
+        line = _bad_run(capsys, tmp_path, str(p))
+    finally:
+        p.chmod(0o600)
+    assert "permission denied" in line.lower() or "utf-8" in line.lower()
+
+
+def test_directory_as_task(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    d = tmp_path / "folder.json"
+    d.mkdir()
+    assert "directory" in _bad_run(capsys, tmp_path, str(d))
+
+
+def test_missing_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    assert "no such file" in _bad_run(capsys, tmp_path, str(tmp_path / "nowhere.json")).lower()
+
+
+def test_unknown_builtin_name(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    line = _bad_run(capsys, tmp_path, "no-such-builtin-task")
+    assert "no-such-builtin-task" in line and "hsieh2017-9" in line  # names the valid choices
+
+
+@pytest.mark.parametrize("options, field", [
+    (("--starts", "0"), "starts"),
+    (("--starts", "-3"), "starts"),
+    (("--seed", "-1"), "seed"),
+])
+def test_bad_options(options: tuple[str, ...], field: str, capsys: pytest.CaptureFixture[str],
+                     tmp_path: Path) -> None:
+    assert field in _bad_run(capsys, tmp_path, "hsieh2017-9", *options)
+
+
+def test_out_is_a_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    f = tmp_path / "file"
+    f.write_text("x")
+    code = main(["run", "hsieh2017-9", "--out", str(f), "--quiet"])
+    captured = capsys.readouterr()
+    assert code == 2 and len(captured.err.splitlines()) == 1 and "out" in captured.err
+    assert f.read_text() == "x"
+
+
+@pytest.mark.parametrize("name", ["pose_nan_token.json", "empty.json"])
+def test_command_line_process(name: str, tmp_path: Path) -> None:
+    """The real console entry point (a fresh process): same contract, nothing on stdout."""
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "run", str(DATA / name), "--out", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert len(proc.stderr.splitlines()) == 1 and EXPECTED[name].lower() in proc.stderr.lower()
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
