@@ -49,15 +49,18 @@ DEFAULT_SEED = 0
 #: Largest number of starts accepted.
 MAX_STARTS = 10_000
 
-#: Penalties of a default run (SPEC §5–6): one circuit, one branch, the task's order kept when it is
-#: ordered, transmission angle within [MIN_TRANSMISSION_DEG, 180° − MIN_TRANSMISSION_DEG]. A task's own
-#: ``penalties`` object overrides these keys.
+#: Penalties of a default run (SPEC §5–6; the groups of :mod:`pipeline.penalties`): one circuit
+#: (``folding``: the four-bar never reaches a change point, so its circuits never merge), one branch
+#: (``branch``: no crank dead point between the targets), transmission angle within
+#: [MIN_TRANSMISSION_DEG, 180° − MIN_TRANSMISSION_DEG] at every closest pose (``transmission``). The
+#: order of an ordered task is kept by ranking: :func:`pipeline.penalties.feasible` rejects an order
+#: defect. A task's own ``penalties`` object overrides these groups one by one (``"enabled": false``
+#: turns all off).
 MIN_TRANSMISSION_DEG = 30.0
 DEFAULT_PENALTIES: dict[str, Any] = {
-    "circuit": True,
+    "folding": True,
     "branch": True,
-    "order": True,
-    "transmission_min_deg": MIN_TRANSMISSION_DEG,
+    "transmission": {"enabled": True, "min_deg": MIN_TRANSMISSION_DEG},
 }
 
 #: The files of a complete run directory, by role.
@@ -101,8 +104,6 @@ def penalty_settings(task: Task, enabled: bool = True) -> PenaltySettings:
     if not enabled:
         return PenaltySettings.off()
     options = {**DEFAULT_PENALTIES, **task.penalties}
-    if not task.ordered:
-        options["order"] = False if "order" not in task.penalties else options["order"]
     return PenaltySettings.from_json(options)
 
 
@@ -319,7 +320,7 @@ def _synthesis_summary(result: Any, n_starts: int, seed: int, settings: PenaltyS
         "status": str(result.status),
         "starts": n_starts,
         "seed": seed,
-        "penalties": {"enabled": settings.enabled, **settings.options},
+        "penalties": settings.to_json(),
         "history": hist,
         "candidates": [_candidate(c) for c in candidates],
     }
@@ -360,7 +361,7 @@ def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification:
         mcap_path, verification.trajectory, fourbar=fb, targets=task.poses, closest=closest,
         mjcf=getattr(verification, "mjcf", None), reached=reached, metric=task.metric,
         metadata={"task": task.name, "starts": n_starts, "seed": seed,
-                  "penalties": {"enabled": settings.enabled, **settings.options}, "version": __version__},
+                  "penalties": settings.to_json(), "version": __version__},
         results={"errors": errors, "defects": (analysis or {}).get("defects"),
                  "verdict": sim.get("verdict"), "max_gap": sim.get("max_gap")})
 

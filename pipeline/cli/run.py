@@ -13,7 +13,7 @@ from typing import Any
 
 from ..errors import InputError
 from ..executors import add_executor_arguments, executor_from_args
-from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS, check_options, execute
+from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS, check_options, execute, penalty_settings
 from ..task import builtin_task_path, load_task
 
 #: The task run when none is named.
@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
 
     task = load_task(task_path(args.task))  # bad input stops here, before anything is created
     check_options(args.out, args.starts, args.seed)
+    penalty_settings(task, not args.no_penalties)
     with executor_from_args(args) as executor:
         outcome = execute(task, out=args.out, starts=args.starts, seed=args.seed,
                           penalties=not args.no_penalties, executor=executor,
