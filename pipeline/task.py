@@ -46,6 +46,7 @@ TASK_KEYS = {
     "published_solution": "a four-bar to compare with",
     "penalties": "penalty settings (see the README)",
     "notes": "free text",
+    "feature_points_default": "true if the feature points are the default (written by Task.to_json)",
 }
 
 
@@ -176,8 +177,15 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
         fb = FourBar.from_json({k: pub[k] for k in ("ground", "coupler", "crank", "follower") if k in pub},
                                field="published_solution")
     return Task(name=name.strip(), poses=poses, metric=metric, ordered=ordered, units=units,
-                feature_points_default=not fp_given, penalties=dict(pens), published_solution=fb,
-                source=obj.get("source"))
+                feature_points_default=_flag(obj, "feature_points_default", not fp_given),
+                penalties=dict(pens), published_solution=fb, source=obj.get("source"))
+
+
+def _flag(obj: dict[str, Any], fld: str, default: bool) -> bool:
+    v = obj.get(fld, default)
+    if not isinstance(v, bool):
+        raise InputError(fld, "must be true or false")
+    return v
 
 
 def _numbers(value: Any, fld: str, width: int) -> Array:
