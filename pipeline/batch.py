@@ -1,0 +1,311 @@
+"""Many tasks, one run directory each, and a summary table (the library form of ``fourbar batch``).
+
+:func:`run_batch` runs :func:`pipeline.runner.execute` on every task. With more than one task the
+*tasks* are the independent pieces of work spread over the executor (each task's own multi-start then
+runs serially inside its worker: one level of parallelism is enough, and nested pools would fight over
+the cores); a batch of one task spreads its *starts* instead. Results do not depend on the executor:
+each task is run with the batch's seed.
+
+Nothing is lost: a task whose input is bad, whose run raises, or whose worker process dies more often
+than the executor retries is a row of the summary with its status (``bad input``, ``error``, ``lost``)
+and the reason, and the other tasks go on. The summary is written as CSV (``batch-<time>.csv`` in the
+output folder) and returned as :class:`BatchRow` rows.
+
+On a remote Dask cluster (a scheduler address) the workers may not see this machine's disk: each task
+then runs in a temporary folder on its worker, and the files of its run directory come back with the
+result and are written here (under a hidden temporary name, renamed when complete, as a local run).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields, replace
+from datetime import UTC, datetime
+from functools import partial
+from typing import Any
+
+from .errors import InputError
+from .executors import DaskExecutor, Executor, Outcome, SerialExecutor, get_executor
+
+Progress = Callable[[str], None]
+
+#: Statuses of a row besides the run statuses of :mod:`pipeline.report` (verified, defect,
+#: inconclusive, failed): the task's input was bad, its run raised, or its worker kept dying.
+BAD_INPUT = "bad input"
+ERROR = "error"
+LOST = "lost"
+#: Largest run-directory file shipped back from a remote worker.
+MAX_SHIPPED_BYTES = 256 * 2**20
+
+
+@dataclass(frozen=True)
+class BatchRow:
+    """One task of a batch: where it came from, how it ended, its errors, defects and verdict.
+
+    ``status`` is a run status (``verified``, ``defect``, ``inconclusive``, ``failed``) or one of
+    :data:`BAD_INPUT`, :data:`ERROR`, :data:`LOST`; ``exit_code`` the task's own (0 verified, 1 not,
+    2 bad input); errors in the task's length units and degrees (``None`` when there was no result);
+    ``defects`` the defects found (``"none"``, or e.g. ``"circuit branch"``); ``verdict`` the
+    simulation's; ``reason`` why it is not verified; ``attempts`` how often it was started.
+    """
+
+    index: int
+    task: str
+    name: str = ""
+    status: str = ERROR
+    exit_code: int = 1
+    metric_rms: float | None = None
+    position_rms: float | None = None
+    position_max: float | None = None
+    angle_max_deg: float | None = None
+    grashof: str = ""
+    defects: str = ""
+    verdict: str = ""
+    seconds: float = 0.0
+    attempts: int = 1
+    run_dir: str = ""
+    reason: str = ""
+
+    @property
+    def verified(self) -> bool:
+        return self.exit_code == 0
+
+
+#: Columns of the summary CSV, in order.
+COLUMNS = tuple(f.name for f in fields(BatchRow))
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Every task's row (in the order given), the CSV written, and the batch's exit status: 0 if every
+    task was verified, 1 otherwise."""
+
+    rows: list[BatchRow]
+    csv_path: str
+    seconds: float
+
+    @property
+    def exit_code(self) -> int:
+        return 0 if self.rows and all(r.verified for r in self.rows) else 1
+
+    def to_json(self) -> dict[str, Any]:
+        return {"exit_code": self.exit_code, "csv": self.csv_path, "seconds": self.seconds,
+                "rows": [asdict(r) for r in self.rows]}
+
+
+@dataclass(frozen=True)
+class _Item:
+    """A task as a piece of work (pickled to the worker)."""
+
+    index: int
+    task: str
+    out: str
+    starts: int | None
+    seed: int
+    penalties: bool
+    ship: bool
+
+
+def row_from_report(index: int, task: str, report: dict[str, Any], run_dir: str, seconds: float) -> BatchRow:
+    """The summary row of a finished run's report."""
+    e = report.get("errors") or {}
+    d = report.get("defects") or {}
+    found = [k for k in ("circuit", "branch", "order") if d.get(k)]
+    sim = report.get("simulation") or {}
+    return BatchRow(
+        index=index, task=task, name=str((report.get("task") or {}).get("name", "")),
+        status=str(report.get("status", "")), exit_code=int(report.get("exit_code", 1)),
+        metric_rms=e.get("metric_rms"), position_rms=e.get("position_rms"),
+        position_max=e.get("position_max"), angle_max_deg=e.get("angle_max_deg"),
+        grashof=str(report.get("grashof") or ""),
+        defects=" ".join(found) if found else ("none" if report.get("defects") is not None else ""),
+        verdict=str(sim.get("verdict", "not simulated")), seconds=round(seconds, 3), run_dir=run_dir,
+        reason="; ".join(report.get("reasons") or []))
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {text}"[:500] if not isinstance(e, InputError) else text[:500]
+
+
+def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[BatchRow, dict[str, bytes]]:
+    """Run one task of a batch (in a worker): its row and, when ``item.ship``, the files of its run
+    directory (relative path → content). Never raises for the task's own trouble."""
+    if execute is None:
+        from .runner import execute
+    t0 = time.perf_counter()
+    out = tempfile.mkdtemp(prefix="fourbar-batch-") if item.ship else item.out
+    try:
+        try:
+            outcome = execute(item.task, out=out, starts=item.starts, seed=item.seed,
+                              penalties=item.penalties, executor=SerialExecutor(), progress=None)
+        except InputError as e:
+            return BatchRow(item.index, item.task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
+                            seconds=round(time.perf_counter() - t0, 3)), {}
+        except Exception as e:  # noqa: BLE001 - one task's failure is its row; the batch goes on
+            return BatchRow(item.index, item.task, status=ERROR, exit_code=1, reason=_one_line(e),
+                            seconds=round(time.perf_counter() - t0, 3)), {}
+        row = row_from_report(item.index, item.task, outcome.report, outcome.run_dir,
+                              time.perf_counter() - t0)
+        return row, (_read_tree(outcome.run_dir) if item.ship else {})
+    finally:
+        if item.ship:
+            shutil.rmtree(out, ignore_errors=True)
+
+
+def _read_tree(root: str) -> dict[str, bytes]:
+    files: dict[str, bytes] = {os.path.basename(root): b""}  # the first key names the run directory
+    for dirpath, _, names in os.walk(root):
+        for n in names:
+            p = os.path.join(dirpath, n)
+            if os.path.getsize(p) <= MAX_SHIPPED_BYTES:
+                with open(p, "rb") as fh:
+                    files[os.path.relpath(p, root)] = fh.read()
+    return files
+
+
+def _write_tree(out: str, files: dict[str, bytes]) -> str:
+    """Write shipped run-directory files under ``out`` (temporary name, then renamed); returns it."""
+    from .runner import TMP_PREFIX
+
+    base, *_ = files
+    tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{base}-", dir=out)
+    try:
+        for rel, data in list(files.items())[1:]:
+            p = os.path.join(tmp, rel)
+            os.makedirs(os.path.dirname(p), exist_ok=True)
+            with open(p, "wb") as fh:
+                fh.write(data)
+        for k in range(1, 1000):
+            dest = os.path.join(out, base if k == 1 else f"{base}-{k}")
+            if not os.path.lexists(dest):
+                os.rename(tmp, dest)
+                return dest
+        raise FileExistsError(f"no free run directory name for {base} in {out}")
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def check_batch_options(tasks: Sequence[str], out: str, starts: int | None, seed: int) -> str:
+    """Validate the batch's own arguments (raises :class:`InputError`); a bad task *file* is not an
+    argument error but that task's row."""
+    from .runner import check_options
+
+    if not tasks:
+        raise InputError("TASK", "give at least one task file")
+    for t in tasks:
+        if not isinstance(t, str) or not t:
+            raise InputError("TASK", f"must be paths of task files, not {t!r}")
+    return check_options(out, starts, seed)
+
+
+def run_batch(tasks: Sequence[str], *, out: str = "runs", starts: int | None = None, seed: int = 0,
+              penalties: bool = True, executor: Executor | None = None, progress: Progress | None = None,
+              execute: Callable[..., Any] | None = None) -> BatchResult:
+    """Run every task of ``tasks`` (paths of task files) and write the summary CSV in ``out``.
+
+    ``executor`` spreads the tasks (default: local processes); ``progress(line)`` gets a line as each
+    task ends; ``execute`` replaces :func:`pipeline.runner.execute` (same signature; for tests; it must
+    pickle). Raises :class:`InputError` only for bad batch arguments, before anything is written.
+    """
+    t0 = time.perf_counter()
+    out = check_batch_options(tasks, out, starts, seed)
+    os.makedirs(out, exist_ok=True)
+    own = executor is None
+    ex = get_executor("processes") if own else executor
+    assert ex is not None
+    try:
+        rows = _run_rows(list(tasks), ex, out=out, starts=starts, seed=seed, penalties=penalties,
+                         progress=progress, execute=execute)
+    finally:
+        if own:
+            ex.close()
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    csv_path = _unique(os.path.join(out, f"batch-{stamp}.csv"))
+    write_csv(csv_path, rows)
+    return BatchResult(rows=rows, csv_path=csv_path, seconds=round(time.perf_counter() - t0, 3))
+
+
+def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, seed: int, penalties: bool,
+              progress: Progress | None, execute: Callable[..., Any] | None) -> list[BatchRow]:
+    ship = isinstance(ex, DaskExecutor) and ex.scheduler != "local"
+    n = len(tasks)
+    if n == 1:  # spread the starts of the one task instead of the tasks
+        return [_single(tasks[0], ex, out=out, starts=starts, seed=seed, penalties=penalties,
+                        progress=progress, execute=execute)]
+    items = [_Item(i, t, out, starts, seed, penalties, ship) for i, t in enumerate(tasks)]
+    rows: dict[int, BatchRow] = {}
+    done = 0
+
+    def on_done(i: int, o: Outcome) -> None:
+        nonlocal done
+        done += 1
+        row = _row_of(items[i], o, out)
+        rows[i] = row
+        if progress is not None:
+            why = f" ({row.reason})" if row.reason and not row.verified else ""
+            progress(f"[{done}/{n}] {row.name or row.task}: {row.status}{why}, {row.seconds:.1f} s")
+
+    fn = partial(run_task, execute=execute) if execute is not None else run_task
+    outcomes = ex.run(fn, items, on_done=on_done)
+    for i, o in enumerate(outcomes):  # every item has an outcome; keep the final one
+        rows[i] = _row_of(items[i], o, out)
+    return [rows[i] for i in range(n)]
+
+
+def _row_of(item: _Item, o: Outcome, out: str) -> BatchRow:
+    if not o.ok:
+        return BatchRow(item.index, item.task, status=LOST if "WorkerLost" in o.error else ERROR,
+                        exit_code=1, reason=o.error, attempts=o.attempts)
+    row, files = o.value
+    if files:
+        row = replace(row, run_dir=_write_tree(out, files))
+    return replace(row, attempts=o.attempts)
+
+
+def _single(task: str, ex: Executor, *, out: str, starts: int | None, seed: int, penalties: bool,
+            progress: Progress | None, execute: Callable[..., Any] | None) -> BatchRow:
+    if execute is None:
+        from .runner import execute
+    t0 = time.perf_counter()
+    try:
+        outcome = execute(task, out=out, starts=starts, seed=seed, penalties=penalties, executor=ex,
+                          progress=progress)
+    except InputError as e:
+        return BatchRow(0, task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
+                        seconds=round(time.perf_counter() - t0, 3))
+    except Exception as e:  # noqa: BLE001 - recorded as the task's row
+        return BatchRow(0, task, status=ERROR, exit_code=1, reason=_one_line(e),
+                        seconds=round(time.perf_counter() - t0, 3))
+    return row_from_report(0, task, outcome.report, outcome.run_dir, time.perf_counter() - t0)
+
+
+def _unique(path: str) -> str:
+    stem, ext = os.path.splitext(path)
+    k = 1
+    while os.path.exists(path):
+        k += 1
+        path = f"{stem}-{k}{ext}"
+    return path
+
+
+def write_csv(path: str, rows: Sequence[BatchRow]) -> None:
+    """The summary table as CSV (header :data:`COLUMNS`; empty cells for missing numbers)."""
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(COLUMNS)
+        for r in rows:
+            w.writerow(["" if v is None else (f"{v:.6g}" if isinstance(v, float) else v)
+                        for v in (getattr(r, c) for c in COLUMNS)])
+
+
+def read_csv(path: str) -> list[dict[str, str]]:
+    """The rows of a summary CSV as dicts of text."""
+    with open(path, newline="", encoding="utf-8") as fh:
+        return list(csv.DictReader(fh))

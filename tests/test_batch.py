@@ -1,0 +1,135 @@
+"""``fourbar batch``: every task gets a row, whatever the executor, failures and dead workers included."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from pipeline.batch import BAD_INPUT, ERROR, LOST, read_csv, run_batch
+from pipeline.cli import main
+from pipeline.errors import InputError
+from pipeline.executors import DaskExecutor, ProcessExecutor, SerialExecutor
+from pipeline.runner import RunOutcome
+from pipeline.task import load_task
+
+
+def fake_execute(task, *, out, starts, seed, penalties, executor, progress, kill_marker=None,
+                 kill_always=False):
+    """A stand-in for :func:`pipeline.runner.execute` that is fast and deterministic: the "error" is the
+    mean of the target positions, the status depends on the number of poses. With ``kill_marker`` it
+    kills its own worker process the first time it runs the task named ``victim`` (every time with
+    ``kill_always``)."""
+    t = load_task(task)  # bad input raises InputError here, as the real runner does
+    if t.name == "boom":
+        raise RuntimeError("the run crashed")
+    if t.name == "victim" and (kill_always or kill_marker and not os.path.exists(kill_marker)):
+        if kill_marker:
+            with open(kill_marker, "w"):
+                pass
+        os.kill(os.getpid(), signal.SIGKILL)
+    verified = len(t.poses) % 2 == 1
+    run_dir = os.path.join(out, f"run-{t.name}")
+    os.makedirs(run_dir, exist_ok=True)
+    report = {"task": {"name": t.name}, "status": "verified" if verified else "defect",
+              "exit_code": 0 if verified else 1, "reasons": [] if verified else ["branch defect"],
+              "errors": {"metric_rms": float(np.mean(t.poses[:, 0])) + seed, "position_rms": 1.0,
+                         "position_max": 2.0, "angle_max_deg": 3.0},
+              "defects": {"circuit": False, "branch": not verified, "order": False},
+              "grashof": "crank-rocker", "simulation": {"verdict": "verified" if verified else "defect"}}
+    with open(os.path.join(run_dir, "report.json"), "w") as fh:
+        json.dump(report, fh)
+    return RunOutcome(run_dir=run_dir, report=report, exit_code=report["exit_code"])
+
+
+def write_task(folder, name, n, shift=0.0):
+    rng = np.random.default_rng(n)
+    poses = np.column_stack([rng.uniform(0, 5, n) + shift, rng.uniform(0, 5, n), rng.uniform(-1, 1, n)])
+    p = folder / f"{name}.json"
+    p.write_text(json.dumps({"name": name, "poses": poses.tolist()}))
+    return str(p)
+
+
+@pytest.fixture
+def tasks(tmp_path):
+    good = [write_task(tmp_path, f"t{k}", n) for k, n in enumerate((3, 4, 5, 7))]
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"poses": [[0, 0, 0]]}')
+    return [good[0], str(bad), good[1], write_task(tmp_path, "boom", 5), good[2], good[3]]
+
+
+def key(rows):
+    return [(r.task, r.status, r.exit_code, r.metric_rms, r.defects, r.verdict) for r in rows]
+
+
+def test_a_batch_records_every_task_and_goes_on_after_failures(tasks, tmp_path):
+    res = run_batch(tasks, out=str(tmp_path / "runs"), seed=1, executor=SerialExecutor(),
+                    execute=fake_execute)
+    assert [r.task for r in res.rows] == tasks
+    status = [r.status for r in res.rows]
+    assert status == ["verified", BAD_INPUT, "defect", ERROR, "verified", "verified"]
+    assert "poses" in res.rows[1].reason and res.rows[1].exit_code == 2
+    assert "the run crashed" in res.rows[3].reason
+    assert res.rows[2].defects == "branch" and res.rows[0].defects == "none"
+    assert res.exit_code == 1
+    csv_rows = read_csv(res.csv_path)
+    assert [c["status"] for c in csv_rows] == status
+    assert float(csv_rows[0]["metric_rms"]) == pytest.approx(res.rows[0].metric_rms)
+    assert all(os.path.isdir(r.run_dir) for r in res.rows if r.status in ("verified", "defect"))
+
+
+def test_processes_and_dask_give_the_serial_rows(tasks, tmp_path):
+    pytest.importorskip("distributed")
+    serial = run_batch(tasks, out=str(tmp_path / "s"), executor=SerialExecutor(), execute=fake_execute)
+    with ProcessExecutor(workers=2) as ex:
+        procs = run_batch(tasks, out=str(tmp_path / "p"), executor=ex, execute=fake_execute)
+    with DaskExecutor("local", workers=2, processes=False) as ex:
+        dask = run_batch(tasks, out=str(tmp_path / "d"), executor=ex, execute=fake_execute)
+    assert key(procs.rows) == key(serial.rows) == key(dask.rows)
+
+
+@pytest.mark.parametrize("which", ["processes", "dask"])
+def test_a_worker_killed_mid_batch_loses_no_task(which, tasks, tmp_path):
+    if which == "dask":
+        pytest.importorskip("distributed")
+    victim = write_task(tmp_path, "victim", 9)
+    marker = str(tmp_path / f"killed-{which}")
+    batch = tasks[:3] + [victim] + tasks[3:]
+    ex = ProcessExecutor(workers=2) if which == "processes" else DaskExecutor("local", workers=2)
+    with ex:
+        res = run_batch(batch, out=str(tmp_path / which), executor=ex,
+                        execute=functools.partial(fake_execute, kill_marker=marker))
+    assert os.path.exists(marker)  # a worker really died mid-batch
+    assert [r.task for r in res.rows] == batch
+    assert res.rows[3].status == "verified"  # its task was retried on a fresh worker
+    assert key(res.rows[:3] + res.rows[4:]) == key(
+        run_batch(tasks, out=str(tmp_path / "again"), executor=SerialExecutor(), execute=fake_execute).rows)
+
+
+def test_a_task_that_always_kills_its_worker_is_reported_lost(tasks, tmp_path):
+    victim = write_task(tmp_path, "victim", 9)
+    with ProcessExecutor(workers=2, retries=1) as ex:
+        res = run_batch([victim, *tasks[:3]], out=str(tmp_path / "r"), executor=ex,
+                        execute=functools.partial(fake_execute, kill_always=True))
+    assert [r.status for r in res.rows] == [LOST, "verified", BAD_INPUT, "defect"]
+    assert "died" in res.rows[0].reason and res.exit_code == 1
+
+
+def test_bad_batch_arguments_are_input_errors(tmp_path):
+    with pytest.raises(InputError, match="starts"):
+        run_batch(["x.json"], out=str(tmp_path), starts=0, execute=fake_execute)
+    with pytest.raises(InputError, match="TASK"):
+        run_batch([], out=str(tmp_path), execute=fake_execute)
+
+
+def test_cli_bad_arguments_exit_2_and_run_nothing(tmp_path, capsys):
+    out = tmp_path / "runs"
+    assert main(["batch", "a.json", "--out", str(out), "--starts", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "starts" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    assert main(["batch", "a.json", "--executor", "serial", "--scheduler", "local", "--out", str(out)]) == 2
