@@ -7,8 +7,8 @@ import os
 
 import numpy as np
 import pytest
-
 from fourbars import TYPES, random_fourbar
+
 from pipeline.circuits import (
     analyse,
     branch_sets,
@@ -122,7 +122,8 @@ def test_dead_points_are_in_both_branches_and_have_extreme_transmission():
 
 @pytest.mark.parametrize(("u", "expected"), [
     ([0.1, 0.2, 0.3], True), ([0.3, 0.2, 0.1], True), ([0.9, 0.1, 0.2], True),
-    ([0.1, 0.3, 0.2], True), ([0.1, 0.3, 0.2, 0.4], False), ([0.2, 0.9, 0.1, 0.5], False), ([0.5, 0.5, 0.6], True),
+    ([0.1, 0.3, 0.2], True), ([0.1, 0.3, 0.2, 0.4], False),
+    ([0.2, 0.9, 0.1, 0.5], False), ([0.5, 0.5, 0.6], True),
     ([0.1, 0.5, 0.9, 0.05], True), ([0.1, 0.5, 0.9, 0.2], False),
 ])
 def test_cyclic_order_against_hand_worked_sequences(u, expected):
