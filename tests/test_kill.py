@@ -1,0 +1,97 @@
+"""Killing ``fourbar run`` at random moments never leaves a directory that looks complete.
+
+Each trial starts a real ``fourbar run`` process and sends it SIGKILL or SIGINT after a delay drawn
+from a seeded generator (spread over the whole run: start-up, synthesis, simulation, writing). Then
+every folder in the output directory is either
+
+* a complete run (every file of :data:`pipeline.runner.FILES` present and ``report.json`` valid JSON
+  with a status), when the signal came after the rename, or
+* a hidden ``.tmp-*`` folder, which never counts as a run, and only after SIGKILL: on SIGINT the run
+  removes its temporary folder itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.runner import FILES, TMP_PREFIX
+from test_run import write_small_task
+
+#: Seed of the kill moments.
+SEED = 20261213
+#: Trials per signal.
+TRIALS = 3
+#: Kill moments are drawn uniformly from [0, KILL_WINDOW_FACTOR × the duration of a full run].
+KILL_WINDOW_FACTOR = 1.1
+#: Longest a run (or its clean-up after SIGINT) may take before the test gives up.
+TIMEOUT_S = 120.0
+
+
+def _command(task: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "pipeline", "run", str(task), "--out", str(out), "--starts", "2",
+            "--quiet", "--executor", "serial"]
+
+
+def _check(out: Path, *, hidden_allowed: bool) -> tuple[int, int]:
+    """Assert the invariant for ``out``; return (complete runs, hidden temporaries)."""
+    complete = hidden = 0
+    if not out.exists():
+        return 0, 0
+    for name in os.listdir(out):
+        if name.startswith(TMP_PREFIX):
+            assert hidden_allowed, f"{name} left behind after a clean interrupt"
+            hidden += 1
+            continue
+        d = out / name
+        assert sorted(os.listdir(d)) == sorted(FILES.values()), f"{name} looks like a run but is incomplete"
+        report = json.loads((d / "report.json").read_text())
+        assert report["status"] in ("verified", "defect", "inconclusive", "failed")
+        complete += 1
+    return complete, hidden
+
+
+@pytest.fixture(scope="module")
+def task(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_small_task(tmp_path_factory.mktemp("kill") / "small.json")
+
+
+@pytest.fixture(scope="module")
+def full_duration(task: Path, tmp_path_factory: pytest.TempPathFactory) -> float:
+    """Wall time of one uninterrupted run (the kill window scales with it)."""
+    out = tmp_path_factory.mktemp("full") / "out"
+    t = time.perf_counter()
+    proc = subprocess.run(_command(task, out), capture_output=True, text=True, timeout=TIMEOUT_S)
+    duration = time.perf_counter() - t
+    assert proc.returncode in (0, 1), proc.stderr
+    assert _check(out, hidden_allowed=False) == (1, 0)
+    return duration
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+def test_killed_runs_never_look_complete(sig: signal.Signals, task: Path, full_duration: float,
+                                         tmp_path: Path) -> None:
+    rng = np.random.default_rng(SEED + int(sig))
+    delays = rng.uniform(0.0, KILL_WINDOW_FACTOR * full_duration, TRIALS)
+    outcomes = []
+    for k, delay in enumerate(delays):
+        out = tmp_path / f"out{k}"
+        proc = subprocess.Popen(_command(task, out), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            proc.wait(timeout=delay)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(sig)
+        _, err = proc.communicate(timeout=TIMEOUT_S)
+        if sig == signal.SIGINT and proc.returncode not in (0, 1):
+            assert b"Traceback" not in err or b"KeyboardInterrupt" in err
+        outcomes.append((float(delay), proc.returncode, _check(out, hidden_allowed=sig == signal.SIGKILL)))
+    # the trials are not all trivially before start-up or after the end
+    assert any(code not in (0, 1) for _, code, _ in outcomes), outcomes
