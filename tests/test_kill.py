@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_run import write_small_task
 
 from pipeline.runner import FILES, TMP_PREFIX
-from test_run import write_small_task
 
 #: Seed of the kill moments.
 SEED = 20261213
