@@ -41,7 +41,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -105,7 +105,7 @@ def dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=_JSON_SEPARATORS, allow_nan=False).encode()
 
 
-@lru_cache(maxsize=None)
+@cache
 def schema_bytes(name: str) -> bytes:
     """The JSON Schema of ``name`` (e.g. ``"foxglove.SceneUpdate"``) as shipped, in bytes."""
     return (SCHEMA_DIR / f"{name}.json").read_bytes()
@@ -288,7 +288,8 @@ class Recorder:
     def __enter__(self) -> Recorder:
         self._fh = open(self.path, "wb")  # noqa: SIM115 (closed in __exit__)
         try:
-            self._writer = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression)
+            self._writer = Writer(self._fh, chunk_size=self.chunk_size, compression=self.compression,
+                                  enable_crcs=True, enable_data_crcs=True)
             self._writer.start(profile="", library=self.library)
             for topic, schema in TOPIC_SCHEMAS.items():
                 if schema not in self._schemas:

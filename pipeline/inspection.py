@@ -1,0 +1,675 @@
+"""Reading a motion log back: what ``mcap info`` shows, a motion summary, salvage and recovery.
+
+:func:`inspect_mcap` never raises on a damaged file. It reads in two independent ways:
+
+1. **Index check**: the summary section through the mcap reader (CRCs validated), the indexed message
+   iteration, metadata and attachments. Any failure, or statistics that disagree with the data, marks
+   the file damaged.
+2. **Salvage scan** (what everything reported comes from): a linear walk over the records that
+   decodes each chunk on its own (CRC checked) and skips a chunk it cannot decode; where the record
+   framing itself breaks it resynchronises on the next chunk header (found by its compression-name
+   field) and goes on. Schemas and channels come from the chunks and from the repeated copies in the
+   summary section, so a lost first chunk does not orphan the later ones while the summary survives.
+
+:func:`recover` writes a clean, indexed file of what the scan salvaged (plus a ``fourbar.salvage``
+metadata record saying what was lost). :func:`motion_summary` and :func:`plot_motion` work from the
+file's own contents only: the ``/fourbar/state`` messages and the ``fourbar.*`` metadata written by
+:mod:`pipeline.recording`.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import struct
+import zlib
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.data_stream import ReadDataStream
+from mcap.exceptions import McapError
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Footer,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+)
+from mcap.stream_reader import breakup_chunk
+from mcap.writer import CompressionType, Writer
+
+from .errors import InputError
+from .recording import CHUNK_SIZE, TOPIC_CLOSEST, TOPIC_STATE, TOPIC_TARGETS
+from .se2 import Array, to_affine, wrap
+
+MAGIC = b"\x89MCAP0\r\n"
+#: Bytes of the record header: opcode (1) + length (8).
+RECORD_HEADER = 9
+#: Offset from a chunk record's opcode to its compression-name length field (opcode, length, start,
+#: end, uncompressed size, crc).
+CHUNK_COMPRESSION_OFFSET = 1 + 8 + 8 + 8 + 8 + 4
+#: Compressions whose chunk headers the scan can resynchronise on.
+RESYNC_COMPRESSIONS = ("zstd", "lz4")
+#: Largest believable uncompressed/compressed ratio of a chunk (guards against a corrupt size field
+#: making the decompressor allocate gigabytes), plus a constant allowance.
+MAX_CHUNK_RATIO = 1000
+MAX_CHUNK_SLACK = 1 << 20
+#: Record size limit for the index check (bytes).
+RECORD_SIZE_LIMIT = 1 << 30
+#: Records of the summary section and indexes (their content is not needed by the scan).
+_INDEX_OPCODES = {Opcode.MESSAGE_INDEX, Opcode.CHUNK_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.STATISTICS,
+                  Opcode.METADATA_INDEX, Opcode.SUMMARY_OFFSET}
+
+try:  # decompressor errors (both are mcap install requirements)
+    from zstandard import ZstdError
+except ImportError:  # pragma: no cover
+    ZstdError = RuntimeError  # type: ignore[assignment,misc]
+
+#: What reading damaged bytes can raise (lz4 raises RuntimeError; CRCValidationError is a ValueError).
+READ_ERRORS = (McapError, struct.error, ValueError, EOFError, RuntimeError, OverflowError, MemoryError,
+               KeyError, IndexError, ZstdError, UnicodeDecodeError)
+
+
+# --- the salvage scan -------------------------------------------------------------------------------
+@dataclass
+class ChunkInfo:
+    """One chunk met by the scan: file offset, compression, sizes, and whether it decoded."""
+
+    offset: int
+    compression: str
+    compressed: int
+    uncompressed: int
+    start_ns: int
+    end_ns: int
+    ok: bool
+    messages: int = 0
+    error: str = ""
+
+
+@dataclass
+class Contents:
+    """Everything the scan could read from a file, and what went wrong on the way.
+
+    ``messages`` are ``(channel_id, log_time, publish_time, sequence, data)`` in file order.
+    """
+
+    path: Path
+    size: int
+    magic_ok: bool = False
+    header: Header | None = None
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, Channel] = field(default_factory=dict)
+    messages: list[tuple[int, int, int, int, bytes]] = field(default_factory=list)
+    metadata: list[Metadata] = field(default_factory=list)
+    attachments: list[Attachment] = field(default_factory=list)
+    chunks: list[ChunkInfo] = field(default_factory=list)
+    data_end: bool = False
+    footer: bool = False
+    problems: list[str] = field(default_factory=list)
+    skipped_bytes: int = 0
+
+    @property
+    def intact(self) -> bool:
+        return not self.problems
+
+    def metadata_dict(self) -> dict[str, dict[str, str]]:
+        """Metadata records by name (a later record of the same name wins)."""
+        return {m.name: dict(m.metadata) for m in self.metadata}
+
+    def topic_messages(self, topic: str) -> list[tuple[int, int, int, int, bytes]]:
+        ids = {cid for cid, ch in self.channels.items() if ch.topic == topic}
+        return [m for m in self.messages if m[0] in ids]
+
+
+def _chunk_candidates(data: bytes) -> list[int]:
+    """Offsets that look like the start of a chunk record (opcode 0x06 before a known compression
+    name at the right distance), ascending."""
+    out = []
+    for name in RESYNC_COMPRESSIONS:
+        pat = struct.pack("<I", len(name)) + name.encode()
+        i = data.find(pat)
+        while i >= 0:
+            start = i - CHUNK_COMPRESSION_OFFSET
+            if start >= len(MAGIC) and data[start] == Opcode.CHUNK:
+                out.append(start)
+            i = data.find(pat, i + 1)
+    return sorted(out)
+
+
+def _read_record(opcode: int, body: bytes) -> tuple[Any, int]:
+    """Parse one record body; returns the record (None for index/summary records) and bytes used."""
+    s = ReadDataStream(io.BytesIO(body))
+    readers = {
+        Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
+        Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.METADATA: Metadata.read,
+        Opcode.ATTACHMENT: Attachment.read, Opcode.DATA_END: DataEnd.read,
+    }
+    if opcode == Opcode.MESSAGE:
+        return Message.read(s, len(body)), len(body)
+    if opcode in readers:
+        rec = readers[opcode](s)
+        return rec, s.count
+    return None, len(body)
+
+
+def _decode_chunk(chunk: Chunk) -> list[Any]:
+    limit = MAX_CHUNK_RATIO * len(chunk.data) + MAX_CHUNK_SLACK
+    if chunk.uncompressed_size > limit:
+        raise ValueError(f"implausible uncompressed size {chunk.uncompressed_size}")
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def scan(path: str | Path) -> Contents:
+    """Salvage scan of an MCAP file (module doc). Never raises for damaged content; raises
+    :class:`InputError` only if the file cannot be read at all."""
+    p = Path(path)
+    try:
+        data = p.read_bytes()
+    except OSError as e:
+        raise InputError("FILE", f"cannot read {str(p)!r}: {e.strerror or e}") from None
+    c = Contents(path=p, size=len(data))
+    c.magic_ok = data[:len(MAGIC)] == MAGIC
+    if not c.magic_ok:
+        c.problems.append("the file does not start with the MCAP magic bytes"
+                          + (" (it is empty)" if not data else ""))
+    candidates = _chunk_candidates(data)
+    pos, n = len(MAGIC), len(data)
+
+    def resync(at: int, why: str) -> int:
+        nxt = next((x for x in candidates if x > at), None)
+        if nxt is None:
+            c.problems.append(f"{why} at byte {at}; nothing after it could be read")
+            c.skipped_bytes += n - at
+            return n
+        c.problems.append(f"{why} at byte {at}; skipped {nxt - at} bytes to the next chunk at byte {nxt}")
+        c.skipped_bytes += nxt - at
+        return nxt
+
+    while pos < n:
+        if pos + RECORD_HEADER > n:
+            pos = resync(pos, "the file ends inside a record header (truncated)")
+            continue
+        opcode = data[pos]
+        length = int.from_bytes(data[pos + 1:pos + RECORD_HEADER], "little")
+        end = pos + RECORD_HEADER + length
+        if opcode == 0 or opcode > max(Opcode):
+            pos = resync(pos, f"unknown record type 0x{opcode:02x} (corrupt framing)")
+            continue
+        if end > n:
+            pos = resync(pos, f"a {Opcode(opcode).name} record runs past the end of the file (truncated)")
+            continue
+        try:
+            rec, used = _read_record(opcode, data[pos + RECORD_HEADER:end])
+        except READ_ERRORS as e:
+            pos = resync(pos, f"an unreadable {Opcode(opcode).name} record ({type(e).__name__})")
+            continue
+        if opcode == Opcode.CHUNK and used != length:
+            pos = resync(pos, "a chunk whose length fields disagree (corrupt framing)")
+            continue
+        if isinstance(rec, Chunk):
+            _take_chunk(c, rec, pos)
+        elif isinstance(rec, Header):
+            c.header = rec
+        elif isinstance(rec, Schema):
+            c.schemas.setdefault(rec.id, rec)
+        elif isinstance(rec, Channel):
+            c.channels.setdefault(rec.id, rec)
+        elif isinstance(rec, Message):
+            c.messages.append((rec.channel_id, rec.log_time, rec.publish_time, rec.sequence, rec.data))
+        elif isinstance(rec, Metadata):
+            c.metadata.append(rec)
+        elif isinstance(rec, Attachment):
+            _take_attachment(c, rec, data[pos + RECORD_HEADER:end])
+        elif isinstance(rec, DataEnd):
+            c.data_end = True
+            if rec.data_section_crc != 0 and zlib.crc32(data[:pos]) != rec.data_section_crc:
+                c.problems.append("the data section fails its CRC (damage in the data section"
+                                  + (")" if any(not ch.ok for ch in c.chunks) else
+                                     ", outside the chunks' contents, e.g. in a message index)"))
+        elif isinstance(rec, Footer):
+            c.footer = True
+            start = rec.summary_start if 0 < rec.summary_start <= pos else pos
+            if rec.summary_crc != 0 and zlib.crc32(data[start:pos + RECORD_HEADER + 16]) != rec.summary_crc:
+                c.problems.append("the summary section fails its CRC")
+            pos = end
+            break
+        pos = end
+    if c.header is None:
+        c.problems.append("no header record could be read")
+    if not c.data_end:
+        c.problems.append("no data-end record: the file was not finished (or was truncated)")
+    if not c.footer:
+        c.problems.append("no footer: the summary and index are missing or unreadable")
+    elif data[pos:pos + len(MAGIC)] != MAGIC:
+        c.problems.append("the closing magic bytes are missing or damaged")
+    lost = [ch for ch in c.chunks if not ch.ok]
+    if lost:
+        c.problems.append(f"{len(lost)} chunk(s) could not be decoded and were skipped")
+    orphans = sum(1 for m in c.messages if m[0] not in c.channels)
+    if orphans:
+        c.problems.append(f"{orphans} message(s) belong to channels whose definition was lost")
+    return c
+
+
+def _take_chunk(c: Contents, chunk: Chunk, offset: int) -> None:
+    info = ChunkInfo(offset=offset, compression=chunk.compression, compressed=len(chunk.data),
+                     uncompressed=chunk.uncompressed_size, start_ns=chunk.message_start_time,
+                     end_ns=chunk.message_end_time, ok=False)
+    c.chunks.append(info)
+    try:
+        records = _decode_chunk(chunk)
+    except READ_ERRORS as e:
+        info.error = f"{type(e).__name__}: {e}"[:200]
+        return
+    info.ok = True
+    for r in records:
+        if isinstance(r, Schema):
+            c.schemas.setdefault(r.id, r)
+        elif isinstance(r, Channel):
+            c.channels.setdefault(r.id, r)
+        elif isinstance(r, Message):
+            info.messages += 1
+            c.messages.append((r.channel_id, r.log_time, r.publish_time, r.sequence, r.data))
+
+
+def _take_attachment(c: Contents, a: Attachment, body: bytes) -> None:
+    """Keep an attachment whose CRC (the record's last 4 bytes, over everything before) holds."""
+    crc = int.from_bytes(body[-4:], "little") if len(body) >= 4 else -1
+    if crc != 0 and zlib.crc32(body[:-4]) != crc:
+        c.problems.append(f"attachment {a.name!r} fails its CRC and was dropped")
+        return
+    c.attachments.append(a)
+
+
+# --- the index check --------------------------------------------------------------------------------
+def check_index(path: Path, contents: Contents) -> tuple[dict[str, Any] | None, list[str]]:
+    """Read the summary the way indexed readers do; returns the ``mcap info`` figures from it (or None)
+    and the problems found (summary missing or unreadable, indexed reading failing, statistics that do
+    not match the scanned data)."""
+    problems: list[str] = []
+    try:
+        with open(path, "rb") as f:
+            r = SeekingReader(f, validate_crcs=True, record_size_limit=RECORD_SIZE_LIMIT)
+            summary = r.get_summary()
+            if summary is None:
+                return None, ["the file has no summary section (unindexed)"]
+            st = summary.statistics
+            info: dict[str, Any] = {
+                "chunk_count": len(summary.chunk_indexes),
+                "compression": dict(Counter(ci.compression or "none" for ci in summary.chunk_indexes)),
+                "compressed_bytes": sum(ci.compressed_size for ci in summary.chunk_indexes),
+                "uncompressed_bytes": sum(ci.uncompressed_size for ci in summary.chunk_indexes),
+            }
+            if st is not None:
+                info.update(message_count=st.message_count, start_ns=st.message_start_time,
+                            end_ns=st.message_end_time, channel_counts=dict(st.channel_message_counts))
+            count = sum(1 for _ in r.iter_messages(log_time_order=False))
+            n_meta = sum(1 for _ in r.iter_metadata())
+            n_att = sum(1 for _ in r.iter_attachments())
+    except READ_ERRORS as e:
+        msg = str(e).splitlines()[0][:160] if str(e) else ""
+        return None, [f"the summary/index cannot be used ({type(e).__name__}{': ' + msg if msg else ''})"]
+    if st is not None and st.message_count != count:
+        problems.append(f"statistics say {st.message_count} messages, the index reaches {count}")
+    if count != len(contents.messages):
+        problems.append(f"the index reaches {count} messages, the data holds {len(contents.messages)}")
+    if n_meta != len(contents.metadata) or n_att != len(contents.attachments):
+        problems.append("the metadata/attachment indexes disagree with the data")
+    return info, problems
+
+
+# --- the motion -------------------------------------------------------------------------------------
+@dataclass
+class TargetCheck:
+    """One target: the recorded verdict and closest pose, and the nearest logged pose recomputed."""
+
+    index: int
+    pose: list[float]
+    reached: bool | None
+    closest: list[float] | None
+    nearest_step: int
+    nearest_time: float
+    nearest_pose: list[float]
+    position_error: float
+    angle_error_deg: float
+    distance: float | None  # in the recorded metric, if the file has one
+
+
+@dataclass
+class Motion:
+    """Summary of the ``/fourbar/state`` messages (angles in radians unless named ``_deg``)."""
+
+    steps: int
+    undecodable: int
+    time_range: list[float]
+    crank_min: float
+    crank_max: float
+    crank_swept: float
+    crank_turns: float
+    max_gap: float
+    max_gap_step: int
+    targets: list[TargetCheck]
+    target_source: str
+
+
+@dataclass
+class StateSeries:
+    """The decoded state messages as arrays: ``step (T,)`` int, ``log_ns (T,)`` int, ``crank (T,)``,
+    ``pose (T, 3)``, ``gap (T,)``, ``joints (T, 3)``, ``time (T,)``; ``bad`` messages failed to decode."""
+
+    step: np.ndarray
+    log_ns: np.ndarray
+    time: Array
+    crank: Array
+    joints: Array
+    pose: Array
+    gap: Array
+    bad: int
+
+
+def state_series(c: Contents) -> StateSeries:
+    rows, bad = [], 0
+    for _cid, log_ns, _pub, _seq, data in sorted(c.topic_messages(TOPIC_STATE), key=lambda m: m[1]):
+        try:
+            d = json.loads(data)
+            ja, cp = d["joint_angles"], d["coupler_pose"]
+            rows.append((int(d["step"]), int(log_ns), float(d["time"]), float(d["crank_angle"]),
+                         float(ja["crank"]), float(ja["coupler"]), float(ja["follower"]),
+                         float(cp["x"]), float(cp["y"]), float(cp["theta"]), float(d["gap"])))
+        except (ValueError, KeyError, TypeError):
+            bad += 1
+    a = np.array(rows, dtype=object).reshape(-1, 11)
+    f = a[:, 2:].astype(float)
+    return StateSeries(step=a[:, 0].astype(np.int64), log_ns=a[:, 1].astype(np.int64), time=f[:, 0],
+                       crank=f[:, 1], joints=f[:, 2:5], pose=f[:, 5:8], gap=f[:, 8], bad=bad)
+
+
+def _json_field(meta: dict[str, dict[str, str]], record: str, key: str) -> Any:
+    try:
+        return json.loads(meta[record][key])
+    except (KeyError, ValueError, TypeError):
+        return None
+
+
+def _poses_from_message(c: Contents, topic: str) -> Array | None:
+    msgs = c.topic_messages(topic)
+    if not msgs:
+        return None
+    try:
+        d = json.loads(msgs[0][4])
+        out = [[p["position"]["x"], p["position"]["y"],
+                2.0 * math.atan2(p["orientation"]["z"], p["orientation"]["w"])] for p in d["poses"]]
+    except (ValueError, KeyError, TypeError):
+        return None
+    a = np.array(out, dtype=float).reshape(-1, 3)
+    a[:, 2] = wrap(a[:, 2])
+    return a
+
+
+def _poses_array(v: Any) -> Array | None:
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    return a if a.ndim == 2 and a.shape[1] == 3 else None
+
+
+def motion_summary(c: Contents) -> Motion | None:
+    """The motion from the file alone: crank range, largest loop gap, and per target the recorded
+    verdict and the nearest logged coupler pose (in the recorded metric if any, else by position).
+    None if no state message could be read."""
+    s = state_series(c)
+    if len(s.step) == 0:
+        return None
+    meta = c.metadata_dict()
+    targets = _poses_array(_json_field(meta, "fourbar.targets", "poses"))
+    source = "metadata fourbar.targets"
+    if targets is None:
+        targets, source = _poses_from_message(c, TOPIC_TARGETS), f"message {TOPIC_TARGETS}"
+    if targets is None:
+        targets, source = np.zeros((0, 3)), "none in the file"
+    closest = _poses_array(_json_field(meta, "fourbar.targets", "closest"))
+    if closest is None:
+        closest = _poses_from_message(c, TOPIC_CLOSEST)
+    reached = _json_field(meta, "fourbar.targets", "reached")
+    G = _json_field(meta, "fourbar.targets", "metric_G")
+    G = np.asarray(G, dtype=float) if G is not None and np.shape(G) == (3, 3) else None
+
+    checks = []
+    if len(targets):
+        dpos = np.hypot(s.pose[None, :, 0] - targets[:, None, 0], s.pose[None, :, 1] - targets[:, None, 1])
+        dang = np.abs(wrap(s.pose[None, :, 2] - targets[:, None, 2]))
+        if G is not None:
+            D = to_affine(s.pose)[None] - to_affine(targets)[:, None]  # (n, T, 2, 3)
+            dist = np.sqrt(np.maximum(np.einsum("ntij,jk,ntik->nt", D, G, D), 0.0))
+            best = np.argmin(dist, axis=1)
+        else:
+            dist, best = None, np.argmin(dpos, axis=1)
+        for j, k in enumerate(best.tolist()):
+            r = reached[j] if isinstance(reached, list) and j < len(reached) else None
+            checks.append(TargetCheck(
+                index=j, pose=targets[j].tolist(), reached=None if r is None else bool(r),
+                closest=closest[j].tolist() if closest is not None and j < len(closest) else None,
+                nearest_step=int(s.step[k]), nearest_time=float(s.log_ns[k]) * 1e-9,
+                nearest_pose=s.pose[k].tolist(), position_error=float(dpos[j, k]),
+                angle_error_deg=float(np.degrees(dang[j, k])),
+                distance=None if dist is None else float(dist[j, k])))
+    unwrapped = np.unwrap(s.crank)
+    swept = float(np.sum(np.abs(np.diff(unwrapped)))) if len(unwrapped) > 1 else 0.0
+    kmax = int(np.argmax(s.gap))
+    return Motion(steps=len(s.step), undecodable=s.bad,
+                  time_range=[float(s.log_ns[0]) * 1e-9, float(s.log_ns[-1]) * 1e-9],
+                  crank_min=float(np.min(s.crank)), crank_max=float(np.max(s.crank)), crank_swept=swept,
+                  crank_turns=float((unwrapped[-1] - unwrapped[0]) / (2 * np.pi)),
+                  max_gap=float(s.gap[kmax]), max_gap_step=int(s.step[kmax]), targets=checks,
+                  target_source=source)
+
+
+# --- the report ------------------------------------------------------------------------------------
+@dataclass
+class Inspection:
+    """What ``fourbar inspect`` reports. ``intact`` is False for any damage (``problems`` says what);
+    every other figure describes what could still be read."""
+
+    path: str
+    size: int
+    intact: bool
+    problems: list[str]
+    library: str | None
+    profile: str | None
+    message_count: int
+    start_ns: int | None
+    end_ns: int | None
+    channels: list[dict[str, Any]]
+    schemas: list[dict[str, Any]]
+    chunks: dict[str, Any]
+    metadata: dict[str, list[str]]
+    attachments: list[dict[str, Any]]
+    motion: Motion | None
+    index: dict[str, Any] | None
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def inspect_mcap(path: str | Path) -> tuple[Inspection, Contents]:
+    """Inspect an MCAP file (module doc); returns the report and the salvaged contents."""
+    p = Path(path)
+    if not p.exists():
+        raise InputError("FILE", f"{str(p)!r} does not exist")
+    if p.is_dir():
+        raise InputError("FILE", f"{str(p)!r} is a directory; give an .mcap file")
+    c = scan(p)
+    index, index_problems = check_index(p, c) if c.magic_ok else (None, [])
+    problems = list(c.problems)
+    problems += [q for q in index_problems if not c.problems]  # index trouble is news only if the data is clean
+    counts = Counter(m[0] for m in c.messages)
+    times: dict[int, list[int]] = {}
+    for cid, t, *_ in c.messages:
+        lo_hi = times.setdefault(cid, [t, t])
+        lo_hi[0], lo_hi[1] = min(lo_hi[0], t), max(lo_hi[1], t)
+    channels = []
+    for cid in sorted(set(c.channels) | set(counts)):
+        ch = c.channels.get(cid)
+        sc = c.schemas.get(ch.schema_id) if ch else None
+        first, last = times.get(cid, [None, None])
+        n = counts.get(cid, 0)
+        hz = (n - 1) / ((last - first) * 1e-9) if n > 1 and last != first else None
+        channels.append({"id": cid, "topic": ch.topic if ch else None, "messages": n,
+                         "schema": sc.name if sc else None, "message_encoding": ch.message_encoding if ch
+                         else None, "first_ns": first, "last_ns": last, "hz": hz})
+    all_t = [t for _c, t, *_ in c.messages]
+    comp = Counter(ch.compression or "none" for ch in c.chunks)
+    chunks = {"count": len(c.chunks), "lost": sum(1 for ch in c.chunks if not ch.ok),
+              "compression": dict(comp), "compressed_bytes": sum(ch.compressed for ch in c.chunks),
+              "uncompressed_bytes": sum(ch.uncompressed for ch in c.chunks if ch.ok)}
+    rep = Inspection(
+        path=str(p), size=c.size, intact=not problems, problems=problems,
+        library=c.header.library if c.header else None, profile=c.header.profile if c.header else None,
+        message_count=len(c.messages), start_ns=min(all_t) if all_t else None,
+        end_ns=max(all_t) if all_t else None, channels=channels,
+        schemas=[{"id": s.id, "name": s.name, "encoding": s.encoding, "bytes": len(s.data)}
+                 for s in sorted(c.schemas.values(), key=lambda s: s.id)],
+        chunks=chunks,
+        metadata={m.name: sorted(m.metadata) for m in c.metadata},
+        attachments=[{"name": a.name, "media_type": a.media_type, "bytes": len(a.data),
+                      "log_time": a.log_time} for a in c.attachments],
+        motion=motion_summary(c), index=index)
+    return rep, c
+
+
+def format_report(rep: Inspection) -> str:
+    """The human-readable report (what ``mcap info`` prints, then the motion)."""
+    def t(ns: int | None) -> str:
+        return "—" if ns is None else f"{ns * 1e-9:.6f} s"
+
+    lines = [f"file:        {rep.path} ({rep.size} bytes)",
+             f"status:      {'intact' if rep.intact else 'DAMAGED'}"]
+    lines += [f"  problem:   {q}" for q in rep.problems]
+    lines += [f"library:     {rep.library}", f"profile:     {rep.profile!r}",
+              f"messages:    {rep.message_count}",
+              f"time range:  {t(rep.start_ns)} .. {t(rep.end_ns)}"
+              + ("" if rep.start_ns is None else f" (duration {t(rep.end_ns - rep.start_ns)})"),
+              f"chunks:      {rep.chunks['count']} ({', '.join(f'{k}: {v}' for k, v in rep.chunks['compression'].items())})"
+              f", {rep.chunks['compressed_bytes']} bytes compressed, {rep.chunks['uncompressed_bytes']} "
+              f"uncompressed" + (f", {rep.chunks['lost']} lost" if rep.chunks["lost"] else ""),
+              f"schemas:     {len(rep.schemas)}"]
+    lines += [f"  ({s['id']}) {s['name']} [{s['encoding']}]" for s in rep.schemas]
+    lines.append(f"channels:    {len(rep.channels)}")
+    for ch in rep.channels:
+        hz = f"{ch['hz']:.4g} Hz" if ch["hz"] else ""
+        lines.append(f"  ({ch['id']}) {str(ch['topic']):<18} {ch['messages']:>7} msgs  {hz:>10}  "
+                     f"{ch['schema']} [{ch['message_encoding']}]")
+    lines.append(f"metadata:    {len(rep.metadata)}")
+    lines += [f"  {name}: {', '.join(keys)}" for name, keys in rep.metadata.items()]
+    lines.append(f"attachments: {len(rep.attachments)}")
+    lines += [f"  {a['name']} ({a['media_type']}, {a['bytes']} bytes)" for a in rep.attachments]
+    m = rep.motion
+    if m is None:
+        lines.append("motion:      no readable /fourbar/state messages")
+        return "\n".join(lines)
+    lines += [f"motion:      {m.steps} steps, {m.time_range[0]:.6g} .. {m.time_range[1]:.6g} s"
+              + (f" ({m.undecodable} undecodable)" if m.undecodable else ""),
+              f"  crank:     {math.degrees(m.crank_min):.3f}° .. {math.degrees(m.crank_max):.3f}°, swept "
+              f"{math.degrees(m.crank_swept):.3f}° (net {m.crank_turns:.4g} turns)",
+              f"  max gap:   {m.max_gap:.3e} at step {m.max_gap_step}",
+              f"  targets:   {len(m.targets)} (from {m.target_source})"]
+    for tc in m.targets:
+        verdict = {True: "reached", False: "NOT reached", None: "no verdict recorded"}[tc.reached]
+        dist = "" if tc.distance is None else f", metric distance {tc.distance:.3e}"
+        lines.append(f"    [{tc.index}] {verdict}; nearest logged pose at step {tc.nearest_step} "
+                     f"(t = {tc.nearest_time:.6g} s): position error {tc.position_error:.3e}, angle error "
+                     f"{tc.angle_error_deg:.3f}°{dist}")
+    return "\n".join(lines)
+
+
+# --- recovery and plot -----------------------------------------------------------------------------
+def recover(c: Contents, out: str | Path) -> int:
+    """Write what the scan salvaged as a clean, indexed MCAP file (messages in log-time order; messages
+    of unknown channels dropped) with a ``fourbar.salvage`` metadata record. Returns the number of
+    messages written."""
+    out = Path(out)
+    if out.resolve() == c.path.resolve():
+        raise InputError("--recover", "must name a new file, not the damaged input")
+    written = 0
+    with open(out, "wb") as fh:
+        w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
+        lib = c.header.library if c.header else "unknown"
+        w.start(profile=c.header.profile if c.header else "", library=lib)
+        sid = {old: w.register_schema(s.name, s.encoding, s.data) for old, s in sorted(c.schemas.items())}
+        cid = {}
+        for old, ch in sorted(c.channels.items()):
+            cid[old] = w.register_channel(ch.topic, ch.message_encoding, sid.get(ch.schema_id, 0),
+                                          dict(ch.metadata))
+        for m in sorted(c.messages, key=lambda m: m[1]):
+            if m[0] in cid:
+                w.add_message(cid[m[0]], log_time=m[1], data=m[4], publish_time=m[2], sequence=m[3])
+                written += 1
+        for md in c.metadata:
+            w.add_metadata(md.name, dict(md.metadata))
+        for a in c.attachments:
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        w.add_metadata("fourbar.salvage", {
+            "source": c.path.name, "messages": str(written),
+            "dropped_messages": str(len(c.messages) - written),
+            "lost_chunks": str(sum(1 for ch in c.chunks if not ch.ok)),
+            "problems": json.dumps(c.problems)})
+        w.finish()
+    return written
+
+
+def plot_motion(c: Contents, out: str | Path) -> None:
+    """Crank angle against time, and the coupler path with the targets (and the recorded closest
+    poses), from the file's contents only; written as a PNG to ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = state_series(c)
+    m = motion_summary(c)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
+    try:
+        t = s.log_ns * 1e-9
+        ax1.plot(t, np.degrees(s.crank), lw=1.2)
+        ax1.set_xlabel("simulation time [s]")
+        ax1.set_ylabel("crank angle [°]")
+        ax1.set_title("crank angle")
+        ax1.grid(alpha=0.3)
+        ax2.plot(s.pose[:, 0], s.pose[:, 1], lw=1.2, label="coupler path (logged)")
+        if m is not None and m.targets:
+            tg = np.array([tc.pose for tc in m.targets])
+            scale = 0.05 * max(float(np.ptp(s.pose[:, :2], axis=0).max()) if len(s.pose) else 1.0, 1e-9)
+            ax2.quiver(tg[:, 0], tg[:, 1], np.cos(tg[:, 2]), np.sin(tg[:, 2]), color="k", angles="xy",
+                       scale_units="xy", scale=1.0 / scale, width=0.004)
+            colors = ["tab:green" if tc.reached else "tab:red" if tc.reached is False else "k"
+                      for tc in m.targets]
+            ax2.scatter(tg[:, 0], tg[:, 1], c=colors, marker="o", zorder=3, label="targets")
+            cl = [tc.closest for tc in m.targets if tc.closest is not None]
+            if cl:
+                cl = np.array(cl)
+                ax2.scatter(cl[:, 0], cl[:, 1], marker="x", color="tab:orange", zorder=4,
+                            label="closest poses (recorded)")
+            for tc in m.targets:
+                ax2.annotate(str(tc.index), tc.pose[:2], textcoords="offset points", xytext=(4, 4),
+                             fontsize=8)
+        ax2.set_aspect("equal", adjustable="datalim")
+        ax2.set_xlabel("x")
+        ax2.set_ylabel("y")
+        ax2.set_title("coupler path and targets")
+        ax2.grid(alpha=0.3)
+        ax2.legend(fontsize=8, loc="best")
+        fig.tight_layout()
+        fig.savefig(out, dpi=110)
+    finally:
+        plt.close(fig)
