@@ -512,7 +512,8 @@ def inspect_mcap(path: str | Path) -> tuple[Inspection, Contents]:
     c = scan(p)
     index, index_problems = check_index(p, c) if c.magic_ok else (None, [])
     problems = list(c.problems)
-    problems += [q for q in index_problems if not c.problems]  # index trouble is news only if the data is clean
+    if not c.problems:  # index trouble is news only when the data itself is clean
+        problems += index_problems
     counts = Counter(m[0] for m in c.messages)
     times: dict[int, list[int]] = {}
     for cid, t, *_ in c.messages:
@@ -553,6 +554,7 @@ def format_report(rep: Inspection) -> str:
     def t(ns: int | None) -> str:
         return "—" if ns is None else f"{ns * 1e-9:.6f} s"
 
+    comp = ", ".join(f"{k}: {v}" for k, v in rep.chunks["compression"].items())
     lines = [f"file:        {rep.path} ({rep.size} bytes)",
              f"status:      {'intact' if rep.intact else 'DAMAGED'}"]
     lines += [f"  problem:   {q}" for q in rep.problems]
@@ -560,7 +562,7 @@ def format_report(rep: Inspection) -> str:
               f"messages:    {rep.message_count}",
               f"time range:  {t(rep.start_ns)} .. {t(rep.end_ns)}"
               + ("" if rep.start_ns is None else f" (duration {t(rep.end_ns - rep.start_ns)})"),
-              f"chunks:      {rep.chunks['count']} ({', '.join(f'{k}: {v}' for k, v in rep.chunks['compression'].items())})"
+              f"chunks:      {rep.chunks['count']} ({comp})"
               f", {rep.chunks['compressed_bytes']} bytes compressed, {rep.chunks['uncompressed_bytes']} "
               f"uncompressed" + (f", {rep.chunks['lost']} lost" if rep.chunks["lost"] else ""),
               f"schemas:     {len(rep.schemas)}"]
