@@ -1,0 +1,237 @@
+"""The MJCF model of a four-bar (SPEC §7): a pure function from a design and its assembly to XML text.
+
+The static part (options, defaults, materials, the drawing plane) is ``mjcf_templates/fourbar.xml``;
+:func:`build_mjcf` parses it with :mod:`xml.etree.ElementTree` and adds only what depends on the
+design. No user text is pasted into strings: every attribute is a number written with ``repr`` (the
+shortest decimal that round-trips a float64), so the file loads assembled to rounding.
+(``MjSpec.to_xml`` writes 6 significant digits, a loop gap of about 1e-6 of the linkage size, which is
+why the text is written here rather than by MjSpec.)
+
+Model (``shared/notes/mujoco.md`` §2):
+
+* Two open chains from the ground, all hinges about z: body ``crank`` at A0 with child ``coupler``,
+  and body ``follower`` at B0. The loop is closed by the site-based ``<connect name="loop"
+  site1="B_coupler" site2="B_follower">``.
+* Bodies are drawn in the assembled configuration (body ``quat`` plus joint ``ref``), so ``qpos0`` is
+  assembled and ``qpos`` holds: crank = absolute crank angle φ; coupler = the angle of the task's
+  coupler frame relative to the crank frame (θ − φ); follower = absolute follower angle ψ (of B0→B).
+  The keyframe ``start`` repeats that configuration.
+* The ``coupler`` body frame IS the task's coupler frame (its origin is the pose reference point, the
+  site ``ee``); the coupler hinge sits at the moving pivot ``a`` of that frame. So the coupler body
+  pose is the coupler pose of :func:`pipeline.fourbar.configuration` — no offset.
+* Sites: ``A0``, ``B0`` (ground pivots, world), ``A`` (crank tip), ``A_coupler``, ``B_coupler``,
+  ``ee`` and ``feature_k`` (coupler), ``B_follower`` (follower tip).
+* Drive: the joint equality ``drive`` on the crank, ``crank − qpos0 = polycoef[0]``; the simulation
+  rewrites ``polycoef[0]`` (``model.equality("drive").data[0]``) every step.
+
+Compile errors name the element (``Element name 'coupler', line …``), and an XML comment before each
+body says which link it is.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .errors import InputError
+from .fourbar import FourBar, configuration
+
+#: The static MJCF part, located relative to the package.
+TEMPLATE = Path(__file__).resolve().parent.parent / "mjcf_templates" / "fourbar.xml"
+
+#: Link capsule radius, relative to the linkage size (:attr:`FourBar.size`).
+LINK_RADIUS = 0.015
+#: Site radius, relative to the linkage size.
+SITE_RADIUS = 0.02
+#: The template's solimp width (a length) is for a linkage of this size; it is rescaled to the design.
+TEMPLATE_SIZE = 0.35
+#: Link density scaled so that masses do not depend on the length unit: ``DENSITY · (TEMPLATE_SIZE/size)³``.
+DENSITY = 1000.0
+#: Names of the bodies and joints (the same in :mod:`pipeline.trajectory`).
+CRANK, COUPLER, FOLLOWER = "crank", "coupler", "follower"
+#: Names of the loop closure and drive equalities, and of the start keyframe.
+LOOP, DRIVE, START = "loop", "drive", "start"
+
+
+@dataclass(frozen=True)
+class Assembly:
+    """The assembled configuration the model is drawn in (radians, world frame).
+
+    ``crank_angle`` φ0 (absolute, as given: not wrapped), ``sigma`` ±1, ``coupler_pose (3,)`` the pose
+    of the task's coupler frame, ``follower_angle`` ψ0 (absolute), ``coupler_relative`` θ0 − φ0.
+    """
+
+    crank_angle: float
+    sigma: float
+    coupler_pose: np.ndarray
+    follower_angle: float
+
+    @property
+    def coupler_relative(self) -> float:
+        return float(self.coupler_pose[2] - self.crank_angle)
+
+    @property
+    def qpos(self) -> np.ndarray:
+        """Joint values ``(3,)`` in the model's order (crank, coupler, follower)."""
+        return np.array([self.crank_angle, self.coupler_relative, self.follower_angle])
+
+
+def assemble(fourbar: FourBar, crank_angle: float, sigma: float) -> Assembly:
+    """The analytic configuration at crank angle ``crank_angle`` on assembly sign ``sigma``.
+
+    ``sigma`` 0 (exactly at a dead point) is taken as +1. Raises :class:`InputError` if the four-bar
+    does not assemble there.
+    """
+    sig = 1.0 if sigma >= 0 else -1.0
+    cfg = configuration(fourbar, crank_angle, sig)
+    if not bool(cfg.valid) or not np.all(np.isfinite(cfg.pose)):
+        raise InputError("crank_angle", f"the four-bar does not assemble at crank angle "
+                         f"{math.degrees(crank_angle):.6g}°; choose one inside its crank range")
+    B = complex(cfg.B)
+    psi = math.atan2(B.imag - fourbar.ground[1][1], B.real - fourbar.ground[1][0])
+    pose = np.array(cfg.pose, dtype=float)
+    # the coupler angle continuous with the (unwrapped) crank angle
+    pose[2] = crank_angle + math.remainder(pose[2] - crank_angle, 2.0 * math.pi)
+    return Assembly(crank_angle=float(crank_angle), sigma=sig, coupler_pose=pose, follower_angle=psi)
+
+
+def _num(*xs: float) -> str:
+    """Numbers as MJCF text, each the shortest decimal that round-trips the float64."""
+    return " ".join(repr(float(x)) for x in xs)
+
+
+def _qz(angle: float) -> str:
+    """The quaternion (w x y z) of a rotation by ``angle`` about z."""
+    return _num(math.cos(0.5 * angle), 0.0, 0.0, math.sin(0.5 * angle))
+
+
+def _rot(angle: float, v: ArrayLike) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    x, y = np.asarray(v, dtype=float)
+    return np.array([c * x - s * y, s * x + c * y])
+
+
+def build_mjcf(
+    fourbar: FourBar,
+    crank_angle: float,
+    sigma: float,
+    *,
+    feature_points: ArrayLike | None = None,
+    template: str | os.PathLike[str] | None = None,
+) -> str:
+    """MJCF text of ``fourbar`` drawn assembled at crank angle φ0 = ``crank_angle`` on sign σ0.
+
+    ``feature_points (K, 2)`` (coupler frame) add sites ``feature_0 …``. The text loads with
+    ``mujoco.MjModel.from_xml_path`` and opens in ``python -m mujoco.viewer --mjcf=FILE``.
+    Raises :class:`InputError` for a four-bar that is not finite or does not assemble at φ0.
+    """
+    if not fourbar.is_finite():
+        raise InputError("fourbar", "has non-finite or non-positive parameters; cannot build a model")
+    asm = assemble(fourbar, crank_angle, sigma)
+    size = fourbar.size
+    rad = LINK_RADIUS * size
+    root = ET.parse(os.fspath(template or TEMPLATE)).getroot()
+    root.set("model", "fourbar")
+
+    # design-dependent defaults: sizes, density and the solimp width scale with the linkage
+    default = root.find("default")
+    assert default is not None, "template has no <default>"
+    default.find("geom").set("density", _num(DENSITY * (TEMPLATE_SIZE / size) ** 3))  # type: ignore[union-attr]
+    default.find("site").set("size", _num(SITE_RADIUS * size))  # type: ignore[union-attr]
+    eqd = default.find("equality")
+    assert eqd is not None, "template has no <default><equality>"
+    solimp = [float(v) for v in eqd.get("solimp", "0.99 0.999 0.001 0.5 2").split()]
+    solimp[2] *= size / TEMPLATE_SIZE
+    eqd.set("solimp", _num(*solimp))
+
+    A0, B0 = (np.asarray(p, dtype=float) for p in fourbar.ground)
+    a, b = (np.asarray(p, dtype=float) for p in fourbar.coupler)
+    phi0, psi0, th0 = asm.crank_angle, asm.follower_angle, float(asm.coupler_pose[2])
+    pts = np.array([A0, B0, *(asm.coupler_pose[:2] + _rot(th0, p) for p in (a, b))])
+    center = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    extent = float(np.max(np.ptp(pts, axis=0))) + 2.0 * max(fourbar.crank, fourbar.follower) + size
+    ET.SubElement(root, "statistic", center=_num(center[0], center[1], 0.0), extent=_num(extent),
+                  meansize=_num(rad * 4))
+
+    world = root.find("worldbody")
+    assert world is not None, "template has no <worldbody>"
+    floor = world.find("geom[@name='floor']")
+    if floor is not None:
+        floor.set("size", _num(extent, extent, 0.1 * extent))
+        floor.set("pos", _num(center[0], center[1], -4.0 * rad))
+    world.append(ET.Comment(" ground link A0-B0 (fixed) "))
+    ET.SubElement(world, "geom", name="ground", type="capsule", material="ground",
+                  fromto=_num(A0[0], A0[1], 0.0, B0[0], B0[1], 0.0), size=_num(0.5 * rad))
+    ET.SubElement(world, "site", name="A0", pos=_num(A0[0], A0[1], 0.0))
+    ET.SubElement(world, "site", name="B0", pos=_num(B0[0], B0[1], 0.0))
+
+    world.append(ET.Comment(f" crank: the driven link A0-A, length {fourbar.crank!r} "))
+    crank = ET.SubElement(world, "body", name=CRANK, pos=_num(A0[0], A0[1], 0.0), quat=_qz(phi0))
+    ET.SubElement(crank, "joint", name=CRANK, ref=_num(phi0))
+    ET.SubElement(crank, "geom", name=CRANK, type="capsule", material="crank",
+                  fromto=_num(0.0, 0.0, 0.0, fourbar.crank, 0.0, 0.0), size=_num(rad))
+    ET.SubElement(crank, "site", name="A", pos=_num(fourbar.crank, 0.0, 0.0))
+
+    # the coupler body frame is the task's coupler frame, placed in the crank frame
+    crank.append(ET.Comment(" coupler: frame = the task's coupler frame; hinge at the moving pivot a "))
+    rel = _rot(-phi0, asm.coupler_pose[:2] - A0)
+    coupler = ET.SubElement(crank, "body", name=COUPLER, pos=_num(rel[0], rel[1], 0.0),
+                            quat=_qz(th0 - phi0))
+    ET.SubElement(coupler, "joint", name=COUPLER, pos=_num(a[0], a[1], 0.0), ref=_num(th0 - phi0))
+    ET.SubElement(coupler, "geom", name=COUPLER, type="capsule", material="coupler",
+                  fromto=_num(a[0], a[1], 0.0, b[0], b[1], 0.0), size=_num(rad))
+    for k, p in enumerate((a, b)):  # the web to the pose reference point, if it is off the pins
+        if np.hypot(*p) > 2.0 * rad:
+            ET.SubElement(coupler, "geom", name=f"coupler_web{k}", type="capsule", material="coupler",
+                          fromto=_num(p[0], p[1], 0.0, 0.0, 0.0, 0.0), size=_num(0.5 * rad))
+    ET.SubElement(coupler, "site", name="A_coupler", pos=_num(a[0], a[1], 0.0))
+    ET.SubElement(coupler, "site", name="B_coupler", pos=_num(b[0], b[1], 0.0))
+    ET.SubElement(coupler, "site", name="ee", pos=_num(0.0, 0.0, 0.0), rgba="0.1 0.1 0.9 1")
+    if feature_points is not None:
+        fp = np.asarray(feature_points, dtype=float).reshape(-1, 2)
+        for k, p in enumerate(fp):
+            ET.SubElement(coupler, "site", name=f"feature_{k}", pos=_num(p[0], p[1], 0.0),
+                          rgba="0.6 0.1 0.9 1")
+
+    world.append(ET.Comment(f" follower: link B0-B, length {fourbar.follower!r} "))
+    follower = ET.SubElement(world, "body", name=FOLLOWER, pos=_num(B0[0], B0[1], 0.0), quat=_qz(psi0))
+    ET.SubElement(follower, "joint", name=FOLLOWER, ref=_num(psi0))
+    ET.SubElement(follower, "geom", name=FOLLOWER, type="capsule", material="follower",
+                  fromto=_num(0.0, 0.0, 0.0, fourbar.follower, 0.0, 0.0), size=_num(rad))
+    ET.SubElement(follower, "site", name="B_follower", pos=_num(fourbar.follower, 0.0, 0.0))
+
+    eq = ET.SubElement(root, "equality")
+    eq.append(ET.Comment(" loop closure: the coupler's B onto the follower's B "))
+    ET.SubElement(eq, "connect", name=LOOP, site1="B_coupler", site2="B_follower")
+    eq.append(ET.Comment(" crank drive: crank - qpos0 = polycoef[0], rewritten every step "))
+    ET.SubElement(eq, "joint", name=DRIVE, joint1=CRANK, polycoef=_num(0, 0, 0, 0, 0))
+
+    key = ET.SubElement(root, "keyframe")
+    ET.SubElement(key, "key", name=START, qpos=_num(*asm.qpos))
+    ET.indent(root, "  ")
+    return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def compile_model(xml: str) -> mujoco.MjModel:
+    """Compile MJCF text (MuJoCo's error names the element and line)."""
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def write_mjcf(path: str | os.PathLike[str], xml: str) -> None:
+    """Write the MJCF text to ``path`` (UTF-8)."""
+    with open(os.fspath(path), "w", encoding="utf-8") as fh:
+        fh.write(xml)
+
+
+def loop_gap(model: mujoco.MjModel, data: mujoco.MjData) -> float:
+    """The loop-closure gap ``|B_coupler − B_follower|`` of the current positions (after
+    ``mj_kinematics``)."""
+    del model
+    return float(np.linalg.norm(data.site("B_coupler").xpos - data.site("B_follower").xpos))
