@@ -7,6 +7,8 @@ a NaN token. The README documents every key; :data:`REPORT_KEYS` lists the top-l
 
 from __future__ import annotations
 
+import dataclasses
+import enum
 import json
 import math
 import os
@@ -56,8 +58,9 @@ def pose_errors(targets: np.ndarray, closest: ClosestPoses) -> dict[str, float]:
 
 
 def to_jsonable(obj: Any) -> Any:
-    """``obj`` with numpy scalars and arrays made plain (lists, floats, ints, bools); objects with a
-    ``to_json()`` method are converted by it. Non-finite floats are kept (see :func:`non_finite`)."""
+    """``obj`` made plain JSON: numpy scalars and arrays to numbers and lists, dataclasses to objects,
+    enums to their values, objects with a ``to_json()`` method by it, anything else to its ``str``.
+    Non-finite floats are kept (see :func:`non_finite`)."""
     if hasattr(obj, "to_json") and callable(obj.to_json):
         return to_jsonable(obj.to_json())
     if isinstance(obj, Mapping):
@@ -72,7 +75,13 @@ def to_jsonable(obj: Any) -> Any:
         return int(obj)
     if isinstance(obj, np.floating):
         return float(obj)
-    return obj
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, enum.Enum):
+        return to_jsonable(obj.value)
+    if obj is None or isinstance(obj, (str, int, float, bool)):
+        return obj
+    return str(obj)
 
 
 def non_finite(obj: Any, path: str = "") -> list[str]:

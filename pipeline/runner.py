@@ -205,7 +205,9 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
 
 
 def _publish(tmp: str, out: str, base: str) -> str:
-    """Rename the finished temporary folder to ``out/base`` (``base-2``, … if taken)."""
+    """Rename the finished temporary folder to ``out/base`` (``base-2``, … if taken), with the
+    permissions of a folder made normally (``mkdtemp`` makes it private)."""
+    os.chmod(tmp, 0o777 & ~_umask())
     for k in range(1, 1000):
         dest = os.path.join(out, base if k == 1 else f"{base}-{k}")
         if os.path.lexists(dest):
@@ -219,6 +221,12 @@ def _publish(tmp: str, out: str, base: str) -> str:
         _fsync_dir(out)
         return dest
     raise FileExistsError(f"no free run directory name for {base} in {out}")
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def _fsync_dir(path: str) -> None:
