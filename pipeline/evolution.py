@@ -1,0 +1,353 @@
+"""The Gauss–Newton flow of the seed paper for one start (SPEC §4, seed paper §3–4, eq. (1)–(3)).
+
+The shape ``s = (a1, b1, ξ1, η1, ρ1, a2, b2, ξ2, η2, ρ2)`` evolves so that the closest poses ``p_j`` of
+the motion move towards the targets ``q_j``. Everything is measured in the metric's Euclidean
+coordinates of GA⁺(2) ≅ R⁶, ``Y = X L`` (``X`` the 2×3 affine matrix, ``G = L Lᵀ``).
+
+The motion is the zero set of five constraints on ``X``:
+
+* ``F1 = a11 − a22``, ``F2 = a12 + a21``, ``F3 = a11² + a21² − 1`` (SE(2) inside GA⁺(2));
+* ``F4 = |X m1 − P1|² − ρ1²``, ``F5 = |X m2 − P2|² − ρ2²`` with ``m_i = [a_i, b_i, 1]`` and ``P_i`` the
+  ground pivots (the circle constraints).
+
+At ``p_j`` the gradients of ``F1 … F5`` (with respect to ``Y``) span the five-dimensional normal space:
+``N_j (6×5)``. Differentiating ``F(p_j(t), s(t)) ≡ 0`` gives ``N_jᵀ ṗ_j = −F_s,j ṡ`` (eq. (1)), with
+``F_s,j = ∂F/∂s (5×10)`` (its SE(2) rows are zero). With ``N_j = Q_j R_j`` (reduced QR, ``Q_j`` an
+orthonormal basis ``b_jk`` of the normal space) the conditions ``⟨ṗ_j, b_jk⟩ = ⟨q_j − p_j, b_jk⟩``
+(eq. (2), (3)) are the rows
+
+    A_j ṡ ≈ b_j,   A_j = −R_j⁻ᵀ F_s,j = Q_jᵀ J_j,   b_j = Q_jᵀ (q_j − p_j),
+
+(``J_j = ∂p_j/∂s`` at a fixed curve parameter). Minimising ``Σ_j ‖A_j ṡ − b_j‖²`` is minimising
+``Σ_j ‖P_N,j (q_j − p_j) − P_N,j J_j ṡ‖²``: independent of the basis, and an explicit Euler step of
+length 1 is a Gauss–Newton step for ``Σ_j dist²(q_j, motion)``. Penalty rows from
+:func:`pipeline.penalties.penalty_rows` (seed paper eq. (5)) are stacked under the pose rows.
+
+**Step-size control** (seed paper §4). The expected displacement of closest pose ``j`` is
+``δ_j = ‖P_N,j J_j ṡ‖ = ‖A_j ṡ‖``; the step is ``h = H · min_j δ_j⁻¹``, so no closest pose is expected to
+move further than ``H``. Choices made here where the paper is silent:
+
+* ``h`` is capped at 1 (the Gauss–Newton step; a longer step would overshoot the linearisation);
+* ``H`` is decreased to ``max_j δ_j`` once ``max_j δ_j < H`` (so a good configuration is not pushed away
+  by an old, larger allowance);
+* safeguard: a step whose four-bar does not assemble, has a non-positive length, or raises the metric
+  residual is rejected and ``H`` halved (the closest poses are recomputed for the trial, so every step
+  costs one closest-pose call).
+
+Ends with a :class:`Status`, never an exception for numerical trouble.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .closest import ClosestPoses, closest_poses
+from .fourbar import FourBar, dyad_solve
+from .metric import Metric
+from .penalties import PenaltySettings, penalty_rows
+from .se2 import Array, to_affine
+
+#: Default iteration limit (one closest-pose computation per iteration).
+MAX_ITERATIONS = 100
+#: Converged when the metric RMS falls below this fraction of the distance scale (an exact fit).
+RESIDUAL_TOL = 1e-13
+#: Converged when the full Gauss–Newton step is expected to move no closest pose further than this
+#: fraction of the distance scale (a stationary point of the least-squares problem).
+STEP_TOL = 1e-10
+#: Converged when an accepted full step lowers the RMS by less than this relative amount.
+DECREASE_TOL = 1e-10
+#: Initial allowance ``H`` as a fraction of the distance scale.
+INITIAL_H = 0.1
+#: After an accepted short step (h < 1) whose actual decrease is at least this fraction of the decrease
+#: the linearisation predicted, ``H`` is doubled (the allowance recovers after a rejection).
+GROW_RATIO = 0.75
+#: Safeguard against a bad Gauss–Newton direction (ill-conditioned rows): after a rejected step the
+#: next one is damped à la Levenberg–Marquardt, ``μ`` times the diagonal of ``AᵀA`` (Marquardt's
+#: scaling, so parameter units do not matter), ``μ`` starting at ``MIN_DAMPING`` and multiplied by
+#: ``DAMPING_FACTOR`` per rejection, divided by it per accepted step, and dropped below ``MIN_DAMPING``.
+MIN_DAMPING = 1e-4
+DAMPING_FACTOR = 10.0
+#: ``H`` is halved after a rejected step; below this fraction of the distance scale the run has stalled.
+MIN_H = 1e-12
+#: A four-bar larger than this multiple of the task scale has diverged (it runs off to a line).
+MAX_SIZE_FACTOR = 1e3
+#: Relative finite-difference step of the derivative check (central differences).
+FD_STEP = 1e-6
+
+
+class Status(StrEnum):
+    """How an evolution ended."""
+
+    CONVERGED = "converged"
+    ITERATION_LIMIT = "iteration_limit"
+    STALLED = "stalled"
+    DIVERGED = "diverged"
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One iteration: the metric RMS at its start, the step ``h`` taken (0 if rejected), the allowance
+    ``H`` used, ``max_delta = max_j δ_j`` of the full Gauss–Newton step, whether the step was accepted,
+    and the names of the active penalty rows."""
+
+    iteration: int
+    residual: float
+    step: float
+    H: float
+    max_delta: float
+    accepted: bool
+    penalties: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class EvolutionResult:
+    """The end of one evolution: the four-bar, its closest poses, the status, the per-iteration
+    history, the final metric RMS ``residual``, a ``message`` saying why it stopped, and (when asked
+    for) ``derivative_error``, the largest relative difference between the analytic rows and finite
+    differences (at the start and at the end)."""
+
+    fourbar: FourBar
+    closest: ClosestPoses
+    status: Status
+    history: tuple[IterationRecord, ...]
+    residual: float
+    message: str = ""
+    derivative_error: float | None = None
+
+    @property
+    def iterations(self) -> int:
+        return len(self.history)
+
+    @property
+    def residuals(self) -> Array:
+        """The metric RMS at every iterate, ``(iterations + 1,)`` (rejected trials repeat a value)."""
+        return np.array([r.residual for r in self.history] + [self.residual])
+
+
+# --- the rows of eq. (3) -------------------------------------------------------------------------
+def constraint_gradients(fourbar: FourBar, X: ArrayLike) -> tuple[Array, Array]:
+    """Gradients of ``F1 … F5`` at affine displacements ``X (n, 2, 3)``.
+
+    Returns ``dF_dX (n, 5, 2, 3)`` (with respect to the entries of ``X``) and ``F_s (n, 5, 10)``
+    (with respect to the shape parameters; rows of the SE(2) constraints are zero).
+    """
+    X = np.asarray(X, dtype=float)
+    n = X.shape[0]
+    s = fourbar.params
+    dX = np.zeros((n, 5, 2, 3))
+    dX[:, 0, 0, 0], dX[:, 0, 1, 1] = 1.0, -1.0
+    dX[:, 1, 0, 1], dX[:, 1, 1, 0] = 1.0, 1.0
+    dX[:, 2, 0, 0], dX[:, 2, 1, 0] = 2.0 * X[:, 0, 0], 2.0 * X[:, 1, 0]
+    Fs = np.zeros((n, 5, 10))
+    rot = X[:, :, :2]
+    for i, o in ((0, 0), (1, 5)):
+        m = np.array([s[o], s[o + 1], 1.0])
+        e = X @ m - s[o + 2:o + 4]  # (n, 2): pin minus ground pivot
+        dX[:, 3 + i] = 2.0 * e[:, :, None] * m[None, None, :]
+        Fs[:, 3 + i, o:o + 2] = 2.0 * np.einsum("nk,nkl->nl", e, rot)
+        Fs[:, 3 + i, o + 2:o + 4] = -2.0 * e
+        Fs[:, 3 + i, o + 4] = -2.0 * s[o + 4]
+    return dX, Fs
+
+
+def normal_rows(fourbar: FourBar, closest_pose: ArrayLike, targets: ArrayLike, metric: Metric
+                ) -> tuple[Array, Array, Array]:
+    """The least-squares rows of eq. (3) for every target (module doc).
+
+    ``closest_pose, targets : (n, 3)``. Returns ``A (n, 5, 10)``, ``b (n, 5)`` and the orthonormal
+    normal bases ``Q (n, 6, 5)`` in the metric's Euclidean coordinates.
+    """
+    X = to_affine(closest_pose)
+    dX, Fs = constraint_gradients(fourbar, X)
+    Linv_T = np.linalg.inv(metric.L).T
+    N = (dX @ Linv_T).reshape(len(X), 5, 6).transpose(0, 2, 1)  # gradients in Y = X L, as columns
+    Q, R = np.linalg.qr(N)
+    A = -np.linalg.solve(np.swapaxes(R, -1, -2), Fs)
+    diff = metric.coords(to_affine(targets)) - metric.coords(X)
+    b = np.einsum("nki,nk->ni", Q, diff)
+    return A, b, Q
+
+
+def motion_jacobian_fd(fourbar: FourBar, closest: ClosestPoses, metric: Metric, step: float) -> Array:
+    """``J_j = ∂p_j/∂s`` at a fixed curve parameter by central differences, ``(n, 6, 10)`` in the
+    metric's Euclidean coordinates; an independent check of the analytic rows (``A_j = Q_jᵀ J_j``).
+
+    The curve parameter is the crank angle, or the follower angle near a crank dead point (where a
+    fixed crank angle is a singular parameter; both are singular together only when it folds). The
+    perturbed poses come straight from :func:`pipeline.fourbar.dyad_solve`.
+    """
+    s = fourbar.params
+    A0, B0 = _complex(fourbar.ground[0]), _complex(fourbar.ground[1])
+    A = A0 + fourbar.crank * np.exp(1j * closest.crank_angle)
+    rot = np.exp(1j * closest.pose[:, 2])
+    B = closest.pose[:, 0] + 1j * closest.pose[:, 1] + rot * _complex(fourbar.coupler[1])
+    sin_mu = np.abs((np.conj(B - A) * (B - B0)).imag) / fourbar.follower
+    sin_la = np.abs((np.conj(A - B) * (A - A0)).imag) / fourbar.crank
+    by_crank = sin_mu >= sin_la
+    angle = np.where(by_crank, closest.crank_angle, np.angle(B - B0))
+    side = np.where(by_crank, np.sign((np.conj(B0 - A) * (B - A)).imag),
+                    np.sign((np.conj(A0 - B) * (A - B)).imag))
+    J = np.empty((len(A), 6, 10))
+    for k in range(10):
+        ys = []
+        for sgn in (1.0, -1.0):
+            fb = FourBar.from_params(s + sgn * step * np.eye(10)[k])
+            P1, P2 = _complex(fb.ground[0]), _complex(fb.ground[1])
+            a, b = _complex(fb.coupler[0]), _complex(fb.coupler[1])
+            h = fb.coupler_length
+            drv, oth, _ = dyad_solve(np.where(by_crank, P1, P2), np.where(by_crank, fb.crank, fb.follower),
+                                     np.where(by_crank, P2, P1), np.where(by_crank, fb.follower, fb.crank),
+                                     h, angle, side)
+            pa, pb = np.where(by_crank, drv, oth), np.where(by_crank, oth, drv)
+            r = (pb - pa) * np.conj(b - a) / h**2
+            t = pa - r * a
+            pose = np.stack([t.real, t.imag, np.angle(r)], axis=-1)
+            ys.append(metric.coords(to_affine(pose)))
+        J[:, :, k] = (ys[0] - ys[1]) / (2.0 * step)
+    return J
+
+
+def derivative_error(fourbar: FourBar, closest: ClosestPoses, targets: ArrayLike, metric: Metric,
+                     scale: float) -> float:
+    """Largest difference between the analytic rows ``A_j`` and ``Q_jᵀ J_j`` with ``J_j`` from finite
+    differences (:func:`motion_jacobian_fd`), relative to the largest entry of ``A``."""
+    A, _, Q = normal_rows(fourbar, closest.pose, targets, metric)
+    J = motion_jacobian_fd(fourbar, closest, metric, FD_STEP * scale)
+    err = np.abs(A - np.swapaxes(Q, -1, -2) @ J)
+    return float(np.max(err) / max(float(np.max(np.abs(A))), np.finfo(float).tiny))
+
+
+def _complex(p: ArrayLike) -> Array:
+    p = np.asarray(p, dtype=float)
+    return p[..., 0] + 1j * p[..., 1]
+
+
+# --- the flow ------------------------------------------------------------------------------------
+def _rms(d: Array) -> float:
+    return float(np.sqrt(np.mean(np.square(d)))) if len(d) else 0.0
+
+
+def _valid(fb: FourBar, limit: float) -> bool:
+    s = fb.params
+    return bool(np.all(np.isfinite(s)) and fb.crank > 0 and fb.follower > 0 and fb.coupler_length > 0
+                and fb.ground_length > 0 and np.max(np.abs(s)) < limit)
+
+
+def evolve(
+    fourbar: FourBar,
+    targets: ArrayLike,
+    metric: Metric,
+    *,
+    penalties: PenaltySettings | None = None,
+    scale: float | None = None,
+    max_iterations: int = MAX_ITERATIONS,
+    tolerance: float = RESIDUAL_TOL,
+    initial_H: float = INITIAL_H,
+    check_derivatives: bool = False,
+    progress: Callable[[IterationRecord], None] | None = None,
+    global_search: bool = True,
+) -> EvolutionResult:
+    """Evolve ``fourbar`` towards the targets ``(n, 3)`` by the Gauss–Newton flow (module doc).
+
+    ``scale`` is the task's length scale (default: the larger side of the targets' bounding box); the
+    *distance scale* ``√M · scale`` (``M`` the metric's mass) converts it to metric units, and
+    ``tolerance`` (converged when the metric RMS is below ``tolerance`` times the distance scale) and
+    ``initial_H`` are fractions of it. ``penalties`` (default off) are passed to
+    :func:`pipeline.penalties.penalty_rows` with the distance scale as the row weight. ``progress``
+    is called with every :class:`IterationRecord`. ``global_search=False`` lets the closest poses only
+    follow the previous ones (faster, but a closer branch can be missed).
+    """
+    q = np.asarray(targets, dtype=float).reshape(-1, 3)
+    settings = penalties if penalties is not None else PenaltySettings.off()
+    if scale is None:
+        spread = float(np.max(np.ptp(q[:, :2], axis=0))) if len(q) else 0.0
+        scale = spread if spread > 0 else 1.0
+    dscale = float(np.sqrt(metric.mass) * scale)
+    limit = MAX_SIZE_FACTOR * (scale + float(np.max(np.abs(q[:, :2]))))
+    history: list[IterationRecord] = []
+
+    def finish(fb: FourBar, cl: ClosestPoses, status: Status, msg: str, derr: float | None = None
+               ) -> EvolutionResult:
+        return EvolutionResult(fourbar=fb, closest=cl, status=status, history=tuple(history),
+                               residual=_rms(cl.distance), message=msg, derivative_error=derr)
+
+    fb = fourbar
+    if not _valid(fb, limit):
+        cl = closest_poses(fb, q, metric) if fb.crank > 0 and fb.follower > 0 else _nowhere(len(q))
+        return finish(fb, cl, Status.DIVERGED, "the start has a non-positive or non-finite length")
+    cl = closest_poses(fb, q, metric)
+    if not cl.assembled:
+        return finish(fb, cl, Status.DIVERGED, "the start does not assemble")
+    derr = derivative_error(fb, cl, q, metric, scale) if check_derivatives else None
+    res = _rms(cl.distance)
+    H = initial_H * dscale
+    mu = 0.0  # Levenberg–Marquardt damping of the safeguard (0: the plain Gauss–Newton flow)
+    status, msg = Status.ITERATION_LIMIT, f"stopped after {max_iterations} iterations"
+    for it in range(max_iterations):
+        if res <= tolerance * dscale:
+            status, msg = Status.CONVERGED, "the residual vanished"
+            break
+        A, b, _ = normal_rows(fb, cl.pose, q, metric)
+        pen = penalty_rows(fb, cl, settings, dscale)
+        A_all = np.concatenate([A.reshape(-1, 10), pen.A])
+        b_all = np.concatenate([b.reshape(-1), pen.b])
+        if not (np.all(np.isfinite(A_all)) and np.all(np.isfinite(b_all))):
+            status, msg = Status.DIVERGED, "the rows are not finite (a folding four-bar?)"
+            break
+        if mu > 0.0:
+            col = np.sqrt(mu * np.maximum(np.sum(A_all**2, axis=0), np.finfo(float).tiny))
+            A_all = np.concatenate([A_all, np.diag(col)])
+            b_all = np.concatenate([b_all, np.zeros(10)])
+        sdot = np.linalg.lstsq(A_all, b_all, rcond=None)[0]
+        delta = np.linalg.norm(A @ sdot, axis=1)
+        max_delta = float(np.max(delta))
+        if not np.isfinite(max_delta):
+            status, msg = Status.DIVERGED, "the step is not finite"
+            break
+        if max_delta <= STEP_TOL * dscale:
+            status, msg = Status.CONVERGED, "stationary: the Gauss–Newton step vanished"
+            break
+        if max_delta < H:
+            H = max_delta  # the paper's decrease of H
+        h = min(1.0, H / max_delta)
+        trial = FourBar.from_params(fb.params + h * sdot)
+        accepted = False
+        if _valid(trial, limit):
+            cl_t = closest_poses(trial, q, metric, warm_start=cl, global_search=global_search)
+            res_t = _rms(cl_t.distance)
+            accepted = cl_t.assembled and np.isfinite(res_t) and res_t <= res
+        rec = IterationRecord(iteration=it, residual=res, step=h if accepted else 0.0, H=H,
+                              max_delta=max_delta, accepted=accepted, penalties=tuple(pen.names))
+        history.append(rec)
+        if progress is not None:
+            progress(rec)
+        if accepted:
+            decrease = (res - res_t) / res
+            pred = float(np.sum(b**2) - np.sum((b - h * (A @ sdot)) ** 2))
+            ratio = (np.sum(cl.distance**2) - np.sum(cl_t.distance**2)) / pred if pred > 0 else 0.0
+            if h < 1.0 and ratio > GROW_RATIO:
+                H *= 2.0
+            mu = mu * DAMPING_FACTOR**-1 if mu > MIN_DAMPING else 0.0
+            fb, cl, res = trial, cl_t, res_t
+            if h == 1.0 and mu == 0.0 and decrease < DECREASE_TOL:
+                status, msg = Status.CONVERGED, "stationary: a full step no longer lowers the residual"
+                break
+        else:
+            H *= 0.5
+            mu = max(mu * DAMPING_FACTOR, MIN_DAMPING)
+            if H < MIN_H * dscale:
+                status, msg = Status.STALLED, "no step lowers the residual"
+                break
+    if check_derivatives:
+        derr = max(derr or 0.0, derivative_error(fb, cl, q, metric, scale))
+    return finish(fb, cl, status, msg, derr)
+
+
+def _nowhere(n: int) -> ClosestPoses:
+    nan = np.full(n, np.nan)
+    return ClosestPoses(np.full((n, 3), np.nan), nan, nan.copy(), np.full(n, -1), np.full(n, np.inf))

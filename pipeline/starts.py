@@ -1,0 +1,159 @@
+"""Initial four-bars for the evolution (SPEC §4, last point): generated, or a perturbed user start.
+
+**Generated start.** Per dyad: choose a moving pivot ``m`` in the coupler frame; its images
+``q_j(m)`` under the target poses are fitted by a circle in the least-squares sense (the algebraic fit
+``|w|² + D·w + E = 0``, linear in ``D, E``); the circle's centre is the ground pivot and its radius the
+link length. Such a dyad passes near ``q_j(m)`` at every target, so the four-bar made of two of them
+assembles near every target. The pivots are drawn by a seeded :class:`numpy.random.Generator`,
+uniformly in a disc about the coupler origin of radius ``PIVOT_RADIUS`` times the task scale;
+``CANDIDATES`` pivots are fitted at once and the two dyads are drawn among the better-fitting half
+(relative circle-fit error), so a start is both random and close to a four-bar motion.
+
+**Perturbed start.** Every shape parameter moves by ``fraction · size · u``, ``u`` uniform in
+``[−1, 1]`` and ``size`` the four-bar's largest link (lengths kept positive).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .fourbar import FourBar
+from .se2 import Array, apply
+
+#: Radius of the disc (about the coupler origin, coupler frame) the moving pivots are drawn from, as a
+#: fraction of the task scale.
+PIVOT_RADIUS = 0.75
+#: Pivots fitted per generated start.
+CANDIDATES = 32
+#: The dyads of a start are drawn from this best fraction of the candidates.
+BEST_FRACTION = 0.25
+#: Smallest coupler length (|a − b|) and ground length, and largest radius, as fractions of the
+#: task scale.
+MIN_LINK = 0.05
+MAX_RADIUS = 5.0
+#: Damped Gauss–Newton iterations refining each dyad's geometric circle fit (moving pivot included);
+#: 0 keeps the randomly chosen pivots as they are.
+REFINE_ITERATIONS = 10
+#: Initial (relative, Marquardt) damping of that refinement.
+REFINE_DAMPING = 1e-3
+#: Rounds of candidates drawn before giving up on generating a start.
+MAX_ATTEMPTS = 20
+#: Default relative perturbation of a user-given start.
+PERTURBATION = 0.1
+
+
+def fit_dyads(poses: ArrayLike, pivots: ArrayLike) -> tuple[Array, Array, Array]:
+    """Least-squares circles through the images of coupler-frame ``pivots (k, 2)`` under ``poses
+    (n, 3)``.
+
+    Returns ``centres (k, 2)``, ``radii (k,)`` and the RMS radial error ``(k,)`` of each fit (NaN
+    radius where the images are collinear or the fit has no real circle).
+    """
+    q = np.asarray(poses, dtype=float)
+    m = np.asarray(pivots, dtype=float)
+    w = apply(q[None, :, :], m[:, None, :])  # (k, n, 2) images
+    M = np.concatenate([w, np.ones(w.shape[:2] + (1,))], axis=-1)  # D·w + E = −|w|²
+    rhs = -(w**2).sum(-1)
+    MtM = np.swapaxes(M, -1, -2) @ M
+    Mtr = np.einsum("kni,kn->ki", M, rhs)
+    with np.errstate(all="ignore"):
+        coef = np.linalg.solve(MtM + 1e-300 * np.eye(3), Mtr[..., None])[..., 0]
+        centres = -0.5 * coef[:, :2]
+        r2 = (centres**2).sum(-1) - coef[:, 2]
+        radii = np.sqrt(np.where(r2 > 0, r2, np.nan))
+        err = np.sqrt(np.mean((np.linalg.norm(w - centres[:, None, :], axis=-1) - radii[:, None]) ** 2,
+                              axis=1))
+    return centres, radii, err
+
+
+def refine_dyads(poses: ArrayLike, pivots: ArrayLike, centres: ArrayLike, radii: ArrayLike,
+                 iterations: int = REFINE_ITERATIONS) -> tuple[Array, Array, Array, Array]:
+    """Damped Gauss–Newton on the geometric circle error of each dyad, batched over ``k`` dyads.
+
+    Minimises ``Σ_j (|q_j(m) − P| − ρ)²`` over the moving pivot ``m``, the ground pivot ``P`` and ``ρ``
+    (``pivots, centres (k, 2)``, ``radii (k,)``), from the given values. Returns the refined
+    ``pivots, centres, radii`` and the RMS radial error ``(k,)``.
+    """
+    q = np.asarray(poses, dtype=float)
+    x = np.concatenate([np.asarray(pivots, float), np.asarray(centres, float),
+                        np.asarray(radii, float)[:, None]], axis=1)  # (k, 5)
+    c, s_ = np.cos(q[:, 2]), np.sin(q[:, 2])
+    Rm = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)  # (n, 2, 2)
+
+    def residual(x: Array) -> tuple[Array, Array, Array]:
+        w = np.einsum("nij,kj->kni", Rm, x[:, :2]) + q[None, :, :2]
+        d = w - x[:, None, 2:4]
+        dist = np.linalg.norm(d, axis=-1)
+        return dist - x[:, 4:5], d, dist
+
+    with np.errstate(all="ignore"):
+        r, d, dist = residual(x)
+        cost = np.sum(r**2, axis=1)
+        lam = np.full(len(x), REFINE_DAMPING)
+        for _ in range(iterations):
+            u = d / dist[..., None]
+            J = np.concatenate([np.einsum("kni,nij->knj", u, Rm), -u, -np.ones(r.shape + (1,))], axis=-1)
+            JtJ = np.swapaxes(J, -1, -2) @ J
+            g = np.einsum("kni,kn->ki", J, r)
+            damp = lam[:, None, None] * (np.eye(5) * np.diagonal(JtJ, axis1=1, axis2=2)[:, None, :])
+            step = -np.linalg.solve(JtJ + damp + 1e-300 * np.eye(5), g[..., None])[..., 0]
+            xt = x + step
+            rt, dt, distt = residual(xt)
+            ct = np.sum(rt**2, axis=1)
+            better = np.isfinite(ct) & (ct < cost)
+            x = np.where(better[:, None], xt, x)
+            r, d, dist = (np.where(better[:, None], rt, r), np.where(better[:, None, None], dt, d),
+                          np.where(better[:, None], distt, dist))
+            cost = np.where(better, ct, cost)
+            lam = np.where(better, lam * 0.3, lam * 10.0)
+    return x[:, :2], x[:, 2:4], np.abs(x[:, 4]), np.sqrt(cost / max(len(q), 1))
+
+
+def generated_start(poses: ArrayLike, scale: float, rng: np.random.Generator) -> FourBar:
+    """A random four-bar that assembles near every target (module doc); ``poses (n, 3)``, ``scale``
+    the task's length scale."""
+    q = np.asarray(poses, dtype=float)
+    for _ in range(MAX_ATTEMPTS):
+        r = PIVOT_RADIUS * scale * np.sqrt(rng.uniform(size=CANDIDATES))
+        t = rng.uniform(0.0, 2.0 * np.pi, size=CANDIDATES)
+        piv = np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
+        centres, radii, err = fit_dyads(q, piv)
+        ok = np.isfinite(radii)
+        fitted = piv[ok], centres[ok], radii[ok], err[ok]
+        sets = [refine_dyads(q, *fitted[:3]), fitted] if REFINE_ITERATIONS else [fitted]
+        pools = [_ranked(*dy, scale) for dy in sets]
+        if len(pools[0]) == 0:
+            continue
+        i = rng.choice(pools[0][:max(1, int(np.ceil(BEST_FRACTION * len(pools[0]))))])
+        P, C, R = sets[0][0][i], sets[0][1][i], sets[0][2][i]
+        # the second dyad: distinct from the first; refined dyads gather at the best fits, so fall
+        # back to the merely fitted ones when every refined dyad is the first one
+        for (piv_k, cen_k, rad_k, _), pool in zip(sets, pools, strict=True):
+            apart = pool[(np.linalg.norm(piv_k[pool] - P, axis=1) >= MIN_LINK * scale)
+                         & (np.linalg.norm(cen_k[pool] - C, axis=1) >= MIN_LINK * scale)]
+            if len(apart):
+                j = rng.choice(apart[:max(1, int(np.ceil(BEST_FRACTION * len(apart))))])
+                return FourBar(ground=np.array([C, cen_k[j]]), coupler=np.array([P, piv_k[j]]),
+                               crank=R, follower=rad_k[j])
+    # pathological targets (all images collinear): a plain square-ish four-bar about the targets
+    c = q[:, :2].mean(axis=0)
+    return FourBar(ground=np.array([c - [scale, 0.0], c + [scale, 0.0]]),
+                   coupler=np.array([[-0.5 * scale, 0.0], [0.5 * scale, 0.0]]), crank=scale, follower=scale)
+
+
+def perturbed_start(fourbar: FourBar, rng: np.random.Generator, fraction: float = PERTURBATION
+                    ) -> FourBar:
+    """``fourbar`` with every shape parameter moved by up to ``fraction`` of its size (module doc)."""
+    s = fourbar.params + fraction * fourbar.size * rng.uniform(-1.0, 1.0, size=10)
+    s[[4, 9]] = np.abs(s[[4, 9]])
+    return FourBar.from_params(s)
+
+
+def _ranked(piv: Array, centres: Array, radii: Array, err: Array, scale: float) -> Array:
+    """Indices of the admissible dyads (finite, radius and pivot within bounds), best relative fit
+    first."""
+    ok = (np.isfinite(radii) & np.isfinite(err) & (radii > MIN_LINK * scale) & (radii < MAX_RADIUS * scale)
+          & (np.linalg.norm(piv, axis=1) < MAX_RADIUS * scale))
+    idx = np.nonzero(ok)[0]
+    return idx[np.argsort(err[idx] / radii[idx], kind="stable")]
