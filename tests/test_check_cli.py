@@ -1,0 +1,93 @@
+"""``fourbar check``: the JSON interface, the table, exit statuses and bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.fourbar import FourBar, configuration, loops
+from pipeline.task import builtin_task_path, read_document
+
+ROW_KEYS = {"pose", "distance", "position_error", "angle_error_deg", "crank_angle_deg", "sigma", "circuit",
+            "branch", "transmission_angle_deg"}
+
+
+def _crank_rocker() -> FourBar:
+    return FourBar(np.array([[0.0, 0.0], [3.0, 0.5]]), np.array([[0.2, 0.1], [2.4, 0.9]]), 1.0, 2.6)
+
+
+def _write_case(tmp_path, circuits: list[int], ordered: bool = True) -> tuple[str, str]:
+    fb = _crank_rocker()
+    lp = loops(fb)
+    poses = []
+    for k, u in zip(circuits, np.linspace(0.1, 0.8, len(circuits)), strict=True):
+        phi, sig = lp[k].crank(np.array([u]))
+        poses.append(configuration(fb, phi, sig).pose[0].tolist())
+    task = tmp_path / "task.json"
+    task.write_text(json.dumps({"name": "t", "poses": poses, "ordered": ordered}))
+    fbp = tmp_path / "fb.json"
+    fbp.write_text(json.dumps(fb.to_json()))
+    return str(task), str(fbp)
+
+
+def test_json_output_has_the_documented_keys_and_exit_0_without_defect(tmp_path, capsys):
+    task, fb = _write_case(tmp_path, [0, 0, 0, 0])
+    assert main(["check", task, "--fourbar", fb, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["grashof"] == "crank-rocker"
+    assert set(out["lengths"]) == {"ground", "crank", "coupler", "follower"}
+    assert out["defects"]["circuit"] is False and out["defects"]["branch"] is False
+    assert out["defects"]["order"] is False
+    assert set(out["folding"]) == {"C1", "C2", "C3"}
+    assert len(out["closest"]) == 4 and all(set(r) >= ROW_KEYS for r in out["closest"])
+    assert max(r["distance"] for r in out["closest"]) < 1e-8
+
+
+def test_circuit_defect_gives_exit_1_and_names_the_targets(tmp_path, capsys):
+    task, fb = _write_case(tmp_path, [0, 1, 0, 1])
+    assert main(["check", task, "--fourbar", fb, "--json"]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out["defects"]["circuit"] is True and out["defects"]["order"] is True
+    assert out["defects"]["targets_by_circuit"] == {"0": [0, 2], "1": [1, 3]}
+    assert [r["circuit"] for r in out["closest"]] == [0, 1, 0, 1]
+
+
+def test_table_and_builtin_task_name(tmp_path, capsys):
+    pub = read_document(builtin_task_path("hsieh2017-9"))["published_solution"]
+    fbp = tmp_path / "thesis.json"
+    fbp.write_text(json.dumps({k: pub[k] for k in ("ground", "coupler", "crank", "follower")}))
+    code = main(["check", "hsieh2017-9", "--fourbar", str(fbp)])
+    text = capsys.readouterr().out
+    assert code == 1  # the thesis' linkage puts targets 0 and 8 past the crank's dead points
+    assert "non-Grashof" in text and "branch YES" in text and "circuit no" in text
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["check", "no-such-task", "--fourbar", "x.json"], "task"),
+    (["check", "TASK", "--fourbar", "/nonexistent/fb.json"], "fourbar"),
+    (["check", "TASK", "--fourbar", "FB", "--mjcf", "m.xml"], "--mjcf"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, needle):
+    task, fb = _write_case(tmp_path, [0, 0, 0])
+    argv = [task if a == "TASK" else fb if a == "FB" else a for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
+
+
+def test_simulate_without_or_with_the_verifier(tmp_path, capsys):
+    task, fb = _write_case(tmp_path, [0, 0, 0])
+    try:
+        import pipeline.verify  # noqa: F401
+    except ImportError:
+        assert main(["check", task, "--fourbar", fb, "--simulate"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--simulate" in err[0]
+        return
+    code = main(["check", task, "--fourbar", fb, "--simulate", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert {"verdict", "verified", "reason"} <= set(out["simulation"])
+    assert code == (0 if out["simulation"]["verified"] else 1)
