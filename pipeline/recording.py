@@ -513,7 +513,8 @@ def write_motion(
 def analytic_trajectory(fb: FourBar, crank_angles: ArrayLike, sigma: float = 1.0, timestep: float = 1e-3,
                         first_step: int = 0) -> Trajectory:
     """The exact (kinematic) motion at crank angles ``(T,)`` on assembly sign ``sigma`` as a
-    :class:`Trajectory` in the body-frame convention of the module doc: step ``k`` at time
+    :class:`Trajectory` in the body-frame and joint conventions of :mod:`pipeline.mjcf` (coupler joint
+    = θ − φ, wrapped; follower joint = ψ, the angle of B0→B): step ``k`` at time
     ``(first_step + k) · timestep``, ``gap`` the closure residual ``| |B − B0| − ρ2 |`` of the analytic
     solution (rounding level). A test and benchmark input; MuJoCo's comes from :mod:`pipeline.simulate`.
     Raises :class:`InputError` where the four-bar does not assemble."""
@@ -524,7 +525,6 @@ def analytic_trajectory(fb: FourBar, crank_angles: ArrayLike, sigma: float = 1.0
         raise InputError("crank_angles", f"the four-bar does not assemble at crank angle {phi[k]!r}")
     A0, B0 = fb.ground[0], fb.ground[1]
     B0c = B0[0] + 1j * B0[1]
-    coupler_dir = np.angle(c.B - c.A)
     psi = np.angle(c.B - B0c)
     T = len(phi)
     zeros = np.zeros(T)
@@ -538,7 +538,7 @@ def analytic_trajectory(fb: FourBar, crank_angles: ArrayLike, sigma: float = 1.0
     return Trajectory(
         time=(first_step + np.arange(T)) * timestep,
         crank_angle=phi,
-        joint_angles=np.stack([phi, np.angle(np.exp(1j * (coupler_dir - phi))), psi], axis=1),
+        joint_angles=np.stack([phi, np.angle(np.exp(1j * (c.pose[:, 2] - phi))), psi], axis=1),
         coupler_pose=c.pose,
         gap=gap,
         body_pos=body_pos,
