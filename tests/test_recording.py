@@ -178,7 +178,8 @@ def _apply(tf, p):
     th = 2.0 * math.atan2(q["z"], q["w"])
     c, s = math.cos(th), math.sin(th)
     assert abs(q["x"]) < GEOM_TOL and abs(q["y"]) < GEOM_TOL
-    return np.array([c * p[0] - s * p[1] + tf["translation"]["x"], s * p[0] + c * p[1] + tf["translation"]["y"]])
+    t = tf["translation"]
+    return np.array([c * p[0] - s * p[1] + t["x"], s * p[0] + c * p[1] + t["y"]])
 
 
 def _check_frames(path, fb, tol):
