@@ -28,11 +28,12 @@ by ``close()``); any other value is the address of a running scheduler (``tcp://
 from __future__ import annotations
 
 import argparse
+import contextlib
 import multiprocessing
 import os
 import pickle
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -52,6 +53,10 @@ CONNECT_TIMEOUT_S = 10.0
 #: How local processes are started: a fork server is safe next to threads (a Dask client, a GUI).
 START_METHOD = "forkserver"
 DASK_HINT = "install with pip install -e '.[dask]'"
+#: Environment of worker processes: one BLAS thread each (the parallelism is across processes; the
+#: small least-squares systems of the evolution run many times slower on threads fighting over the
+#: cores). Dask's nanny sets the same by default. Variables the user set are left alone.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class WorkerLost(RuntimeError):
@@ -155,6 +160,18 @@ def _check_picklable(fn: Callable[[Any], Any]) -> None:
                         f"use a module-level function or functools.partial of one ({e})") from None
 
 
+@contextlib.contextmanager
+def _worker_environment() -> Iterator[None]:
+    """:data:`WORKER_ENV` in ``os.environ`` (where the user set nothing) while worker processes start."""
+    added = {k: v for k, v in WORKER_ENV.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
 class ProcessExecutor(_Base):
     """Local worker processes, one per core by default; the pool lives until :meth:`close`."""
 
@@ -168,7 +185,13 @@ class ProcessExecutor(_Base):
         self._pool: ProcessPoolExecutor | None = None
 
     def _new_pool(self, n: int) -> ProcessPoolExecutor:
-        return ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context(START_METHOD))
+        ctx = multiprocessing.get_context(START_METHOD)
+        with _worker_environment():
+            if START_METHOD == "forkserver":
+                from multiprocessing import forkserver
+
+                forkserver.ensure_running()  # the server (and every worker it forks) gets the environment
+            return ProcessPoolExecutor(max_workers=n, mp_context=ctx)
 
     def _shared_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
