@@ -350,7 +350,7 @@ def _simulate(fb: FourBar, task: Task, closest: Any, mjcf_path: str, log: _Log) 
     from . import verify
 
     log("simulating the driven crank in MuJoCo …")
-    v = verify.verify(fb, task, closest=closest, mjcf_path=mjcf_path)
+    v = verify.verify(fb, task, closest=closest, mjcf_path=mjcf_path, progress=log)
     sim = v.to_json()
     log(f"simulation: {sim.get('steps')} steps, max loop gap {sim.get('max_gap', float('nan')):.3g}, "
         f"verdict {sim.get('verdict')}")

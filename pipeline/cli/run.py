@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
-from typing import Any
+from typing import Any, TextIO
 
 from ..errors import InputError
 from ..executors import add_executor_arguments, executor_from_args
@@ -70,16 +71,17 @@ def task_path(arg: str | None) -> str:
 def run(args: argparse.Namespace) -> int:
     show = not args.quiet
 
-    def progress(line: str) -> None:
-        print(f"  {line}", file=sys.stderr, flush=True)
-
+    progress = ProgressDisplay(sys.stderr)
     task = load_task(task_path(args.task))  # bad input stops here, before anything is created
     check_options(args.out, args.starts, args.seed)
     penalty_settings(task, not args.no_penalties)
-    with executor_from_args(args) as executor:
-        outcome = execute(task, out=args.out, starts=args.starts, seed=args.seed,
-                          penalties=not args.no_penalties, executor=executor,
-                          progress=progress if show else None)
+    try:
+        with executor_from_args(args) as executor:
+            outcome = execute(task, out=args.out, starts=args.starts, seed=args.seed,
+                              penalties=not args.no_penalties, executor=executor,
+                              progress=progress if show else None)
+    finally:
+        progress.close()
     if args.json:
         from ..report import dumps
 
@@ -87,6 +89,36 @@ def run(args: argparse.Namespace) -> int:
     elif show:
         print("\n".join(summary(outcome.report, outcome.run_dir)))
     return outcome.exit_code
+
+
+class ProgressDisplay:
+    """Progress lines on a stream. On a terminal, a line with the same prefix (the text before its
+    first digit or ``:``) as the one before replaces it in place (``start 3/8 …``,
+    ``simulate: step 1500/2000``); elsewhere (a file, a pipe) every line is kept."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._prefix: str | None = None
+        self._open = False  # a terminal line not yet ended
+
+    def __call__(self, line: str) -> None:
+        if not self.tty:
+            self.stream.write(f"  {line}\n")
+        else:
+            prefix = re.match(r"[^\d:]*", line).group(0).strip() or None  # type: ignore[union-attr]
+            if self._open and prefix is not None and prefix == self._prefix:
+                self.stream.write(f"\r\033[K  {line}")
+            else:
+                self.stream.write(("\n" if self._open else "") + f"  {line}")
+            self._open, self._prefix = True, prefix
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self._open:
+            self.stream.write("\n")
+            self.stream.flush()
+        self._open = False
 
 
 def _num(x: Any, fmt: str = ".4g") -> str:
