@@ -205,16 +205,26 @@ def scan(path: str | Path) -> Contents:
         if opcode == 0 or opcode > max(Opcode):
             pos = resync(pos, f"unknown record type 0x{opcode:02x} (corrupt framing)")
             continue
+        if opcode == Opcode.CHUNK:
+            inner = _inner_chunk(data, pos)
+            if inner is not None and inner[1] != end:
+                # the record length disagrees with the chunk's own fields: trust those if the chunk
+                # then decodes and passes its CRC
+                if _take_chunk(c, inner[0], pos, keep_failure=False):
+                    c.problems.append(f"the chunk at byte {pos} has a corrupt record length; it was read "
+                                      "by its own size fields (CRC checked)")
+                    pos = inner[1]
+                    continue
+                pos = resync(pos, "a chunk whose length fields disagree (corrupt framing)")
+                continue
         if end > n:
-            pos = resync(pos, f"a {Opcode(opcode).name} record runs past the end of the file (truncated)")
+            pos = resync(pos, f"a {Opcode(opcode).name} record runs past the end of the file (truncated, "
+                         "or its length is corrupt)")
             continue
         try:
             rec, used = _read_record(opcode, data[pos + RECORD_HEADER:end])
         except READ_ERRORS as e:
             pos = resync(pos, f"an unreadable {Opcode(opcode).name} record ({type(e).__name__})")
-            continue
-        if opcode == Opcode.CHUNK and used != length:
-            pos = resync(pos, "a chunk whose length fields disagree (corrupt framing)")
             continue
         if isinstance(rec, Chunk):
             _take_chunk(c, rec, pos)
@@ -233,9 +243,8 @@ def scan(path: str | Path) -> Contents:
         elif isinstance(rec, DataEnd):
             c.data_end = True
             if rec.data_section_crc != 0 and zlib.crc32(data[:pos]) != rec.data_section_crc:
-                c.problems.append("the data section fails its CRC (damage in the data section"
-                                  + (")" if any(not ch.ok for ch in c.chunks) else
-                                     ", outside the chunks' contents, e.g. in a message index)"))
+                c.problems.append("the data section fails its CRC" + ("" if c.problems else
+                                  " (damage outside the chunks' contents, e.g. in a message index)"))
         elif isinstance(rec, Footer):
             c.footer = True
             start = rec.summary_start if 0 < rec.summary_start <= pos else pos
@@ -261,16 +270,39 @@ def scan(path: str | Path) -> Contents:
     return c
 
 
-def _take_chunk(c: Contents, chunk: Chunk, offset: int) -> None:
+def _inner_chunk(data: bytes, pos: int) -> tuple[Chunk, int] | None:
+    """The chunk at ``pos`` read by its own size fields (ignoring the record length), and the offset
+    where it ends; None if those fields do not fit in the file."""
+    head = pos + RECORD_HEADER
+    try:
+        comp_len = struct.unpack_from("<I", data, head + 28)[0]
+        data_len = struct.unpack_from("<Q", data, head + 32 + comp_len)[0]
+    except struct.error:
+        return None
+    end = head + 40 + comp_len + data_len
+    if comp_len > 64 or end > len(data):
+        return None
+    try:
+        chunk, used = _read_record(Opcode.CHUNK, data[head:end])
+    except READ_ERRORS:
+        return None
+    return chunk, head + used
+
+
+def _take_chunk(c: Contents, chunk: Chunk, offset: int, keep_failure: bool = True) -> bool:
+    """Decode a chunk into ``c``; a chunk that fails is recorded as lost (unless ``keep_failure`` is
+    False). Returns whether it decoded."""
     info = ChunkInfo(offset=offset, compression=chunk.compression, compressed=len(chunk.data),
                      uncompressed=chunk.uncompressed_size, start_ns=chunk.message_start_time,
                      end_ns=chunk.message_end_time, ok=False)
-    c.chunks.append(info)
     try:
         records = _decode_chunk(chunk)
     except READ_ERRORS as e:
         info.error = f"{type(e).__name__}: {e}"[:200]
-        return
+        if keep_failure:
+            c.chunks.append(info)
+        return False
+    c.chunks.append(info)
     info.ok = True
     for r in records:
         if isinstance(r, Schema):
@@ -280,6 +312,7 @@ def _take_chunk(c: Contents, chunk: Chunk, offset: int) -> None:
         elif isinstance(r, Message):
             info.messages += 1
             c.messages.append((r.channel_id, r.log_time, r.publish_time, r.sequence, r.data))
+    return True
 
 
 def _take_attachment(c: Contents, a: Attachment, body: bytes) -> None:
