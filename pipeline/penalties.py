@@ -1,17 +1,21 @@
 """Penalty rows for the evolution (SPEC §5, seed paper §5, eq. (4)–(5)).
 
 Every penalty is a smooth quantity ``C(s)`` of the ten shape parameters that must stay at or above a
-minimal permissible value δ. With an offset σ > 0, an activator ``α`` and a penalty ``w`` shaped like
-the seed paper's Figure 2,
+minimal permissible value δ. With an offset σ > 0, an activator ``α`` shaped like the seed paper's
+Figure 2,
 
     α(C) = 1 for C ≤ δ,   1 − smootherstep((C − δ)/σ) on [δ, δ + σ],   0 above δ + σ,
-    w(C) = gain · (δ + σ − C)  (positive wherever α > 0),
 
-each active quantity adds the row ``α(C) (∇_s C · ṡ − w(C)) = 0`` (eq. (5)) to the evolution's
-least-squares system, times ``scale · weight`` (``scale`` from the caller makes the rows comparable
-with the pose rows, which are in metric-distance units). With ``gain = 1`` a full Gauss–Newton step
-(h = 1) asks C to reach δ + σ, the edge of the active zone. Gradients are analytic (tested against
-finite differences); g and h depend on the pivots.
+each active quantity adds one row of the form of eq. (5), ``k α(C) (∇_s C · ṡ − w) = 0``, to the
+evolution's least-squares system. Rows. The row weight ``k = scale · weight / (|∇_s C| ℓ)`` (``ℓ``
+the four-bar's largest link) normalises the gradient, so a row reads
+``scale · weight · α · (n · ṡ − d) / ℓ`` with ``n = ∇C/|∇C|``: like a pose row, in metric-distance units
+(``scale`` from the caller converts lengths to them). The penalty ``w = |∇C| d`` is positive wherever
+``α > 0``: ``d = gain · (δ + σ − C)/|∇C|`` is the parameter distance, to first order, to the edge of the
+active zone (for the folding margins, which are squares, it is measured on ``√C``, whose gradient does
+not vanish where the four-bar folds). With ``gain = 1`` a full Gauss–Newton step (h = 1) asks C to
+leave the zone. Gradients are analytic (tested against finite differences); g and h depend on the
+pivots.
 
 The quantities (all dimensionless):
 
@@ -353,7 +357,11 @@ def penalty_value(C: Array, delta: Array, offset: Array, gain: float) -> Array:
 
 
 def _rows(C: Array, dC: Array, delta: Any, offset: Any, group: dict[str, Any], names: list[str],
-          weight: float) -> tuple[list[Array], list[Array], list[str]]:
+          weight: float, size: float, power: int = 1) -> tuple[list[Array], list[Array], list[str]]:
+    """The active rows of quantities ``C (m,)`` with gradients ``dC (m, 10)`` (module doc, "Rows").
+
+    ``power = 2``: C is a square (the folding margins); the distance to the target is measured on
+    ``√C``, whose gradient does not vanish at the zero set."""
     C = np.asarray(C, dtype=float)
     delta = np.broadcast_to(np.asarray(delta, dtype=float), C.shape)
     offset = np.broadcast_to(np.asarray(offset, dtype=float), C.shape)
@@ -361,10 +369,24 @@ def _rows(C: Array, dC: Array, delta: Any, offset: Any, group: dict[str, Any], n
     act = ok & (C < delta + offset)
     if not np.any(act):
         return [], [], []
-    a = activator(C[act], delta[act], offset[act])
-    w = penalty_value(C[act], delta[act], offset[act], group["gain"])
-    k = weight * group["weight"] * a
-    return [k[:, None] * dC[act]], [k * w], [n for n, on in zip(names, act, strict=True) if on]
+    C, dC, delta, offset = C[act], dC[act], delta[act], offset[act]
+    a = activator(C, delta, offset)
+    target = delta + offset
+    if power == 2:
+        r = np.sqrt(np.maximum(C, 0.0))
+        dr = dC / (2.0 * np.maximum(r, np.finfo(float).tiny))[:, None]
+        gap = np.sqrt(np.maximum(target, 0.0)) - r
+    else:
+        dr, gap = dC, target - C
+    norm = np.linalg.norm(dr, axis=1)
+    good = norm > 0
+    if not np.any(good):
+        return [], [], []
+    n = dr[good] / norm[good, None]
+    d = group["gain"] * gap[good] / norm[good]  # the parameter distance to the edge of the zone
+    k = weight * group["weight"] * a[good] / size
+    nm = [x for x, on in zip(names, act, strict=True) if on]
+    return [k[:, None] * n], [k * d], [x for x, g in zip(nm, good, strict=True) if g]
 
 
 def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySettings,
@@ -387,13 +409,15 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         bs.extend(parts[1])
         names.extend(parts[2])
 
+    size = fourbar.size
     phi = np.asarray(closest.crank_angle, dtype=float)
     fin = np.isfinite(phi)
     idx = np.nonzero(fin)[0]
     if settings.on("folding"):
         C, dC = folding_quantities(fourbar)
         g = gr["folding"]
-        add(_rows(C, dC, g["delta"], g["offset"], g, ["folding:C1", "folding:C2", "folding:C3"], scale))
+        add(_rows(C, dC, g["delta"], g["offset"], g, ["folding:C1", "folding:C2", "folding:C3"], scale,
+                   size, power=2))
     if settings.on("transmission") and len(idx):
         g = gr["transmission"]
         mu0, off = math.radians(g["min_deg"]), math.radians(g["offset_deg"])
@@ -403,11 +427,11 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         C = np.concatenate([c0 - cm, c0 + cm])
         dC = np.concatenate([-dcm, dcm])
         nm = [f"transmission:min[{j}]" for j in idx] + [f"transmission:max[{j}]" for j in idx]
-        add(_rows(C, dC, 0.0, width, g, nm, scale))
+        add(_rows(C, dC, 0.0, width, g, nm, scale, size))
     if settings.on("crank"):
         g = gr["crank"]
         K, dK = crank_quantities(fourbar)
-        add(_rows(K, dK, g["delta"], g["offset"], g, ["crank:K1", "crank:K2"], scale))
+        add(_rows(K, dK, g["delta"], g["offset"], g, ["crank:K1", "crank:K2"], scale, size))
     if settings.on("branch") and len(idx) and not crank_turns_fully(fourbar) and loops(fourbar):
         g = gr["branch"]
         circ = np.asarray(closest.circuit)[idx]
@@ -418,12 +442,12 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         q, dq = dead_point_quantity(fourbar, phi[sel])
         sgn = np.where(sig == 0, 1.0, ref * sig)
         add(_rows(sgn * q, sgn[:, None] * dq, g["delta"], g["offset"], g, [f"branch[{j}]" for j in sel],
-                  scale))
+                  scale, size))
     if settings.on("lengths"):
         g = gr["lengths"]
         C, dC, nm = length_quantities(fourbar, g["min"], g["max"])
         if len(C):
-            add(_rows(C, dC, 0.0, g["offset"], g, nm, scale))
+            add(_rows(C, dC, 0.0, g["offset"], g, nm, scale, size))
     if not As:
         return PenaltyRows.empty()
     return PenaltyRows(np.concatenate(As, axis=0), np.concatenate(bs), names)
