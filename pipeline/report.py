@@ -17,9 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from .closest import ClosestPoses
-from .se2 import angle_difference
-
 #: Version of the report layout (bumped when a key changes meaning).
 REPORT_SCHEMA = "fourbar.report/1"
 
@@ -37,24 +34,6 @@ REPORT_KEYS = ("schema", "version", "status", "exit_code", "reasons", "task", "f
 
 #: The keys of ``errors``.
 ERROR_KEYS = ("metric_rms", "position_rms", "position_max", "angle_rms_deg", "angle_max_deg")
-
-
-def pose_errors(targets: np.ndarray, closest: ClosestPoses) -> dict[str, float]:
-    """Errors of closest poses against ``targets (n, 3)``: the metric RMS (the evolution's objective),
-    the RMS and max position error of the coupler origin (length units), and the RMS and max angle
-    error in degrees. NaN where the four-bar does not assemble."""
-    q = np.asarray(targets, dtype=float).reshape(-1, 3)
-    p = np.asarray(closest.pose, dtype=float).reshape(-1, 3)
-    d = np.asarray(closest.distance, dtype=float)
-    pos = np.hypot(*(p[:, :2] - q[:, :2]).T)
-    ang = np.degrees(np.abs(angle_difference(p[:, 2], q[:, 2])))
-    return {
-        "metric_rms": float(np.sqrt(np.mean(d**2))),
-        "position_rms": float(np.sqrt(np.mean(pos**2))),
-        "position_max": float(np.max(pos)),
-        "angle_rms_deg": float(np.sqrt(np.mean(ang**2))),
-        "angle_max_deg": float(np.max(ang)),
-    }
 
 
 def to_jsonable(obj: Any) -> Any:

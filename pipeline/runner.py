@@ -33,7 +33,7 @@ from .errors import InputError
 from .executors import Executor
 from .fourbar import FourBar, grashof
 from .penalties import PenaltySettings
-from .report import assemble, pose_errors, write_json
+from .report import assemble, write_json
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -266,7 +266,7 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     closest = closest_poses(fb, task.poses, task.metric, warm_start=result.closest)
     assembled = bool(closest.assembled and fb.is_finite())
     analysis = circuits.analyse(fb, task, closest).to_json() if assembled else None
-    errors = pose_errors(task.poses, closest)
+    errors = synthesis.pose_errors(task.poses, closest).to_json()
     timings["analysis"] = time.perf_counter() - t
     write_json(path("fourbar"), fb.to_json())
 
@@ -326,11 +326,13 @@ def _synthesis_summary(result: Any, n_starts: int, seed: int, settings: PenaltyS
     candidates = getattr(result, "candidates", None) or []
     return {
         "status": str(result.status),
+        "feasible": bool(getattr(result, "feasible", True)),
         "starts": n_starts,
         "seed": seed,
         "penalties": settings.to_json(),
         "history": hist,
         "candidates": [_candidate(c) for c in candidates],
+        "timings": getattr(result, "timings", None),
     }
 
 
@@ -401,12 +403,14 @@ def _figures(tmp: str, task: Task, fb: FourBar, closest: Any, result: Any, verif
 
 def _published(task: Task) -> dict[str, Any] | None:
     """The published linkage of the task measured the same way (closest poses, same metric)."""
+    from .synthesis import pose_errors
+
     fb = task.published_solution
     if fb is None:
         return None
     cp = closest_poses(fb, task.poses, task.metric)
     out: dict[str, Any] = {"fourbar": fb.to_json(), "grashof": str(grashof(fb)),
-                           "errors": pose_errors(task.poses, cp) if cp.assembled else None}
+                           "errors": pose_errors(task.poses, cp).to_json() if cp.assembled else None}
     if cp.assembled:
         from . import circuits
 
