@@ -30,9 +30,12 @@ move further than ``H``. Choices made here where the paper is silent:
 * ``h`` is capped at 1 (the Gauss–Newton step; a longer step would overshoot the linearisation);
 * ``H`` is decreased to ``max_j δ_j`` once ``max_j δ_j < H`` (so a good configuration is not pushed away
   by an old, larger allowance);
-* safeguard: a step whose four-bar does not assemble, has a non-positive length, or raises the metric
-  residual is rejected and ``H`` halved (the closest poses are recomputed for the trial, so every step
-  costs one closest-pose call).
+* safeguard: a step whose four-bar does not assemble, has a non-positive length, or raises the merit
+  ``Σ_j dist²(q_j, p_j) + Σ (penalty right-hand sides)²`` is rejected and ``H`` halved (the closest
+  poses are recomputed for the trial, so every step costs one closest-pose call); after a rejection
+  the next direction is damped (Levenberg–Marquardt, see ``MIN_DAMPING``), since an ill-conditioned
+  Gauss–Newton direction can fail at any length; ``H`` is doubled again after a short step that
+  delivered the decrease the linearisation predicted (``GROW_RATIO``).
 
 Ends with a :class:`Status`, never an exception for numerical trouble.
 """
@@ -49,7 +52,7 @@ from numpy.typing import ArrayLike
 from .closest import ClosestPoses, closest_poses
 from .fourbar import FourBar, dyad_solve
 from .metric import Metric
-from .penalties import PenaltySettings, penalty_rows
+from .penalties import PenaltyRows, PenaltySettings, penalty_rows
 from .se2 import Array, to_affine
 
 #: Default iteration limit (one closest-pose computation per iteration).
@@ -57,8 +60,9 @@ MAX_ITERATIONS = 100
 #: Converged when the metric RMS falls below this fraction of the distance scale (an exact fit).
 RESIDUAL_TOL = 1e-13
 #: Converged when the full Gauss–Newton step is expected to move no closest pose further than this
-#: fraction of the distance scale (a stationary point of the least-squares problem).
-STEP_TOL = 1e-10
+#: fraction of the distance scale (a stationary point of the least-squares problem). That last step
+#: is still tried (and kept if it lowers the residual): for an exact fit it squares the residual.
+STEP_TOL = 1e-8
 #: Converged when an accepted full step lowers the RMS by less than this relative amount.
 DECREASE_TOL = 1e-10
 #: Initial allowance ``H`` as a fraction of the distance scale.
@@ -72,6 +76,8 @@ GROW_RATIO = 0.75
 #: ``DAMPING_FACTOR`` per rejection, divided by it per accepted step, and dropped below ``MIN_DAMPING``.
 MIN_DAMPING = 1e-4
 DAMPING_FACTOR = 10.0
+#: ``H`` is multiplied by this after a second rejection in a row (the first halves it).
+SHRINK = 0.1
 #: ``H`` is halved after a rejected step; below this fraction of the distance scale the run has stalled.
 MIN_H = 1e-12
 #: A four-bar larger than this multiple of the task scale has diverged (it runs off to a line).
@@ -232,6 +238,12 @@ def _rms(d: Array) -> float:
     return float(np.sqrt(np.mean(np.square(d)))) if len(d) else 0.0
 
 
+def _merit(cl: ClosestPoses, pen: PenaltyRows) -> float:
+    """What a step must not increase: the squared pose distances plus the squared right-hand sides
+    of the active penalty rows (the residual of the linear system at ``ṡ = 0``)."""
+    return float(np.sum(np.square(cl.distance)) + np.sum(np.square(pen.b)))
+
+
 def _valid(fb: FourBar, limit: float) -> bool:
     s = fb.params
     return bool(np.all(np.isfinite(s)) and fb.crank > 0 and fb.follower > 0 and fb.coupler_length > 0
@@ -285,33 +297,37 @@ def evolve(
         return finish(fb, cl, Status.DIVERGED, "the start does not assemble")
     derr = derivative_error(fb, cl, q, metric, scale) if check_derivatives else None
     res = _rms(cl.distance)
+    pen = penalty_rows(fb, cl, settings, dscale)
+    merit = _merit(cl, pen)
     H = initial_H * dscale
     mu = 0.0  # Levenberg–Marquardt damping of the safeguard (0: the plain Gauss–Newton flow)
+    rejected = False  # was the previous step rejected?
     status, msg = Status.ITERATION_LIMIT, f"stopped after {max_iterations} iterations"
     for it in range(max_iterations):
-        if res <= tolerance * dscale:
+        if res <= tolerance * dscale and not pen.names:
             status, msg = Status.CONVERGED, "the residual vanished"
             break
         A, b, _ = normal_rows(fb, cl.pose, q, metric)
-        pen = penalty_rows(fb, cl, settings, dscale)
         A_all = np.concatenate([A.reshape(-1, 10), pen.A])
         b_all = np.concatenate([b.reshape(-1), pen.b])
         if not (np.all(np.isfinite(A_all)) and np.all(np.isfinite(b_all))):
             status, msg = Status.DIVERGED, "the rows are not finite (a folding four-bar?)"
             break
+        A_solve, b_solve = A_all, b_all
         if mu > 0.0:
             col = np.sqrt(mu * np.maximum(np.sum(A_all**2, axis=0), np.finfo(float).tiny))
-            A_all = np.concatenate([A_all, np.diag(col)])
-            b_all = np.concatenate([b_all, np.zeros(10)])
-        sdot = np.linalg.lstsq(A_all, b_all, rcond=None)[0]
+            A_solve = np.concatenate([A_all, np.diag(col)])
+            b_solve = np.concatenate([b_all, np.zeros(10)])
+        sdot = np.linalg.lstsq(A_solve, b_solve, rcond=None)[0]
         delta = np.linalg.norm(A @ sdot, axis=1)
         max_delta = float(np.max(delta))
         if not np.isfinite(max_delta):
             status, msg = Status.DIVERGED, "the step is not finite"
             break
-        if max_delta <= STEP_TOL * dscale:
+        if max_delta == 0.0:
             status, msg = Status.CONVERGED, "stationary: the Gauss–Newton step vanished"
             break
+        last = max_delta <= STEP_TOL * dscale  # try this small step, then stop either way
         if max_delta < H:
             H = max_delta  # the paper's decrease of H
         h = min(1.0, H / max_delta)
@@ -319,30 +335,40 @@ def evolve(
         accepted = False
         if _valid(trial, limit):
             cl_t = closest_poses(trial, q, metric, warm_start=cl, global_search=global_search)
-            res_t = _rms(cl_t.distance)
-            accepted = cl_t.assembled and np.isfinite(res_t) and res_t <= res
+            if cl_t.assembled:
+                pen_t = penalty_rows(trial, cl_t, settings, dscale)
+                merit_t = _merit(cl_t, pen_t)
+                accepted = bool(np.isfinite(merit_t) and merit_t <= merit)
         rec = IterationRecord(iteration=it, residual=res, step=h if accepted else 0.0, H=H,
                               max_delta=max_delta, accepted=accepted, penalties=tuple(pen.names))
         history.append(rec)
         if progress is not None:
             progress(rec)
         if accepted:
-            decrease = (res - res_t) / res
-            pred = float(np.sum(b**2) - np.sum((b - h * (A @ sdot)) ** 2))
-            ratio = (np.sum(cl.distance**2) - np.sum(cl_t.distance**2)) / pred if pred > 0 else 0.0
-            if h < 1.0 and ratio > GROW_RATIO:
+            decrease = (merit - merit_t) / merit if merit > 0 else 0.0
+            pred = float(np.sum(b_all**2) - np.sum((b_all - h * (A_all @ sdot)) ** 2))
+            if h < 1.0 and pred > 0 and (merit - merit_t) > GROW_RATIO * pred:
                 H *= 2.0
-            mu = mu * DAMPING_FACTOR**-1 if mu > MIN_DAMPING else 0.0
-            fb, cl, res = trial, cl_t, res_t
+            mu = mu / DAMPING_FACTOR if mu > MIN_DAMPING else 0.0
+            fb, cl, pen, merit, res = trial, cl_t, pen_t, merit_t, _rms(cl_t.distance)
             if h == 1.0 and mu == 0.0 and decrease < DECREASE_TOL:
                 status, msg = Status.CONVERGED, "stationary: a full step no longer lowers the residual"
                 break
         else:
-            H *= 0.5
+            H *= SHRINK if rejected else 0.5
             mu = max(mu * DAMPING_FACTOR, MIN_DAMPING)
-            if H < MIN_H * dscale:
-                status, msg = Status.STALLED, "no step lowers the residual"
-                break
+        rejected = not accepted
+        if last:
+            status, msg = Status.CONVERGED, "stationary: the Gauss–Newton step is below the tolerance"
+            break
+        if not accepted and pen.names and H < STEP_TOL * dscale:
+            # the rows of eq. (5) are not the gradient of a merit function in the activator's
+            # transition zone, so near the balance of targets and penalties steps stop paying off
+            status, msg = Status.CONVERGED, "balanced against the penalties: no step longer than H pays"
+            break
+        if not accepted and H < MIN_H * dscale:
+            status, msg = Status.STALLED, "no step lowers the residual"
+            break
     if check_derivatives:
         derr = max(derr or 0.0, derivative_error(fb, cl, q, metric, scale))
     return finish(fb, cl, status, msg, derr)

@@ -1,0 +1,276 @@
+"""Multi-start synthesis of a four-bar for a task (SPEC §4; seed paper §3–5).
+
+:func:`synthesize` draws the starts (generated ones, :func:`pipeline.starts.generated_start`, or a
+user-given four-bar and perturbations of it), runs one evolution per start
+(:func:`pipeline.evolution.evolve`) through ``executor.map`` and ranks the results: those that
+:func:`pipeline.penalties.feasible` accepts first, then by metric RMS. Every start carries its own
+seed (a child of ``numpy.random.SeedSequence(seed)``), so the results do not depend on the executor.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .closest import ClosestPoses
+from .errors import InputError
+from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve
+from .executors import Executor, SerialExecutor
+from .fourbar import FourBar
+from .metric import Metric
+from .penalties import PenaltySettings, feasible
+from .se2 import Array, angle_difference
+from .starts import generated_start, perturbed_start
+from .task import Task
+
+#: Default number of starts and of distinct results kept.
+DEFAULT_STARTS = 8
+DEFAULT_KEEP = 3
+#: Two results are the same four-bar when their parameters (either dyad order) differ by less than
+#: this fraction of the task scale.
+DISTINCT_TOL = 1e-4
+#: Upper bound on the number of starts accepted.
+MAX_STARTS = 100_000
+
+
+@dataclass(frozen=True)
+class Errors:
+    """Errors of closest poses against the targets: ``metric_rms = √mean dist²`` (the evolution's
+    objective), the RMS and max distance between the coupler origins (length units) and the max
+    wrapped angle difference in degrees. Also readable as ``errors["metric_rms"]``."""
+
+    metric_rms: float
+    position_rms: float
+    position_max: float
+    angle_rms_deg: float
+    angle_max_deg: float
+
+    def __getitem__(self, key: str) -> float:
+        if key not in self.__dataclass_fields__:
+            raise KeyError(key)
+        return float(getattr(self, key))
+
+    def to_json(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def pose_errors(targets: ArrayLike, closest: ClosestPoses) -> Errors:
+    """:class:`Errors` of ``closest`` against ``targets (n, 3)`` (``inf``/NaN if not assembled)."""
+    q = np.asarray(targets, dtype=float).reshape(-1, 3)
+    p = np.asarray(closest.pose, dtype=float).reshape(-1, 3)
+    d = np.asarray(closest.distance, dtype=float)
+    pos = np.hypot(*(p[:, :2] - q[:, :2]).T)
+    ang = np.degrees(np.abs(angle_difference(p[:, 2], q[:, 2])))
+    return Errors(metric_rms=float(np.sqrt(np.mean(d**2))), position_rms=float(np.sqrt(np.mean(pos**2))),
+                  position_max=float(np.max(pos)), angle_rms_deg=float(np.sqrt(np.mean(ang**2))),
+                  angle_max_deg=float(np.max(ang)))
+
+
+@dataclass(frozen=True, eq=False)
+class Candidate:
+    """One evolved start: its result, errors, feasibility, and where it came from (``index`` of the
+    start, ``generated`` or not, the start four-bar) and how long it took (seconds)."""
+
+    index: int
+    start: FourBar
+    generated: bool
+    result: EvolutionResult
+    errors: Errors
+    feasible: bool
+    seconds: float
+
+    @property
+    def fourbar(self) -> FourBar:
+        return self.result.fourbar
+
+    @property
+    def closest(self) -> ClosestPoses:
+        return self.result.closest
+
+    @property
+    def status(self) -> Status:
+        return self.result.status
+
+    @property
+    def history(self) -> tuple[IterationRecord, ...]:
+        return self.result.history
+
+    def to_json(self) -> dict[str, Any]:
+        return {"start_index": self.index, "generated": self.generated, "start": self.start.to_json(),
+                "fourbar": self.fourbar.to_json(), "status": str(self.status),
+                "message": self.result.message, "iterations": self.result.iterations,
+                "errors": self.errors.to_json(), "feasible": self.feasible, "seconds": self.seconds,
+                "derivative_error": self.result.derivative_error}
+
+
+@dataclass(frozen=True, eq=False)
+class SynthesisResult:
+    """The best result (``fourbar``, ``closest``, ``errors``, ``status``, ``history`` are the best
+    candidate's), the best ``keep`` distinct ``candidates`` (best first), ``all`` the candidates of
+    every start in start order, and ``timings`` in seconds."""
+
+    fourbar: FourBar
+    closest: ClosestPoses
+    errors: Errors
+    status: Status
+    history: tuple[IterationRecord, ...]
+    feasible: bool
+    candidates: tuple[Candidate, ...]
+    all: tuple[Candidate, ...]
+    timings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def best(self) -> Candidate:
+        return self.candidates[0]
+
+    @property
+    def residuals(self) -> Array:
+        """The metric RMS of the best candidate at every iterate."""
+        return self.best.result.residuals
+
+    def to_json(self) -> dict[str, Any]:
+        return {"fourbar": self.fourbar.to_json(), "errors": self.errors.to_json(),
+                "status": str(self.status), "feasible": self.feasible,
+                "history": [asdict(r) for r in self.history],
+                "candidates": [c.to_json() for c in self.candidates], "starts": len(self.all),
+                "timings": self.timings}
+
+
+@dataclass(frozen=True, eq=False)
+class _Job:
+    """One start's work: everything it needs, picklable."""
+
+    index: int
+    start: Array
+    generated: bool
+    targets: Array
+    metric: Metric
+    settings: PenaltySettings
+    scale: float
+    ordered: bool
+    max_iterations: int
+    tolerance: float
+    check_derivatives: bool
+
+
+def _run_start(job: _Job) -> Candidate:
+    """Evolve one start (module level, so process and Dask executors can pickle it)."""
+    t = time.perf_counter()
+    start = FourBar.from_params(job.start)
+    res = evolve(start, job.targets, job.metric, penalties=job.settings, scale=job.scale,
+                 max_iterations=job.max_iterations, tolerance=job.tolerance,
+                 check_derivatives=job.check_derivatives)
+    errs = pose_errors(job.targets, res.closest)
+    ok = bool(res.closest.assembled and res.status != Status.DIVERGED
+              and feasible(res.fourbar, res.closest, job.settings, job.ordered))
+    return Candidate(index=job.index, start=start, generated=job.generated, result=res, errors=errs,
+                     feasible=ok, seconds=time.perf_counter() - t)
+
+
+def _same(a: FourBar, b: FourBar, tol: float) -> bool:
+    pa, pb = a.params, b.params
+    swapped = np.concatenate([pb[5:], pb[:5]])
+    return bool(np.max(np.abs(pa - pb)) < tol or np.max(np.abs(pa - swapped)) < tol)
+
+
+def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = None
+                ) -> list[tuple[FourBar, bool]]:
+    """The starts of a multi-start: ``(four-bar, generated)`` pairs, one seed each.
+
+    Without ``initial``, ``starts`` generated four-bars; with it, ``initial`` itself and
+    ``starts − 1`` perturbations of it (:func:`pipeline.starts.perturbed_start`).
+    """
+    seeds = np.random.SeedSequence(seed).spawn(starts)
+    out: list[tuple[FourBar, bool]] = []
+    for k, ss in enumerate(seeds):
+        rng = np.random.default_rng(ss)
+        if initial is None:
+            out.append((generated_start(task.poses, task.scale, rng), True))
+        elif k == 0:
+            out.append((initial, False))
+        else:
+            out.append((perturbed_start(initial, rng), False))
+    return out
+
+
+def synthesize(
+    task: Task,
+    *,
+    starts: int = DEFAULT_STARTS,
+    seed: int = 0,
+    initial: FourBar | None = None,
+    penalties: PenaltySettings | None = None,
+    executor: Executor | None = None,
+    max_iterations: int = MAX_ITERATIONS,
+    tolerance: float = RESIDUAL_TOL,
+    keep: int = DEFAULT_KEEP,
+    progress: Callable[[str], None] | None = None,
+    check_derivatives: bool = False,
+) -> SynthesisResult:
+    """Synthesize a four-bar for ``task`` by multi-start evolution (module doc).
+
+    ``starts`` evolutions (seeded by ``seed``) from generated four-bars, or from ``initial`` and its
+    perturbations; ``penalties`` default to the task's settings
+    (:meth:`PenaltySettings.from_json` of ``task.penalties``; :meth:`PenaltySettings.off` for none);
+    ``executor`` (default serial) runs the starts; ``max_iterations`` and ``tolerance`` go to
+    :func:`pipeline.evolution.evolve`; ``keep`` distinct results are returned as ``candidates``;
+    ``progress(line)`` gets one line per stage. Bad options raise :class:`InputError`.
+    """
+    _check_int(starts, "starts", 1, MAX_STARTS)
+    _check_int(seed, "seed", 0, None)
+    _check_int(max_iterations, "max_iterations", 1, None)
+    _check_int(keep, "keep", 1, None)
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float)) or not tolerance >= 0:
+        raise InputError("tolerance", "must be a number ≥ 0")
+    if initial is not None and not isinstance(initial, FourBar):
+        raise InputError("initial", "must be a FourBar (see pipeline.load_fourbar)")
+    settings = penalties if penalties is not None else PenaltySettings.from_json(task.penalties)
+    executor = executor if executor is not None else SerialExecutor()
+    t0 = time.perf_counter()
+    drawn = make_starts(task, starts, seed, initial)
+    t_starts = time.perf_counter() - t0
+    if progress is not None:
+        progress(f"{len(drawn)} starts drawn in {t_starts:.3f} s; evolving on {executor.name}")
+    jobs = [_Job(index=k, start=fb.params, generated=gen, targets=task.poses, metric=task.metric,
+                 settings=settings, scale=task.scale, ordered=task.ordered,
+                 max_iterations=max_iterations, tolerance=float(tolerance),
+                 check_derivatives=check_derivatives) for k, (fb, gen) in enumerate(drawn)]
+    t1 = time.perf_counter()
+    results: list[Candidate] = list(executor.map(_run_start, jobs))
+    t_evolve = time.perf_counter() - t1
+    ranked = sorted(results, key=_rank)
+    best: list[Candidate] = []
+    for c in ranked:
+        if len(best) >= keep:
+            break
+        if not any(_same(c.fourbar, b.fourbar, DISTINCT_TOL * task.scale) for b in best):
+            best.append(c)
+    top = best[0]
+    if progress is not None:
+        for c in results:
+            progress(f"start {c.index}: {c.status} after {c.result.iterations} iterations, metric RMS "
+                     f"{c.errors.metric_rms:.4g}{'' if c.feasible else ' (infeasible)'}, {c.seconds:.3f} s")
+        progress(f"best: start {top.index}, metric RMS {top.errors.metric_rms:.4g}, position RMS "
+                 f"{top.errors.position_rms:.4g}")
+    timings = {"starts": t_starts, "evolution": t_evolve, "total": time.perf_counter() - t0,
+               "per_start": [c.seconds for c in results],
+               "iterations": [c.result.iterations for c in results]}
+    return SynthesisResult(fourbar=top.fourbar, closest=top.closest, errors=top.errors, status=top.status,
+                           history=top.history, feasible=top.feasible, candidates=tuple(best),
+                           all=tuple(results), timings=timings)
+
+
+def _rank(c: Candidate) -> tuple[bool, bool, float]:
+    m = c.errors.metric_rms
+    return (not c.feasible, not np.isfinite(m), m if np.isfinite(m) else np.inf)
+
+
+def _check_int(v: Any, name: str, lo: int, hi: int | None) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo or (hi is not None and v > hi):
+        rng = f"an integer ≥ {lo}" + (f" and ≤ {hi}" if hi is not None else "")
+        raise InputError(name, f"must be {rng}, not {v!r}")
