@@ -7,7 +7,7 @@ Figure 2,
     α(C) = 1 for C ≤ δ,   1 − smootherstep((C − δ)/σ) on [δ, δ + σ],   0 above δ + σ,
 
 each active quantity adds one row of the form of eq. (5), ``k α(C) (∇_s C · ṡ − w) = 0``, to the
-evolution's least-squares system. Rows. The row weight ``k = scale · weight / (|∇_s C| ℓ)`` (``ℓ``
+evolution's least-squares system. The row weight ``k = scale · weight / (|∇_s C| ℓ)`` (``ℓ``
 the four-bar's largest link) normalises the gradient, so a row reads
 ``scale · weight · α · (n · ṡ − d) / ℓ`` with ``n = ∇C/|∇C|``: like a pose row, in metric-distance units
 (``scale`` from the caller converts lengths to them). The penalty ``w = |∇C| d`` is positive wherever
