@@ -34,6 +34,8 @@ from .trajectory import BODIES, Trajectory
 DEFAULT_STEPS = 2000
 #: A rocking crank stops where the folding distance is this fraction of the linkage size.
 DEAD_POINT_STOP = 2e-3
+#: A crank angle this far (rad) outside its interval still counts as in it (rounding at a dead point).
+INTERVAL_SLACK = 1e-6
 #: Fraction of each segment spent accelerating (and as much decelerating).
 RAMP_FRACTION = 0.15
 
@@ -79,53 +81,56 @@ def sweep_waypoints(fourbar: FourBar, crank_angle: float, *, stop: float = DEAD_
 def crank_stops(fourbar: FourBar, crank_angle: float, *, stop: float = DEAD_POINT_STOP
                 ) -> tuple[float, float, float] | None:
     """``(φ_lo, φ_hi, φ0)`` for a rocking crank: the stop angles short of the dead points of the
-    crank interval holding φ0, unwrapped around φ0. ``None`` if the crank turns fully or φ0 is not
-    in any interval."""
+    crank interval holding φ0 (within ``INTERVAL_SLACK``), unwrapped around φ0. ``None`` if the crank
+    turns fully or φ0 is in no interval."""
     lp = loops(fourbar)
     gamma, c_lo, c_hi = crank_interval_cosines(fourbar)
     g, r1 = fourbar.ground_length, fourbar.crank
     h, r2 = fourbar.coupler_length, fourbar.follower
     dist = stop * fourbar.size
-    for lo_ in lp:
-        if lo_.kind != "rock":
-            return None
-        off = math.remainder(crank_angle - lo_.start, 2.0 * math.pi)
-        if abs(off) > lo_.half + 1e-9:
-            continue
-        mid = crank_angle - off
-        # the dead points are where e = h + r2 (extended) or e = |h − r2| (folded); the folding
-        # distance falls to `dist` at e = h + r2 − dist, or e = |h − r2| + dist
-        ends = []
-        for sgn in (-1.0, 1.0):
-            edge = mid + sgn * lo_.half  # the dead point
-            e_dead = math.sqrt(max(g * g + r1 * r1 - 2 * g * r1 * math.cos(edge - gamma), 0.0))
-            e_stop = e_dead - dist if abs(e_dead - (h + r2)) < abs(e_dead - abs(h - r2)) else e_dead + dist
-            c = (g * g + r1 * r1 - e_stop * e_stop) / (2 * g * r1)
-            c = min(max(c, -1.0), 1.0)
-            # the crank angle nearest the dead point, inside the interval, with cos(φ − γ) = c
-            base = math.acos(c)
-            cands = [gamma + base, gamma - base]
-            cands = [mid + math.remainder(x - mid, 2.0 * math.pi) for x in cands]
-            inside = [x for x in cands if abs(x - mid) <= lo_.half + 1e-12]
-            x = min(inside or cands, key=lambda v: abs(v - edge))
-            # never past the midpoint (a very short interval)
-            ends.append(x if sgn * (x - mid) > 0 else mid)
-        return ends[0], ends[1], crank_angle
-    return None
+    if not lp or lp[0].kind != "rock":
+        return None
+    # the interval holding φ0, or the nearest one (a closest pose may sit a rounding error past a
+    # dead point)
+    lo_ = min(lp, key=lambda x: abs(math.remainder(crank_angle - x.start, 2.0 * math.pi)) - x.half)
+    off = math.remainder(crank_angle - lo_.start, 2.0 * math.pi)
+    if abs(off) > lo_.half + INTERVAL_SLACK:
+        return None
+    mid = crank_angle - off
+    # the dead points are where e = h + r2 (extended) or e = |h − r2| (folded); the folding
+    # distance falls to `dist` at e = h + r2 − dist, or e = |h − r2| + dist
+    ends = []
+    for sgn in (-1.0, 1.0):
+        edge = mid + sgn * lo_.half  # the dead point
+        e_dead = math.sqrt(max(g * g + r1 * r1 - 2 * g * r1 * math.cos(edge - gamma), 0.0))
+        e_stop = e_dead - dist if abs(e_dead - (h + r2)) < abs(e_dead - abs(h - r2)) else e_dead + dist
+        c = (g * g + r1 * r1 - e_stop * e_stop) / (2 * g * r1)
+        c = min(max(c, -1.0), 1.0)
+        # the crank angle nearest the dead point, inside the interval, with cos(φ − γ) = c
+        base = math.acos(c)
+        cands = [gamma + base, gamma - base]
+        cands = [mid + math.remainder(x - mid, 2.0 * math.pi) for x in cands]
+        inside = [x for x in cands if abs(x - mid) <= lo_.half + 1e-12]
+        x = min(inside or cands, key=lambda v: abs(v - edge))
+        # never past the midpoint (a very short interval)
+        ends.append(x if sgn * (x - mid) > 0 else mid)
+    return ends[0], ends[1], crank_angle
 
 
-def command(waypoints: Array, steps: int, timestep: float) -> tuple[Array, Array]:
+def command(waypoints: Array, steps: int, timestep: float, dwell: float = 0.0) -> tuple[Array, Array]:
     """The crank command at every step: ``(time (steps + 1,), angle (steps + 1,))``.
 
     Each segment between waypoints gets a number of steps proportional to its angle and the smooth
-    trapezoidal profile of :func:`_profile`.
+    trapezoidal profile of :func:`_profile`; the last ``dwell`` fraction of the steps holds the final
+    angle (so the crank's lag behind the command settles).
     """
     seg = np.abs(np.diff(waypoints))
     t = np.arange(steps + 1) * timestep
     total = float(seg.sum())
     if total <= 0.0 or steps <= 0:
         return t, np.full(steps + 1, float(waypoints[0]) if len(waypoints) else 0.0)
-    bounds = np.concatenate([[0.0], np.cumsum(seg) / total]) * steps * timestep
+    moving = (1.0 - min(max(dwell, 0.0), 0.9)) * steps * timestep
+    bounds = np.concatenate([[0.0], np.cumsum(seg) / total]) * moving
     angle = np.full(steps + 1, float(waypoints[-1]))
     for k in range(len(seg)):
         t0, t1 = bounds[k], bounds[k + 1]
@@ -157,6 +162,7 @@ def simulate(
     xml: str | None = None,
     stop: float = DEAD_POINT_STOP,
     waypoints: ArrayLike | None = None,
+    dwell: float = 0.0,
     progress: Callable[[str], None] | None = None,
 ) -> Trajectory:
     """Drive the crank of ``fourbar`` through its range, starting assembled at ``(crank_angle, sigma)``.
@@ -164,7 +170,8 @@ def simulate(
     ``xml``: the model text (default :func:`pipeline.mjcf.build_mjcf` of the same assembly). Records
     ``steps + 1`` rows (the start, then after every step): see :class:`Trajectory`. The crank angle
     is unwrapped (continuous). ``waypoints (k,)`` replaces the sweep of :func:`sweep_waypoints` (its
-    first entry should be ``crank_angle``). ``info`` holds the waypoints, the commanded angles
+    first entry should be ``crank_angle``); the last ``dwell`` fraction of the steps holds the last
+    waypoint. ``info`` holds the waypoints, the commanded angles
     ``command (T,)``, the crank lag and the sweep kind.
     """
     if xml is None:
@@ -177,7 +184,7 @@ def simulate(
     waypoints = np.asarray(waypoints, dtype=float)
     if len(waypoints) == 0:
         waypoints = np.array([crank_angle, crank_angle])
-    t_cmd, theta_cmd = command(waypoints, steps, dt)
+    t_cmd, theta_cmd = command(waypoints, steps, dt, dwell)
 
     mujoco.mj_resetDataKeyframe(model, data, model.key(START).id)
     drive = model.equality(DRIVE).data  # view of eq_data: polycoef, a model field (pitfall P6)
