@@ -105,6 +105,39 @@ def dumps(obj: Any) -> bytes:
     return json.dumps(obj, separators=_JSON_SEPARATORS, allow_nan=False).encode()
 
 
+def step_payloads(step: int, ns: int, time: float, crank_angle: float, joint_angles: Sequence[float],
+                  coupler_pose: Sequence[float], gap: float, body_pos: Sequence[Sequence[float]],
+                  body_quat_xyzw: Sequence[Sequence[float]]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``/tf`` and ``/fourbar/state`` messages of one step as dicts (the reference form;
+    :meth:`Recorder.log_step` writes the same bytes as :func:`dumps` of these, from templates)."""
+    ts = stamp(ns)
+    tfs = [{"timestamp": ts, "parent_frame_id": WORLD_FRAME, "child_frame_id": body,
+            "translation": {"x": p[0], "y": p[1], "z": p[2]},
+            "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
+           for body, p, q in zip(BODIES, body_pos, body_quat_xyzw, strict=True)]
+    state = {"timestamp": ts, "step": int(step), "time": time, "crank_angle": crank_angle,
+             "joint_angles": dict(zip(JOINTS, joint_angles, strict=True)),
+             "coupler_pose": {"x": coupler_pose[0], "y": coupler_pose[1], "theta": coupler_pose[2]},
+             "gap": gap}
+    return {"transforms": tfs}, state
+
+
+def _template(payload: dict[str, Any]) -> str:
+    """A %-format template of :func:`dumps` of ``payload``: ints become ``%d``, floats ``%r`` (the
+    shortest round-trip repr, exactly what :mod:`json` writes for a finite float)."""
+    def walk(o: Any) -> Any:
+        if isinstance(o, dict):
+            return {k: walk(v) for k, v in o.items()}
+        if isinstance(o, list):
+            return [walk(v) for v in o]
+        if isinstance(o, bool) or not isinstance(o, (int, float)):
+            return o
+        return "\0d" if isinstance(o, int) else "\0r"
+
+    text = json.dumps(walk(payload), separators=_JSON_SEPARATORS).replace("%", "%%")
+    return text.replace('"\\u0000d"', "%d").replace('"\\u0000r"', "%r")
+
+
 @cache
 def schema_bytes(name: str) -> bytes:
     """The JSON Schema of ``name`` (e.g. ``"foxglove.SceneUpdate"``) as shipped, in bytes."""
@@ -256,6 +289,10 @@ class RecordingSummary:
         return self.steps == self.steps_given and not self.stopped
 
 
+_TF_TEMPLATE, _STATE_TEMPLATE = (_template(p) for p in step_payloads(
+    0, 0, 0.0, 0.0, [0.0] * 3, [0.0] * 3, 0.0, [[0.0] * 3] * 3, [[0.0] * 4] * 3))
+
+
 class Recorder:
     """Context manager writing one MCAP file; ``__exit__`` always finishes and closes it.
 
@@ -350,19 +387,22 @@ class Recorder:
         ``body_pos (3, 3)`` and ``body_quat_xyzw (3, 4)`` (Foxglove order x, y, z, w) in
         :data:`~pipeline.trajectory.BODIES` order. Plain Python floats are fastest.
         """
-        ts = stamp(ns)
-        tfs = [{"timestamp": ts, "parent_frame_id": WORLD_FRAME, "child_frame_id": body,
-                "translation": {"x": p[0], "y": p[1], "z": p[2]},
-                "rotation": {"x": q[0], "y": q[1], "z": q[2], "w": q[3]}}
-               for body, p, q in zip(BODIES, body_pos, body_quat_xyzw, strict=True)]
         seq = (step + 1) & 0xFFFFFFFF  # uint32, non-zero and increasing per channel
-        self._log(TOPIC_TF, ns, {"transforms": tfs}, seq)
-        self._log(TOPIC_STATE, ns, {
-            "timestamp": ts, "step": int(step), "time": time, "crank_angle": crank_angle,
-            "joint_angles": dict(zip(JOINTS, joint_angles, strict=True)),
-            "coupler_pose": {"x": coupler_pose[0], "y": coupler_pose[1], "theta": coupler_pose[2]},
-            "gap": gap,
-        }, seq)
+        sec, nsec = divmod(int(ns), 1_000_000_000)
+        tf_vals = [float(v) for p, q in zip(body_pos, body_quat_xyzw, strict=True) for v in (*p, *q)]
+        st_vals = [float(time), float(crank_angle), *map(float, joint_angles), *map(float, coupler_pose),
+                   float(gap)]
+        if len(tf_vals) != 3 * 7 or len(st_vals) != 9:
+            raise InputError("log_step", "needs 3 body positions (x, y, z), 3 quaternions (x, y, z, w), "
+                             "3 joint angles and a pose (x, y, θ)")
+        if not all(map(math.isfinite, tf_vals)) or not all(map(math.isfinite, st_vals)):
+            raise InputError("log_step", f"step {step} has a non-finite value (JSON has no NaN)")
+        w = self.writer
+        w.add_message(self._channels[TOPIC_TF], log_time=ns, publish_time=ns, sequence=seq,
+                      data=(_TF_TEMPLATE % (sec, nsec, *tf_vals[0:7], sec, nsec, *tf_vals[7:14], sec, nsec,
+                                            *tf_vals[14:21])).encode())
+        w.add_message(self._channels[TOPIC_STATE], log_time=ns, publish_time=ns, sequence=seq,
+                      data=(_STATE_TEMPLATE % (sec, nsec, int(step), *st_vals)).encode())
         self.steps += 1
         if self.steps % self.flush_every == 0:
             self.writer.flush()

@@ -22,7 +22,9 @@ from pipeline.recording import (
     TOPIC_TF,
     Recorder,
     analytic_trajectory,
+    dumps,
     load_schema,
+    step_payloads,
     write_motion,
 )
 from pipeline.trajectory import BODIES, JOINTS, Trajectory
@@ -279,3 +281,27 @@ def test_closest_needs_one_pose_per_target(tmp_path):
     tg, cl = targets_and_closest()
     with pytest.raises(InputError, match="one pose per target"):
         write_motion(tmp_path / "x.mcap", motion(10), fourbar=FB, targets=tg, closest=cl[:2])
+
+
+def test_step_templates_write_exactly_the_json_of_the_reference_dicts(tmp_path):
+    rng = np.random.default_rng(5)
+    vals = [-0.0, 0.0, 1.0, -1e-300, 5e-324, 1.7976931348623157e308, 0.1 + 0.2, -123456.789, 1e16, 2.5e-7]
+    path = tmp_path / "t.mcap"
+    rows = []
+    with Recorder(path) as rec:
+        for k in range(20):
+            v = rng.choice(vals, size=26).tolist()
+            args = (k, 10**9 * k + 7, v[0], v[1], v[2:5], v[5:8], abs(v[8]),
+                    [v[9:12], v[12:15], v[15:18]], [v[18:22], v[22:26], [0.0, 0.0, 0.0, 1.0]])
+            rec.log_step(*args)
+            rows.append(args)
+        with pytest.raises(InputError, match="non-finite"):
+            rec.log_step(20, 0, 0.0, float("nan"), [0.0] * 3, [0.0] * 3, 0.0, [[0.0] * 3] * 3,
+                         [[0.0] * 4] * 3)
+    with open(path, "rb") as f:
+        got = [(c.topic, m.data) for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    want = []
+    for args in rows:
+        tf, st = step_payloads(*args)
+        want += [(TOPIC_TF, dumps(tf)), (TOPIC_STATE, dumps(st))]
+    assert got == want
