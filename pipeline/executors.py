@@ -293,12 +293,18 @@ class DaskExecutor(_Base):
         self._requested = workers or os.cpu_count() or 1
         self._client: Any = None
         self._cluster: Any = None
+        #: Worker addresses the work is restricted to (``None``: any worker), e.g. to time one worker.
+        self.restrict: list[str] | None = None
 
     @property
     def workers(self) -> int:  # type: ignore[override]
         if self._client is None:
             return self._requested
         return max(1, sum(w.get("nthreads", 1) for w in self._client.scheduler_info()["workers"].values()))
+
+    def worker_addresses(self) -> list[str]:
+        """The addresses of the cluster's workers (sorted)."""
+        return sorted(self.client.scheduler_info()["workers"])
 
     @property
     def client(self) -> Any:
@@ -340,7 +346,7 @@ class DaskExecutor(_Base):
         if not items:
             return []
         client = self.client
-        futures = client.map(fn, items, pure=False, retries=self.retries)
+        futures = client.map(fn, items, pure=False, retries=self.retries, workers=self.restrict)
         index = {f.key: i for i, f in enumerate(futures)}
         results: dict[int, Outcome] = {}
         for f in as_completed(futures):
@@ -357,7 +363,7 @@ class DaskExecutor(_Base):
         # The scheduler blames every task a dead worker held, the innocent ones queued behind the culprit
         # too: give each lost item one more try on its own, so only an item that kills its worker fails.
         for i in [i for i in sorted(results) if isinstance(results[i].exception, WorkerLost)]:
-            f = client.submit(fn, items[i], pure=False, retries=self.retries)
+            f = client.submit(fn, items[i], pure=False, retries=self.retries, workers=self.restrict)
             try:
                 o = Outcome(value=f.result(), attempts=results[i].attempts + 1)
             except Exception as e:  # noqa: BLE001 - recorded in the outcome

@@ -62,6 +62,13 @@ def tasks(tmp_path):
     return [good[0], str(bad), good[1], write_task(tmp_path, "boom", 5), good[2], good[3]]
 
 
+@pytest.fixture(scope="module")
+def dask2():
+    pytest.importorskip("distributed", reason="the dask extra is not installed")
+    with DaskExecutor("local", workers=2) as ex:
+        yield ex
+
+
 def key(rows):
     return [(r.task, r.status, r.exit_code, r.metric_rms, r.defects, r.verdict) for r in rows]
 
@@ -82,27 +89,24 @@ def test_a_batch_records_every_task_and_goes_on_after_failures(tasks, tmp_path):
     assert all(os.path.isdir(r.run_dir) for r in res.rows if r.status in ("verified", "defect"))
 
 
-def test_processes_and_dask_give_the_serial_rows(tasks, tmp_path):
-    pytest.importorskip("distributed")
+def test_processes_and_dask_give_the_serial_rows(tasks, tmp_path, dask2):
     serial = run_batch(tasks, out=str(tmp_path / "s"), executor=SerialExecutor(), execute=fake_execute)
     with ProcessExecutor(workers=2) as ex:
         procs = run_batch(tasks, out=str(tmp_path / "p"), executor=ex, execute=fake_execute)
-    with DaskExecutor("local", workers=2, processes=False) as ex:
-        dask = run_batch(tasks, out=str(tmp_path / "d"), executor=ex, execute=fake_execute)
+    dask = run_batch(tasks, out=str(tmp_path / "d"), executor=dask2, execute=fake_execute)
     assert key(procs.rows) == key(serial.rows) == key(dask.rows)
 
 
 @pytest.mark.parametrize("which", ["processes", "dask"])
-def test_a_worker_killed_mid_batch_loses_no_task(which, tasks, tmp_path):
-    if which == "dask":
-        pytest.importorskip("distributed")
+def test_a_worker_killed_mid_batch_loses_no_task(which, tasks, tmp_path, request):
     victim = write_task(tmp_path, "victim", 9)
     marker = str(tmp_path / f"killed-{which}")
     batch = tasks[:3] + [victim] + tasks[3:]
-    ex = ProcessExecutor(workers=2) if which == "processes" else DaskExecutor("local", workers=2)
-    with ex:
-        res = run_batch(batch, out=str(tmp_path / which), executor=ex,
-                        execute=functools.partial(fake_execute, kill_marker=marker))
+    ex = ProcessExecutor(workers=2) if which == "processes" else request.getfixturevalue("dask2")
+    res = run_batch(batch, out=str(tmp_path / which), executor=ex,
+                    execute=functools.partial(fake_execute, kill_marker=marker))
+    if which == "processes":
+        ex.close()
     assert os.path.exists(marker)  # a worker really died mid-batch
     assert [r.task for r in res.rows] == batch
     assert res.rows[3].status == "verified"  # its task was retried on a fresh worker

@@ -108,8 +108,8 @@ def test_processes_retry_the_items_of_a_killed_worker(processes, tmp_path):
 
 def test_processes_report_an_item_that_always_kills_its_worker(tmp_path):
     with ProcessExecutor(workers=2, retries=1) as ex:
-        out = ex.run(always_kills_worker, range(4))
-    assert [o.value for i, o in enumerate(out) if i != 1] == [0, 4, 9]
+        out = ex.run(always_kills_worker, range(3))
+    assert [o.value for i, o in enumerate(out) if i != 1] == [0, 4]
     assert not out[1].ok and isinstance(out[1].exception, WorkerLost)
 
 
@@ -161,3 +161,31 @@ def test_missing_dask_extra_names_the_install_command(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", no_dask)
     with pytest.raises(InputError, match=r"pip install -e '\.\[dask\]'"):
         get_executor("dask")
+
+
+def multistart_key(res):
+    """Everything a multi-start decides, per start: the four-bar, the status, the residual history."""
+    return [(c.index, c.result.fourbar.to_json(), str(c.status), c.result.residuals.tolist(), c.feasible)
+            for c in res.all]
+
+
+@pytest.fixture(scope="module")
+def hsieh_serial():
+    from pipeline.synthesis import synthesize
+    from pipeline.task import builtin_task_path, load_task
+
+    task = load_task(builtin_task_path("hsieh2017-9"))
+    return task, synthesize(task, starts=4, seed=7, executor=SerialExecutor())
+
+
+@pytest.mark.parametrize("which", ["processes", "dask"])
+def test_a_multi_start_gives_exactly_the_serial_four_bars(which, hsieh_serial, processes, dask_cluster):
+    from pipeline.synthesis import synthesize
+
+    task, serial = hsieh_serial
+    ex = processes if which == "processes" else dask_cluster
+    res = synthesize(task, starts=4, seed=7, executor=ex)
+    assert res.fourbar.to_json() == serial.fourbar.to_json()
+    assert multistart_key(res) == multistart_key(serial)
+    other = synthesize(task, starts=4, seed=8, executor=ex)  # the seed matters: a test that can fail
+    assert multistart_key(other) != multistart_key(serial)

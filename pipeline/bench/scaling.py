@@ -10,9 +10,10 @@
   poses (warm-started).
 * **Workers.** The multi-start of :func:`pipeline.synthesize` on the built-in Hsieh task, with local
   processes and with a Dask ``LocalCluster``, on 1 and on 2 workers (``ratio`` = time on 1 worker /
-  time on 2: the speed-up). Pools and clusters are started and warmed before the clock runs; the
-  serial time is given for reference. On a 2-core machine shared with other work the speed-up is at
-  most 2 and noisy: it is reported as measured.
+  time on 2: the speed-up). Pools and clusters are started and warmed before the clock runs (the
+  Dask 1-worker time restricts the work to one worker of a 2-worker cluster); the serial time is given
+  for reference, and each line says whether the four-bar found is exactly the serial one. On a 2-core
+  machine shared with other work the speed-up is at most 2 and noisy: it is reported as measured.
 """
 
 from __future__ import annotations
@@ -161,24 +162,31 @@ def worker_lines(quick: bool, progress: Progress) -> list[BenchLine]:
     rms = e["metric_rms"] if isinstance(e, dict) else e.metric_rms
     lines = [BenchLine(f"multi-start ({starts} starts): serial", "s", t_serial,
                        note=f"best metric RMS {rms:.4g}")]
-    makers: dict[str, Callable[[int], Any]] = {"processes": lambda w: ProcessExecutor(workers=w)}
+    def timed(ex: Any, w: int) -> tuple[float, bool]:
+        runs = [_multistart(task, ex, starts) for _ in range(reps)]
+        if progress:
+            progress(f"multi-start {ex.name}, {w} worker(s): {min(r[0] for r in runs):.2f} s")
+        return min(r[0] for r in runs), all(r[1].fourbar.to_json() == ref.fourbar.to_json() for r in runs)
+
+    results: dict[str, dict[int, tuple[float, bool]]] = {}
+    for w in (1, 2):
+        with ProcessExecutor(workers=w) as ex:
+            ex.map(_warm, range(2 * w))
+            results.setdefault("processes", {})[w] = timed(ex, w)
     try:
         import distributed  # noqa: F401
-
-        makers["dask LocalCluster"] = lambda w: DaskExecutor("local", workers=w)
     except ImportError:
         lines.append(BenchLine("multi-start: dask", "s", float("nan"), note="dask extra not installed"))
-    for name, make in makers.items():
-        t = {}
-        same = True
-        for w in (1, 2):
-            with make(w) as ex:
-                ex.map(_warm, range(2 * w))
-                runs = [_multistart(task, ex, starts) for _ in range(reps)]
-            t[w] = min(r[0] for r in runs)
-            same &= all(r[1].fourbar.to_json() == ref.fourbar.to_json() for r in runs)
-            if progress:
-                progress(f"multi-start {name}, {w} worker(s): {t[w]:.2f} s")
+    else:  # one cluster of 2 workers; the 1-worker time restricts the work to one of them
+        with DaskExecutor("local", workers=2) as ex:
+            ex.map(_warm, range(4))
+            ex.restrict = ex.worker_addresses()[:1]
+            one = timed(ex, 1)
+            ex.restrict = None
+            results["dask LocalCluster"] = {1: one, 2: timed(ex, 2)}
+    for name, r in results.items():
+        t = {w: r[w][0] for w in r}
+        same = r[1][1] and r[2][1]
         lines.append(BenchLine(f"multi-start ({starts} starts): {name}, 2 workers", "s", t[2], t[1],
                                "1 worker", note=("same four-bar as serial" if same
                                                  else "DIFFERENT four-bar from serial")))

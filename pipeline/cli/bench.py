@@ -1,15 +1,27 @@
-"""``fourbar bench [NAME …]``: run the benchmarks, project and baseline side by side."""
+"""``fourbar bench [NAME …]``: run the benchmarks, project and baseline side by side.
+
+Every benchmark module ``pipeline/bench/<name>.py`` of :data:`pipeline.bench.BENCHMARKS` is run (or
+the ones named); each prints its lines: the project's number, the baseline's, and their ratio
+(baseline / project). ``--json FILE`` writes the numbers with the machine they were measured on. A
+benchmark that is not built yet is listed as not available; one that raises is reported and the
+others still run (exit status 1 then).
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import json
+import math
+import os
+import platform
 import sys
 import time
+from datetime import UTC, datetime
 from typing import Any
 
 from ..bench import BENCHMARKS, BenchLine
+from ..errors import InputError
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -20,53 +32,95 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         "the project's number, the baseline's and their ratio (baseline / project).",
     )
     p.add_argument("names", nargs="*", metavar="NAME", help=f"benchmarks to run: {', '.join(BENCHMARKS)}")
-    p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions and sizes (a smoke run)")
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON to FILE ('-' for stdout)")
     return p
 
 
 def _fmt(x: float | None) -> str:
-    if x is None:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "—"
     return f"{x:.4g}"
 
 
-def run(args: argparse.Namespace) -> int:
-    from ..errors import InputError
+def _finite(obj: Any) -> Any:
+    """JSON-safe: non-finite floats become ``null``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    return obj
 
+
+def machine() -> dict[str, Any]:
+    """Where the numbers were measured."""
+    import numpy
+
+    return {"date": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"), "cpus": os.cpu_count(),
+            "platform": platform.platform(), "python": platform.python_version(), "numpy": numpy.__version__}
+
+
+def format_lines(lines: list[BenchLine]) -> list[str]:
+    """The table of a benchmark's lines."""
+    w = max([len(x.name) for x in lines] + [10])
+    out = [f"  {'benchmark':<{w}}  {'project':>11}  {'baseline':>11}  {'ratio':>8}  unit / baseline"]
+    for x in lines:
+        base = f"{x.unit}" + (f"  vs {x.baseline_name}" if x.baseline_name else "")
+        out.append(f"  {x.name:<{w}}  {_fmt(x.project):>11}  {_fmt(x.baseline):>11}  {_fmt(x.ratio):>8}  "
+                   f"{base}" + (f"  ({x.note})" if x.note else ""))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
     names = args.names or list(BENCHMARKS)
     for n in names:
         if n not in BENCHMARKS and n != "all":
             raise InputError("NAME", f"unknown benchmark {n!r}; choose from {', '.join(BENCHMARKS)}")
     if "all" in names:
         names = list(BENCHMARKS)
-    out: dict[str, list[dict[str, Any]]] = {}
+    names = list(dict.fromkeys(names))
+    if args.json and args.json != "-":
+        folder = os.path.dirname(os.path.abspath(args.json))
+        if not os.path.isdir(folder) or os.path.isdir(args.json):
+            raise InputError("--json", f"cannot write {args.json}: give a file in an existing folder")
+    out: dict[str, Any] = {"machine": machine(), "quick": bool(args.quick), "benchmarks": {}}
     to_stdout = args.json == "-"
     log = sys.stderr if to_stdout else sys.stdout
+    status = 0
     for n in names:
+        t0 = time.perf_counter()
+        mod: Any
         try:
             mod = importlib.import_module(f"pipeline.bench.{n}")
-        except ModuleNotFoundError:
-            print(f"[{n}] not available", file=log)
-            continue
-        t0 = time.perf_counter()
+        except Exception as e:  # noqa: BLE001 - a missing module is "not available", others fail below
+            if isinstance(e, ModuleNotFoundError) and e.name == f"pipeline.bench.{n}":
+                print(f"[{n}] not available", file=log)
+                out["benchmarks"][n] = {"available": False}
+                continue
+            mod = e
         print(f"[{n}] running …", file=log, flush=True)
-        lines: list[BenchLine] = mod.run(quick=args.quick, progress=lambda s: print(f"  {s}", file=log,
-                                                                                      flush=True))
-        print(f"[{n}] {time.perf_counter() - t0:.1f} s", file=log)
-        w = max([len(x.name) for x in lines] + [10])
-        print(f"  {'benchmark':<{w}}  {'project':>11}  {'baseline':>11}  {'ratio':>8}  unit / baseline",
-              file=log)
-        for x in lines:
-            base = f"{x.unit}" + (f"  vs {x.baseline_name}" if x.baseline_name else "")
-            print(f"  {x.name:<{w}}  {_fmt(x.project):>11}  {_fmt(x.baseline):>11}  {_fmt(x.ratio):>8}  "
-                  f"{base}" + (f"  ({x.note})" if x.note else ""), file=log)
-        out[n] = [x.to_json() for x in lines]
+        try:
+            if isinstance(mod, Exception):
+                raise mod
+            lines: list[BenchLine] = mod.run(quick=args.quick,
+                                             progress=lambda s: print(f"  {s}", file=log, flush=True))
+        except Exception as e:  # noqa: BLE001 - one broken benchmark must not hide the others
+            print(f"[{n}] failed: {type(e).__name__}: {e}", file=log, flush=True)
+            out["benchmarks"][n] = {"available": True, "error": f"{type(e).__name__}: {e}"}
+            status = 1
+            continue
+        seconds = time.perf_counter() - t0
+        print(f"[{n}] {seconds:.1f} s", file=log)
+        print("\n".join(format_lines(lines)), file=log, flush=True)
+        out["benchmarks"][n] = {"available": True, "seconds": round(seconds, 3),
+                                "lines": [x.to_json() for x in lines]}
     if args.json:
-        text = json.dumps(out, indent=1)
+        text = json.dumps(_finite(out), indent=1, allow_nan=False, ensure_ascii=False)
         if to_stdout:
             print(text)
         else:
-            with open(args.json, "w") as fh:
+            with open(args.json, "w", encoding="utf-8") as fh:
                 fh.write(text + "\n")
-    return 0
+    return status
