@@ -410,11 +410,17 @@ class StateSeries:
     bad: int
 
 
+def _no_constants(name: str) -> Any:
+    raise ValueError(f"{name} is not valid JSON")
+
+
 def state_series(c: Contents) -> StateSeries:
+    """The ``/fourbar/state`` messages in log-time order; a message that is not valid JSON (NaN
+    included) or lacks a field counts as ``bad``."""
     rows, bad = [], 0
     for _cid, log_ns, _pub, _seq, data in sorted(c.topic_messages(TOPIC_STATE), key=lambda m: m[1]):
         try:
-            d = json.loads(data)
+            d = json.loads(data, parse_constant=_no_constants)
             ja, cp = d["joint_angles"], d["coupler_pose"]
             rows.append((int(d["step"]), int(log_ns), float(d["time"]), float(d["crank_angle"]),
                          float(ja["crank"]), float(ja["coupler"]), float(ja["follower"]),
@@ -429,7 +435,7 @@ def state_series(c: Contents) -> StateSeries:
 
 def _json_field(meta: dict[str, dict[str, str]], record: str, key: str) -> Any:
     try:
-        return json.loads(meta[record][key])
+        return json.loads(meta[record][key], parse_constant=_no_constants)
     except (KeyError, ValueError, TypeError):
         return None
 
@@ -439,7 +445,7 @@ def _poses_from_message(c: Contents, topic: str) -> Array | None:
     if not msgs:
         return None
     try:
-        d = json.loads(msgs[0][4])
+        d = json.loads(msgs[0][4], parse_constant=_no_constants)
         out = [[p["position"]["x"], p["position"]["y"],
                 2.0 * math.atan2(p["orientation"]["z"], p["orientation"]["w"])] for p in d["poses"]]
     except (ValueError, KeyError, TypeError):

@@ -212,3 +212,25 @@ def test_cli_process_exits_2_without_traceback_on_a_truncated_file(written, tmp_
                        text=True, timeout=120)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "damaged" in p.stderr
     assert "motion:" in p.stdout
+
+
+def test_foreign_mcap_with_lz4_and_nan_state_is_reported_without_crashing(tmp_path, capsys):
+    from mcap.writer import CompressionType, Writer
+
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.LZ4)
+        w.start(profile="x", library="other")
+        sid = w.register_schema("fourbar.State", "jsonschema", b"{}")
+        cid = w.register_channel("/fourbar/state", "json", sid)
+        other = w.register_channel("/other", "json", 0)
+        w.add_message(cid, 1, b'{"step":0,"time":0,"crank_angle":NaN}', 1)
+        w.add_message(other, 2, b"[1,2]", 2)
+        w.finish()
+    rc, out, err = run_cli(capsys, path, "--json")
+    rep = json.loads(out)
+    assert rc == 0 and rep["intact"] and rep["library"] == "other"
+    assert rep["chunks"]["compression"] == {"lz4": 1} and rep["message_count"] == 2
+    assert rep["motion"] is None  # the one state message is not valid JSON (NaN): nothing to summarise
+    rc, out, err = run_cli(capsys, path, "--recover", tmp_path / "no" / "such" / "dir.mcap")
+    assert rc == 2 and err.count("\n") == 1 and "--recover" in err

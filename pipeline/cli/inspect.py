@@ -35,7 +35,10 @@ def run(args: argparse.Namespace) -> int:
     out: dict[str, Any] = rep.to_json()
     notes = []
     if args.recover:
-        n = recover(contents, args.recover)
+        try:
+            n = recover(contents, args.recover)
+        except OSError as e:
+            raise InputError("--recover", f"cannot write {args.recover!r}: {e.strerror or e}") from None
         out["recovered"] = {"path": args.recover, "messages": n}
         notes.append(f"recovered {n} messages to {args.recover}")
     if args.plot:
