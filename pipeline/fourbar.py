@@ -243,6 +243,8 @@ def dyad_solve(
     ``rho`` from ``Q0``, on the side ``sign`` of the line A→Q0. Returns ``(A, B, valid)``; B is NaN
     where the circles do not meet.
     """
+    P0, Q0 = np.asarray(P0, dtype=complex), np.asarray(Q0, dtype=complex)
+    r, rho = np.asarray(r, dtype=float), np.asarray(rho, dtype=float)
     A = P0 + r * np.exp(1j * np.asarray(angle, dtype=float))
     v = Q0 - A
     e = np.abs(v)
@@ -262,7 +264,7 @@ def configuration(fb: FourBar, phi: ArrayLike, sigma: ArrayLike) -> Configuratio
     A0, B0 = _c(fb.ground[0]), _c(fb.ground[1])
     a, b = _c(fb.coupler[0]), _c(fb.coupler[1])
     A, B, valid = dyad_solve(A0, fb.crank, B0, fb.follower, fb.coupler_length, phi, sigma)
-    rot = (B - A) * np.conj(b - a) / abs(b - a) ** 2  # e^{iθ}
+    rot = (B - A) * np.conj(b - a) / fb.coupler_length**2  # e^{iθ}
     t = A - rot * a
     pose = np.stack([t.real, t.imag, np.angle(rot)], axis=-1)
     return Configuration(phi=phi, sigma=sigma, A=A, B=B, pose=pose, valid=valid)

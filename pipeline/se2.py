@@ -7,10 +7,13 @@ GA⁺(2) ≅ R⁶. All functions take leading batch dimensions.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-Array = NDArray[np.float64]
+#: A numpy array: float64 for poses, angles and lengths; complex128 for points written as x + iy.
+Array = NDArray[Any]
 
 
 def wrap(angle: ArrayLike) -> Array:
