@@ -68,7 +68,8 @@ DECREASE_TOL = 1e-10
 #: Initial allowance ``H`` as a fraction of the distance scale.
 INITIAL_H = 0.1
 #: After an accepted short step (h < 1) whose actual decrease is at least this fraction of the decrease
-#: the linearisation predicted, ``H`` is doubled (the allowance recovers after a rejection).
+#: the linearisation predicted, and which did not follow a rejection, ``H`` is doubled (the allowance
+#: recovers after a rejection).
 GROW_RATIO = 0.75
 #: Safeguard against a bad Gauss–Newton direction (ill-conditioned rows): after a rejected step the
 #: next one is damped à la Levenberg–Marquardt, ``μ`` times the diagonal of ``AᵀA`` (Marquardt's
@@ -347,7 +348,7 @@ def evolve(
         if accepted:
             decrease = (merit - merit_t) / merit if merit > 0 else 0.0
             pred = float(np.sum(b_all**2) - np.sum((b_all - h * (A_all @ sdot)) ** 2))
-            if h < 1.0 and pred > 0 and (merit - merit_t) > GROW_RATIO * pred:
+            if h < 1.0 and not rejected and pred > 0 and (merit - merit_t) > GROW_RATIO * pred:
                 H *= 2.0
             mu = mu / DAMPING_FACTOR if mu > MIN_DAMPING else 0.0
             fb, cl, pen, merit, res = trial, cl_t, pen_t, merit_t, _rms(cl_t.distance)
