@@ -690,12 +690,13 @@ def plot_motion(c: Contents, out: str | Path) -> None:
         ax2.plot(s.pose[:, 0], s.pose[:, 1], lw=1.2, label="coupler path (logged)")
         if m is not None and m.targets:
             tg = np.array([tc.pose for tc in m.targets])
-            scale = 0.05 * max(float(np.ptp(s.pose[:, :2], axis=0).max()) if len(s.pose) else 1.0, 1e-9)
+            scale = 0.08 * max(float(np.ptp(s.pose[:, :2], axis=0).max()) if len(s.pose) else 1.0, 1e-9)
             ax2.quiver(tg[:, 0], tg[:, 1], np.cos(tg[:, 2]), np.sin(tg[:, 2]), color="k", angles="xy",
                        scale_units="xy", scale=1.0 / scale, width=0.004)
             colors = ["tab:green" if tc.reached else "tab:red" if tc.reached is False else "k"
                       for tc in m.targets]
-            ax2.scatter(tg[:, 0], tg[:, 1], c=colors, marker="o", zorder=3, label="targets")
+            ax2.scatter(tg[:, 0], tg[:, 1], c=colors, marker="o", zorder=3,
+                        label="targets (green: reached, red: not, black: no verdict)")
             cl = [tc.closest for tc in m.targets if tc.closest is not None]
             if cl:
                 cl = np.array(cl)
