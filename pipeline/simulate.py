@@ -11,15 +11,17 @@ The sweep (``shared/notes/mujoco.md`` §3–4, §6):
   (the most accurate drive measured), following a smooth trapezoidal profile per segment (velocity
   ramps of ``RAMP_FRACTION`` with continuous acceleration): never a setpoint step. ``eq_data`` is reset
   here (pitfall P6), the state starts from the keyframe (P2), positions are read after
-  ``mj_kinematics`` (P7), and MuJoCo's warning counters are returned (P10: BADQACC auto-resets).
+  ``mj_kinematics`` (P7), and MuJoCo's warning counters are returned (P10: BADQACC auto-resets);
+  its warning texts go to ``info["messages"]``, not to stdout.
 
 State is read through named bindings (``data.joint("crank")``, ``data.site("B_coupler")``, …).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import mujoco
 import numpy as np
@@ -141,6 +143,18 @@ def command(waypoints: Array, steps: int, timestep: float, dwell: float = 0.0) -
     return t, angle
 
 
+@contextlib.contextmanager
+def _collect_warnings(messages: list[str]) -> Iterator[None]:
+    """Route MuJoCo's warning texts into ``messages`` instead of stdout and ``MUJOCO_LOG.TXT``
+    (library code never prints); the previous handler is restored afterwards."""
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(messages.append)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def _warnings(data: mujoco.MjData) -> dict[str, int]:
     """MuJoCo's warning counters that fired, by name (``BADQACC``, ``CNSTRFULL`` …)."""
     out: dict[str, int] = {}
@@ -204,14 +218,16 @@ def simulate(
     qpos[0], xpos[0], xquat[0], sites[0] = data.qpos, data.xpos, data.xquat, data.site_xpos
     times[0] = data.time
     report_every = max(1, steps // 4)
-    for k in range(1, n):
-        drive[0] = theta_cmd[k] - q0
-        mujoco.mj_step(model, data)
-        mujoco.mj_kinematics(model, data)  # xpos is otherwise from the pre-step qpos (P7)
-        qpos[k], xpos[k], xquat[k], sites[k], times[k] = (data.qpos, data.xpos, data.xquat,
-                                                          data.site_xpos, data.time)
-        if progress is not None and k % report_every == 0:
-            progress(f"simulate: step {k}/{steps}")
+    messages: list[str] = []
+    with _collect_warnings(messages):
+        for k in range(1, n):
+            drive[0] = theta_cmd[k] - q0
+            mujoco.mj_step(model, data)
+            mujoco.mj_kinematics(model, data)  # xpos is otherwise from the pre-step qpos (P7)
+            qpos[k], xpos[k], xquat[k], sites[k], times[k] = (data.qpos, data.xpos, data.xquat,
+                                                              data.site_xpos, data.time)
+            if progress is not None and k % report_every == 0:
+                progress(f"simulate: step {k}/{steps}")
     drive[0] = 0.0
 
     q = qpos[:, [int(model.joint(name).qposadr[0]) for name in (CRANK, COUPLER, FOLLOWER)]]
@@ -233,6 +249,7 @@ def simulate(
         "dead_point_stop": stop,
         "integrator": mujoco.mjtIntegrator(int(model.opt.integrator)).name,
         "duration": float(t_cmd[-1]),
+        "messages": messages[:20],
     }
     return Trajectory(
         time=times,
