@@ -62,11 +62,28 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         sim_us = _best(sim, repeats) / (steps + 1) * 1e6
         sim_name = "pipeline.simulate (MuJoCo) per step"
         traj = holder["traj"]
-    else:  # the physics layer is not there: log the analytic motion, no baseline
+    else:  # no simulation layer: log the analytic motion; time bare mj_step on the generated model
         xml = None
-        note = "pipeline.simulate is not available: no simulation baseline; analytic motion logged"
         phi = START_ANGLE + np.linspace(0.0, 2.0 * np.pi, steps + 1)
         traj = analytic_trajectory(fb, phi, timestep=2e-3)
+        if importlib.util.find_spec("pipeline.mjcf") is not None:
+            import mujoco
+
+            from ..mjcf import build_mjcf, compile_model
+
+            xml = build_mjcf(fb, START_ANGLE, 1.0)
+            model = compile_model(xml)
+            data = mujoco.MjData(model)
+
+            def steps_only() -> None:
+                for _ in range(steps):
+                    mujoco.mj_step(model, data)
+
+            sim_us = _best(steps_only, repeats) / steps * 1e6
+            sim_name = "MuJoCo mj_step per step (pipeline.simulate not available)"
+            note = "analytic motion logged; baseline is bare mj_step"
+        else:
+            note = "pipeline.simulate and pipeline.mjcf are not available: no simulation baseline"
     T = traj.steps  # type: ignore[union-attr]
 
     with tempfile.TemporaryDirectory() as d:
