@@ -30,7 +30,7 @@ from functools import partial
 from typing import Any
 
 from .errors import InputError
-from .executors import DaskExecutor, Executor, Outcome, SerialExecutor, get_executor
+from .executors import DaskExecutor, Executor, Outcome, SerialExecutor, WorkerLost, get_executor
 
 Progress = Callable[[str], None]
 
@@ -240,33 +240,32 @@ def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, s
         return [_single(tasks[0], ex, out=out, starts=starts, seed=seed, penalties=penalties,
                         progress=progress, execute=execute)]
     items = [_Item(i, t, out, starts, seed, penalties, ship) for i, t in enumerate(tasks)]
-    rows: dict[int, BatchRow] = {}
     done = 0
 
     def on_done(i: int, o: Outcome) -> None:
         nonlocal done
         done += 1
-        row = _row_of(items[i], o, out)
-        rows[i] = row
+        row = _row_of(items[i], o)
         if progress is not None:
             why = f" ({row.reason})" if row.reason and not row.verified else ""
             progress(f"[{done}/{n}] {row.name or row.task}: {row.status}{why}, {row.seconds:.1f} s")
 
     fn = partial(run_task, execute=execute) if execute is not None else run_task
-    outcomes = ex.run(fn, items, on_done=on_done)
-    for i, o in enumerate(outcomes):  # every item has an outcome; keep the final one
-        rows[i] = _row_of(items[i], o, out)
-    return [rows[i] for i in range(n)]
+    outcomes = ex.run(fn, items, on_done=on_done if progress is not None else None)
+    rows = []
+    for item, o in zip(items, outcomes, strict=True):  # every item has its final outcome
+        row = _row_of(item, o)
+        if o.ok and o.value[1]:  # files shipped back from a remote worker
+            row = replace(row, run_dir=_write_tree(out, o.value[1]))
+        rows.append(row)
+    return rows
 
 
-def _row_of(item: _Item, o: Outcome, out: str) -> BatchRow:
+def _row_of(item: _Item, o: Outcome) -> BatchRow:
     if not o.ok:
-        return BatchRow(item.index, item.task, status=LOST if "WorkerLost" in o.error else ERROR,
+        return BatchRow(item.index, item.task, status=LOST if isinstance(o.exception, WorkerLost) else ERROR,
                         exit_code=1, reason=o.error, attempts=o.attempts)
-    row, files = o.value
-    if files:
-        row = replace(row, run_dir=_write_tree(out, files))
-    return replace(row, attempts=o.attempts)
+    return replace(o.value[0], attempts=o.attempts)
 
 
 def _single(task: str, ex: Executor, *, out: str, starts: int | None, seed: int, penalties: bool,

@@ -320,7 +320,7 @@ class DaskExecutor(_Base):
         if self.scheduler == "local":
             with dask.config.set({"distributed.scheduler.allowed-failures": DASK_ALLOWED_FAILURES}):
                 self._cluster = LocalCluster(n_workers=self._requested, threads_per_worker=1,
-                                             processes=self.processes, dashboard_address=None,
+                                             processes=self.processes, dashboard_address=":0",
                                              silence_logs=50)
             self._client = Client(self._cluster)
             return

@@ -123,6 +123,20 @@ def test_a_task_that_always_kills_its_worker_is_reported_lost(tasks, tmp_path):
     assert "died" in res.rows[0].reason and res.exit_code == 1
 
 
+def test_a_remote_cluster_sends_the_run_directories_back(tasks, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, processes=False, dashboard_address=":0") as cluster:
+        ex = DaskExecutor(cluster.scheduler_address)  # an address: treated as a remote cluster
+        with ex:
+            res = run_batch(tasks[:3], out=str(tmp_path / "runs"), executor=ex, execute=fake_execute)
+    done = [r for r in res.rows if r.run_dir]
+    assert [r.status for r in res.rows] == ["verified", BAD_INPUT, "defect"] and len(done) == 2
+    for r in done:
+        assert os.path.dirname(r.run_dir) == str(tmp_path / "runs")
+        assert json.loads(open(os.path.join(r.run_dir, "report.json")).read())["status"] == r.status
+    assert not [f for f in os.listdir(tmp_path / "runs") if f.startswith(".tmp-")]
+
+
 def test_bad_batch_arguments_are_input_errors(tmp_path):
     with pytest.raises(InputError, match="starts"):
         run_batch(["x.json"], out=str(tmp_path), starts=0, execute=fake_execute)
