@@ -149,7 +149,7 @@ def _chunk_candidates(data: bytes) -> list[int]:
 def _read_record(opcode: int, body: bytes) -> tuple[Any, int]:
     """Parse one record body; returns the record (None for index/summary records) and bytes used."""
     s = ReadDataStream(io.BytesIO(body))
-    readers = {
+    readers: dict[int, Any] = {
         Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
         Opcode.CHANNEL: Channel.read, Opcode.CHUNK: Chunk.read, Opcode.METADATA: Metadata.read,
         Opcode.ATTACHMENT: Attachment.read, Opcode.DATA_END: DataEnd.read,
@@ -562,9 +562,10 @@ def inspect_mcap(path: str | Path) -> tuple[Inspection, Contents]:
     for cid in sorted(set(c.channels) | set(counts)):
         ch = c.channels.get(cid)
         sc = c.schemas.get(ch.schema_id) if ch else None
-        first, last = times.get(cid, [None, None])
+        span = times.get(cid)
+        first, last = (span[0], span[1]) if span else (None, None)
         n = counts.get(cid, 0)
-        hz = (n - 1) / ((last - first) * 1e-9) if n > 1 and last != first else None
+        hz = (n - 1) / ((span[1] - span[0]) * 1e-9) if span and n > 1 and span[1] != span[0] else None
         channels.append({"id": cid, "topic": ch.topic if ch else None, "messages": n,
                          "schema": sc.name if sc else None, "message_encoding": ch.message_encoding if ch
                          else None, "first_ns": first, "last_ns": last, "hz": hz})
@@ -600,7 +601,8 @@ def format_report(rep: Inspection) -> str:
     lines += [f"library:     {rep.library}", f"profile:     {rep.profile!r}",
               f"messages:    {rep.message_count}",
               f"time range:  {t(rep.start_ns)} .. {t(rep.end_ns)}"
-              + ("" if rep.start_ns is None else f" (duration {t(rep.end_ns - rep.start_ns)})"),
+              + ("" if rep.start_ns is None or rep.end_ns is None
+                 else f" (duration {t(rep.end_ns - rep.start_ns)})"),
               f"chunks:      {rep.chunks['count']} ({comp})"
               f", {rep.chunks['compressed_bytes']} bytes compressed, {rep.chunks['uncompressed_bytes']} "
               f"uncompressed" + (f", {rep.chunks['lost']} lost" if rep.chunks["lost"] else ""),
@@ -697,9 +699,9 @@ def plot_motion(c: Contents, out: str | Path) -> None:
                       for tc in m.targets]
             ax2.scatter(tg[:, 0], tg[:, 1], c=colors, marker="o", zorder=3,
                         label="targets (green: reached, red: not, black: no verdict)")
-            cl = [tc.closest for tc in m.targets if tc.closest is not None]
-            if cl:
-                cl = np.array(cl)
+            recorded = [tc.closest for tc in m.targets if tc.closest is not None]
+            if recorded:
+                cl = np.array(recorded)
                 ax2.scatter(cl[:, 0], cl[:, 1], marker="x", color="tab:orange", zorder=4,
                             label="closest poses (recorded)")
             for tc in m.targets:

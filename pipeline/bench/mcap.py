@@ -38,6 +38,7 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     from ..fourbar import FourBar, configuration
     from ..inspection import scan
     from ..recording import analytic_trajectory, write_motion
+    from ..trajectory import Trajectory
 
     say = progress or (lambda _s: None)
     steps = 2000 if quick else 10000
@@ -54,14 +55,14 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
 
         xml = build_mjcf(fb, START_ANGLE, 1.0)
         say(f"simulate {steps} steps × {repeats}")
-        holder: dict[str, object] = {}
+        holder: dict[str, Trajectory] = {}
 
         def sim() -> None:
             holder["traj"] = simulate(fb, START_ANGLE, 1.0, steps=steps, xml=xml)
 
         sim_us = _best(sim, repeats) / (steps + 1) * 1e6
         sim_name = "pipeline.simulate (MuJoCo) per step"
-        traj = holder["traj"]
+        traj: Trajectory = holder["traj"]
     else:  # no simulation layer: log the analytic motion; time bare mj_step on the generated model
         xml = None
         phi = START_ANGLE + np.linspace(0.0, 2.0 * np.pi, steps + 1)
@@ -84,14 +85,14 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
             note = "analytic motion logged; baseline is bare mj_step"
         else:
             note = "pipeline.simulate and pipeline.mjcf are not available: no simulation baseline"
-    T = traj.steps  # type: ignore[union-attr]
+    T = traj.steps
 
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench.mcap"
         say(f"write {T} steps × {repeats}")
 
         def write() -> None:
-            write_motion(path, traj, fourbar=fb, targets=targets, closest=targets, mjcf=xml)  # type: ignore[arg-type]
+            write_motion(path, traj, fourbar=fb, targets=targets, closest=targets, mjcf=xml)
 
         write_s = _best(write, repeats)
         size = path.stat().st_size
