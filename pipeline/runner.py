@@ -33,7 +33,7 @@ from .errors import InputError
 from .executors import Executor
 from .fourbar import FourBar, grashof
 from .penalties import PenaltySettings
-from .report import assemble, write_json
+from .report import assemble, finite_or_null, write_json
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -263,12 +263,16 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
 
     # 2. analysis at the closest poses of the best four-bar
     t = time.perf_counter()
-    closest = closest_poses(fb, task.poses, task.metric, warm_start=result.closest)
+    if fb.is_finite():
+        warm = result.closest if result.closest.assembled else None
+        closest = closest_poses(fb, task.poses, task.metric, warm_start=warm)
+    else:  # numerical trouble: reported as the status "failed", never raised
+        closest = result.closest
     assembled = bool(closest.assembled and fb.is_finite())
     analysis = circuits.analyse(fb, task, closest).to_json() if assembled else None
     errors = synthesis.pose_errors(task.poses, closest).to_json()
     timings["analysis"] = time.perf_counter() - t
-    write_json(path("fourbar"), fb.to_json())
+    write_json(path("fourbar"), finite_or_null(fb.to_json()))
 
     # 3. MJCF + MuJoCo sweep + verification, 4. MCAP log
     verification = None

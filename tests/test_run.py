@@ -278,3 +278,28 @@ def test_report_never_holds_nan() -> None:
 def test_report_not_assembled_is_failed() -> None:
     r = assemble(_parts(assembled=False, simulation=None))
     assert r["status"] == STATUS_FAILED and "does not assemble" in r["reasons"][0]
+
+
+def test_numerical_trouble_is_a_status_not_an_exception(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A multi-start whose best four-bar went non-finite still finishes: status failed, exit 1,
+    strict JSON with nulls, and a complete (if short) run directory."""
+    import pipeline.synthesis
+    from pipeline.closest import ClosestPoses
+
+    class Diverged:
+        fourbar = FourBar(np.full((2, 2), np.nan), np.array([[0.0, 0.0], [1.0, 0.0]]), np.nan, 1.0)
+        closest = ClosestPoses(np.full((5, 3), np.nan), np.full(5, np.nan), np.full(5, np.nan),
+                               np.full(5, -1), np.full(5, np.inf))
+        status = "diverged"
+        history = ()
+        candidates = ()
+        feasible = False
+
+    monkeypatch.setattr(pipeline.synthesis, "synthesize", lambda *a, **k: Diverged())
+    outcome = execute(write_small_task(tmp_path / "t.json"), out=tmp_path / "out")
+    assert outcome.exit_code == 1
+    report = _strict(Path(outcome.run_dir, "report.json").read_text())
+    assert report["status"] == STATUS_FAILED and report["simulation"] is None
+    assert report["errors"]["metric_rms"] is None
+    assert "does not assemble" in report["reasons"][0]
+    assert set(report["files"].values()) == set(os.listdir(outcome.run_dir))
