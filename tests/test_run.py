@@ -280,7 +280,8 @@ def test_report_not_assembled_is_failed() -> None:
     assert r["status"] == STATUS_FAILED and "does not assemble" in r["reasons"][0]
 
 
-def test_numerical_trouble_is_a_status_not_an_exception(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_numerical_trouble_is_a_status_not_an_exception(tmp_path: Path,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     """A multi-start whose best four-bar went non-finite still finishes: status failed, exit 1,
     strict JSON with nulls, and a complete (if short) run directory."""
     import pipeline.synthesis
