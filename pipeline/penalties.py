@@ -23,19 +23,23 @@ The quantities (all dimensionless):
     ``C1, C2, C3`` of eq. (4) (C3 typo fixed, see :func:`pipeline.circuits.folding_margins`); C_i = 0
     exactly where the four-bar folds. Keeping them off zero keeps the circuit topology fixed.
 ``transmission``
-    At each closest pose's crank angle φ_j (held fixed), ``cos μ_j = (h² + ρ2² − e_j²)/(2 h ρ2)`` with
-    ``e_j = |A0 + ρ1 e^{iφ_j} − B0|`` (law of cosines), and the two quantities
-    ``cos μ_min − cos μ_j ≥ 0`` (μ ≥ μ_min) and ``cos μ_min + cos μ_j ≥ 0`` (μ ≤ 180° − μ_min);
-    δ = 0, σ = ``cos μ_min − cos(μ_min + offset)``.
+    The transmission angle μ_j ∈ [0, π] (at B, between coupler and follower; law of cosines in the
+    triangle A, B, B0) at each closest pose, and the two quantities ``μ_j − μ_min ≥ 0`` and
+    ``π − μ_min − μ_j ≥ 0`` (radians; δ = 0, σ = the offset). The configuration is held in the better
+    conditioned chart (crank angle φ_j, or the follower angle near a crank dead point) and follows the
+    closest pose as s changes (:func:`following_quantities`); with φ_j simply held fixed the rows
+    point the wrong way near a dead point, where the closest pose slides along the motion. μ (not
+    cos μ) is used because the gradient of cos μ vanishes at the dead points.
 ``crank``
     The crank turns fully (Grashof crank-rocker or double-crank):
     ``(h + ρ2 − g − ρ1)/P ≥ δ`` and ``((g − ρ1)² − (h − ρ2)²)/P² ≥ δ``, ``P = ρ1 + ρ2 + g + h``.
 ``branch``
-    For a rocking crank, the signed squared sine of the angle at the crank pin,
-    ``σ* σ_j (1 − (x_j/h)²)``, ``x_j = (h² − ρ2² + e_j²)/(2 e_j)``, at each closest pose on the main
-    circuit (σ* the branch of most targets): it is 0 exactly at a crank dead point, so keeping it
-    positive keeps every target on one branch (no dead point between consecutive targets); a target
-    already on the other branch is pushed towards the dead point and over it.
+    For a rocking crank, ``σ* sin ∠(A→B0, A→B)`` (the signed sine of the angle at the crank pin, whose
+    sign is the assembly sign σ) at each closest pose on the main circuit (σ* the branch of most
+    targets), following the closest pose like the transmission angle: it is 0 exactly at a crank dead
+    point, so keeping it positive keeps every target on one branch (no dead point between
+    consecutive targets); a target already on the other branch is pushed towards the dead point and
+    over it.
 ``lengths``
     Bounds on the four link lengths: ``L/L_min − 1 ≥ 0`` and ``1 − L/L_max ≥ 0``.
 
@@ -44,7 +48,7 @@ unknown keys and invalid values raise :class:`InputError` naming the field)::
 
     {"enabled": true,                                   # false: no rows, everything feasible
      "folding":      {"enabled": true,  "delta": 0.001, "offset": 0.004, "gain": 1, "weight": 1},
-     "transmission": {"enabled": false, "min_deg": 30,  "offset_deg": 10, "gain": 1, "weight": 1},
+     "transmission": {"enabled": false, "min_deg": 30,  "offset_deg": 2, "gain": 1, "weight": 10},
      "crank":        {"enabled": false, "delta": 0.0,   "offset": 0.02,  "gain": 1, "weight": 1},
      "branch":       {"enabled": false, "delta": 0.0,   "offset": 0.02,  "gain": 1, "weight": 1},
      "lengths":      {"enabled": false, "min": null, "max": null, "offset": 0.05, "gain": 1,
@@ -71,8 +75,9 @@ import numpy as np
 from .circuits import defects, transmission_angles
 from .closest import ClosestPoses
 from .errors import InputError
-from .fourbar import FourBar, crank_turns_fully, loops
-from .se2 import Array
+from .fourbar import FourBar, configuration, crank_turns_fully, dyad_solve, loops
+from .metric import Metric
+from .se2 import Array, wrap
 
 #: Parameter indices in s = (a1, b1, ξ1, η1, ρ1, a2, b2, ξ2, η2, ρ2).
 _A1, _B1, _XI1, _ETA1, _RHO1, _A2, _B2, _XI2, _ETA2, _RHO2 = range(10)
@@ -80,13 +85,15 @@ _A1, _B1, _XI1, _ETA1, _RHO1, _A2, _B2, _XI2, _ETA2, _RHO2 = range(10)
 #: Defaults per group (documented in the module doc).
 DEFAULTS: dict[str, dict[str, Any]] = {
     "folding": {"enabled": True, "delta": 0.001, "offset": 0.004, "gain": 1.0, "weight": 1.0},
-    "transmission": {"enabled": False, "min_deg": 30.0, "offset_deg": 10.0, "gain": 1.0, "weight": 1.0},
+    "transmission": {"enabled": False, "min_deg": 30.0, "offset_deg": 2.0, "gain": 1.0, "weight": 10.0},
     "crank": {"enabled": False, "delta": 0.0, "offset": 0.02, "gain": 1.0, "weight": 1.0},
     "branch": {"enabled": False, "delta": 0.0, "offset": 0.02, "gain": 1.0, "weight": 1.0},
     "lengths": {"enabled": False, "min": None, "max": None, "offset": 0.05, "gain": 1.0, "weight": 1.0},
 }
 LINKS = ("ground", "crank", "coupler", "follower")
 
+#: Relative central-difference step of the quantities that follow the closest poses.
+FD_STEP = 1e-6
 #: Slack (degrees) allowed on the transmission bounds when judging feasibility (rounding only).
 TRANSMISSION_TOL_DEG = 1e-6
 
@@ -320,6 +327,98 @@ def dead_point_quantity(fb: FourBar, phi: Array) -> tuple[Array, Array]:
     return q, dq
 
 
+# --- quantities that follow the closest poses -----------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class _Chart:
+    """Per target, the chart the configuration is held in: the crank angle φ (``crank`` True, side σ)
+    or, near a crank dead point, the follower angle ψ (side τ), whichever is better conditioned (as in
+    :mod:`pipeline.closest`)."""
+
+    crank: Array
+    angle: Array
+    side: Array
+
+
+def closest_chart(fb: FourBar, closest: ClosestPoses, idx: Array) -> _Chart:
+    """The chart of each closest pose ``idx (n,)``."""
+    phi = np.asarray(closest.crank_angle, dtype=float)[idx]
+    sig = np.asarray(closest.sigma, dtype=float)[idx]
+    cfg = configuration(fb, phi, np.where(sig == 0, 1.0, sig))
+    A0, B0 = complex(*fb.ground[0]), complex(*fb.ground[1])
+    A, B = cfg.A, cfg.B
+    sin_mu = np.abs(np.imag(np.conj(B - A) * (B - B0))) / fb.follower
+    sin_la = np.abs(np.imag(np.conj(A - B) * (A - A0))) / fb.crank
+    crank = ~(sin_mu < sin_la)
+    tau = np.sign(np.imag(np.conj(A0 - B) * (A - B)))
+    return _Chart(crank=crank, angle=np.where(crank, phi, np.angle(B - B0)),
+                  side=np.where(crank, np.where(sig == 0, 1.0, sig), np.where(tau == 0, 1.0, tau)))
+
+
+def _chart_values(s: Array, ch: _Chart, metric: Metric) -> tuple[Array, Array, Array]:
+    """At chart parameters held fixed, for shape vectors ``s (..., 10)``: the embedded pose
+    ``(..., n, 4)`` (:meth:`Metric.embed`), the signed transmission angle ``arg((A − B)/(B0 − B))``
+    (μ is its magnitude) and the signed sine of the angle at the crank pin
+    ``sin ∠(A→B0, A→B)`` (σ times the dead-point sine), each ``(..., n)``."""
+    s = np.asarray(s, dtype=float)[..., None, :]
+    A0 = s[..., _XI1] + 1j * s[..., _ETA1]
+    B0 = s[..., _XI2] + 1j * s[..., _ETA2]
+    a = s[..., _A1] + 1j * s[..., _B1]
+    b = s[..., _A2] + 1j * s[..., _B2]
+    r1, r2 = s[..., _RHO1], s[..., _RHO2]
+    h = np.abs(b - a)
+    P, Q = np.where(ch.crank, A0, B0), np.where(ch.crank, B0, A0)
+    rp, rq = np.where(ch.crank, r1, r2), np.where(ch.crank, r2, r1)
+    driven, other, _ = dyad_solve(P, rp, Q, rq, h, ch.angle, ch.side)
+    A = np.where(ch.crank, driven, other)
+    B = np.where(ch.crank, other, driven)
+    rot = (B - A) * np.conj(b - a) / h**2
+    t = A - rot * a
+    pose = np.stack([t.real, t.imag, np.angle(rot)], axis=-1)
+    mu_s = np.angle((A - B) / (B0 - B))
+    sin_a = np.imag(np.conj(B0 - A) * (B - A)) / (np.abs(B0 - A) * h)
+    return metric.embed(pose), mu_s, sin_a
+
+
+def following_quantities(fb: FourBar, closest: ClosestPoses, idx: Array, metric: Metric | None = None
+                         ) -> tuple[Array, Array, Array, Array]:
+    """The transmission angle ``μ_j ∈ [0, π]`` and the signed crank-pin sine at the closest poses
+    ``idx (n,)``, with their
+    gradients ``(n, 10)`` *following the closest pose*: the configuration slides along the motion as s
+    changes, to first order as the closest point to the current closest pose ``p_j``,
+    ``da_j/ds = −⟨∂p/∂s, ∂p/∂a⟩ / ⟨∂p/∂a, ∂p/∂a⟩`` (a the chart angle, inner products of the metric),
+    so ``dC/ds = ∂C/∂s + ∂C/∂a · da/ds``. Partial derivatives by central differences (step
+    ``FD_STEP`` times the four-bar's size in s, ``FD_STEP`` radians in a) of the closed-form chart
+    functions. ``metric`` defaults to :meth:`Metric.default_for` the closest poses (the task's default
+    metric, to first order, when the task gives no feature points).
+
+    μ is not differentiable where it is 0 or π (a crank dead point); elsewhere its gradient is that of
+    the signed angle times its sign, which stays finite as the dead point is approached (the gradient
+    of cos μ would vanish there, and the row's distance to the bound blow up).
+
+    Returns ``(mu, d_mu, sin_a, d_sin_a)``."""
+    idx = np.asarray(idx, dtype=int)
+    ch = closest_chart(fb, closest, idx)
+    if metric is None:
+        metric = Metric.default_for(np.asarray(closest.pose, dtype=float)[np.isfinite(closest.distance)])
+    s0 = fb.params
+    es = FD_STEP * fb.size
+    steps = np.concatenate([np.eye(10), -np.eye(10)]) * es
+    Y, cm, sa = _chart_values(np.concatenate([s0[None, :], s0 + steps]), ch, metric)
+    Ys = (Y[1:11] - Y[11:]) / (2 * es)  # (10, n, 4)
+    cms = wrap(cm[1:11] - cm[11:]) / (2 * es)
+    sas = (sa[1:11] - sa[11:]) / (2 * es)
+    plus = _Chart(ch.crank, ch.angle + FD_STEP, ch.side)
+    minus = _Chart(ch.crank, ch.angle - FD_STEP, ch.side)
+    Yp, cmp_, sap = _chart_values(s0[None, :], plus, metric)
+    Ym, cmm, sam = _chart_values(s0[None, :], minus, metric)
+    Ya = (Yp - Ym)[0] / (2 * FD_STEP)  # (n, 4)
+    da = -np.einsum("lnk,nk->nl", Ys, Ya) / np.maximum(np.sum(Ya * Ya, axis=1), np.finfo(float).tiny)[:, None]
+    dcm = cms.T + (wrap(cmp_ - cmm)[0] / (2 * FD_STEP))[:, None] * da
+    dsa = sas.T + ((sap - sam)[0] / (2 * FD_STEP))[:, None] * da
+    sign = np.where(cm[0] < 0, -1.0, 1.0)
+    return np.abs(cm[0]), sign[:, None] * dcm, sa[0], dsa
+
+
 def length_quantities(fb: FourBar, lo: dict[str, float] | None, hi: dict[str, float] | None
                       ) -> tuple[Array, Array, list[str]]:
     """``L/L_min − 1`` and ``1 − L/L_max`` for the bounded links, gradients ``(m, 10)``, names."""
@@ -421,13 +520,11 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
     if settings.on("transmission") and len(idx):
         g = gr["transmission"]
         mu0, off = math.radians(g["min_deg"]), math.radians(g["offset_deg"])
-        cm, dcm = cos_transmission(fourbar, phi[idx])
-        c0 = math.cos(mu0)
-        width = c0 - math.cos(mu0 + off)
-        C = np.concatenate([c0 - cm, c0 + cm])
-        dC = np.concatenate([-dcm, dcm])
+        mu, dmu, _, _ = following_quantities(fourbar, closest, idx)
+        C = np.concatenate([mu - mu0, math.pi - mu0 - mu])
+        dC = np.concatenate([dmu, -dmu])
         nm = [f"transmission:min[{j}]" for j in idx] + [f"transmission:max[{j}]" for j in idx]
-        add(_rows(C, dC, 0.0, width, g, nm, scale, size))
+        add(_rows(C, dC, 0.0, off, g, nm, scale, size))
     if settings.on("crank"):
         g = gr["crank"]
         K, dK = crank_quantities(fourbar)
@@ -439,9 +536,8 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         sel = idx[circ == main]
         sig = np.asarray(closest.sigma, dtype=float)[sel]
         ref = 1.0 if np.sum(sig > 0) >= np.sum(sig < 0) else -1.0
-        q, dq = dead_point_quantity(fourbar, phi[sel])
-        sgn = np.where(sig == 0, 1.0, ref * sig)
-        add(_rows(sgn * q, sgn[:, None] * dq, g["delta"], g["offset"], g, [f"branch[{j}]" for j in sel],
+        _, _, sa, dsa = following_quantities(fourbar, closest, sel)
+        add(_rows(ref * sa, ref * dsa, g["delta"], g["offset"], g, [f"branch[{j}]" for j in sel],
                   scale, size))
     if settings.on("lengths"):
         g = gr["lengths"]

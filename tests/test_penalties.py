@@ -20,6 +20,7 @@ from pipeline.penalties import (
     dead_point_quantity,
     feasible,
     folding_quantities,
+    following_quantities,
     length_quantities,
     penalty_rows,
     penalty_value,
@@ -204,7 +205,7 @@ def test_settings_defaults_and_shorthands():
     assert d.enabled and d.active_groups() == ["folding"]
     s = PenaltySettings.from_json({"transmission": {"min_deg": 20}, "branch": True, "folding": False})
     assert s.active_groups() == ["transmission", "branch"]
-    assert s.groups["transmission"]["min_deg"] == 20 and s.groups["transmission"]["offset_deg"] == 10
+    assert s.groups["transmission"]["min_deg"] == 20 and s.groups["transmission"]["offset_deg"] == 2
     assert not PenaltySettings.off().active_groups()
     assert PenaltySettings.from_json({"enabled": False}).active_groups() == []
     assert PenaltySettings.from_json({"folding": {"delta": [0.1, 0.2, 0.3]}}).groups["folding"]["delta"] == [
@@ -231,3 +232,30 @@ def test_feasible_judges_defects_and_the_enabled_bounds():
     rock = random_fourbar(np.random.default_rng(32), Grashof.NON_GRASHOF)
     cl = _closest_on(rock, 0, np.array([0.1, 0.2]))
     assert violations(rock, cl, PenaltySettings.from_json({"crank": True}), False) == ["crank"]
+
+
+@pytest.mark.parametrize("kind", TYPES)
+def test_following_gradients_match_recomputed_closest_poses(kind):
+    """Targets on the motion: the closest pose is the target, and the total derivative of μ and of
+    the signed crank-pin sine (closest pose sliding along the motion) matches central differences of
+    the values at the recomputed closest poses; one target is near a crank dead point."""
+    fb = random_fourbar(np.random.default_rng(5), kind)
+    lo = loops(fb)[0]
+    phi, sig = lo.crank(np.array([0.003, 0.2, 0.45, 0.7]))
+    q = configuration(fb, phi, sig).pose
+    m = Metric.default_for(q)
+    cl = closest_poses(fb, q, m)
+    mu, dmu, sa, dsa = following_quantities(fb, cl, np.arange(4), m)
+
+    def values(f: FourBar) -> tuple[np.ndarray, np.ndarray]:
+        c = closest_poses(f, q, m, warm_start=cl)
+        cfg = configuration(f, c.crank_angle, c.sigma)
+        B0 = complex(*f.ground[1])
+        s = np.imag(np.conj(B0 - cfg.A) * (cfg.B - cfg.A)) / (np.abs(B0 - cfg.A) * np.abs(cfg.B - cfg.A))
+        return transmission_angles(f, c.crank_angle, c.sigma), s
+
+    assert np.allclose(mu, values(fb)[0]) and np.allclose(sa, values(fb)[1])
+    num_mu = _fd(lambda f: values(f)[0], fb.params)
+    num_sa = _fd(lambda f: values(f)[1], fb.params)
+    assert np.allclose(dmu, num_mu, atol=1e-4 * max(1.0, np.abs(num_mu).max()))
+    assert np.allclose(dsa, num_sa, atol=1e-4 * max(1.0, np.abs(num_sa).max()))
