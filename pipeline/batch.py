@@ -133,11 +133,16 @@ def _one_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {text}"[:500] if not isinstance(e, InputError) else text[:500]
 
 
+def _runner_execute() -> Callable[..., Any]:
+    from .runner import execute
+
+    return execute
+
+
 def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[BatchRow, dict[str, bytes]]:
     """Run one task of a batch (in a worker): its row and, when ``item.ship``, the files of its run
     directory (relative path → content). Never raises for the task's own trouble."""
-    if execute is None:
-        from .runner import execute
+    execute = execute or _runner_execute()
     t0 = time.perf_counter()
     out = tempfile.mkdtemp(prefix="fourbar-batch-") if item.ship else item.out
     try:
@@ -270,8 +275,7 @@ def _row_of(item: _Item, o: Outcome) -> BatchRow:
 
 def _single(task: str, ex: Executor, *, out: str, starts: int | None, seed: int, penalties: bool,
             progress: Progress | None, execute: Callable[..., Any] | None) -> BatchRow:
-    if execute is None:
-        from .runner import execute
+    execute = execute or _runner_execute()
     t0 = time.perf_counter()
     try:
         outcome = execute(task, out=out, starts=starts, seed=seed, penalties=penalties, executor=ex,

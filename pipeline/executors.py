@@ -97,8 +97,15 @@ OnDone = Callable[[int, Outcome], None]
 
 class Executor(Protocol):
     name: str
-    #: Processes (or threads) working at once; 1 for serial.
-    workers: int
+
+    @property
+    def workers(self) -> int:
+        """Processes (or threads) working at once; 1 for serial."""
+        ...
+
+    def __enter__(self) -> Any: ...
+
+    def __exit__(self, *exc: object) -> None: ...
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list[Any]: ...
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -111,7 +112,7 @@ def pose_lines(quick: bool, progress: Progress) -> list[BenchLine]:
         for n in sizes:
             q = targets_along(KNOWN, n, rng)
             fn(q)  # warm caches
-            times.append(best_time(lambda q=q, fn=fn: fn(q), budget, reps))
+            times.append(best_time(partial(fn, q), budget, reps))
             if progress:
                 progress(f"{op}: {n} poses {times[-1] * 1e3:.2f} ms")
         t = np.array(times)
@@ -153,7 +154,7 @@ def worker_lines(quick: bool, progress: Progress) -> list[BenchLine]:
 
     task = load_task(builtin_task_path("hsieh2017-9"))
     starts = QUICK_STARTS if quick else STARTS
-    reps = 1 if quick else 2
+    reps = 1 if quick else 3
     t_serial, ref = _multistart(task, SerialExecutor(), starts)
     t_serial = min([t_serial] + [_multistart(task, SerialExecutor(), starts)[0] for _ in range(reps - 1)])
     if progress:
