@@ -71,12 +71,19 @@ INITIAL_H = 0.1
 #: the linearisation predicted, and which did not follow a rejection, ``H`` is doubled (the allowance
 #: recovers after a rejection).
 GROW_RATIO = 0.75
-#: Safeguard against a bad Gauss–Newton direction (ill-conditioned rows): after a rejected step the
-#: next one is damped à la Levenberg–Marquardt, ``μ`` times the diagonal of ``AᵀA`` (Marquardt's
+#: Safeguard against a bad Gauss–Newton direction (ill-conditioned rows): after a rejected step, or an
+#: accepted one that gave less than ``POOR_RATIO`` of the predicted decrease, the next one is damped
+#: à la Levenberg–Marquardt, ``μ`` times the diagonal of ``AᵀA`` (Marquardt's
 #: scaling, so parameter units do not matter), ``μ`` starting at ``MIN_DAMPING`` and multiplied by
-#: ``DAMPING_FACTOR`` per rejection, divided by it per accepted step, and dropped below ``MIN_DAMPING``.
+#: ``DAMPING_FACTOR`` each time, divided by it after a step that delivered ``GROW_RATIO`` of the
+#: prediction, and dropped below ``MIN_DAMPING``.
 MIN_DAMPING = 1e-4
+POOR_RATIO = 0.25
 DAMPING_FACTOR = 10.0
+#: Stalled when the merit fell by less than ``STALL_DECREASE`` (relative) over ``STALL_WINDOW``
+#: iterations: a crawl towards a folding four-bar or along a kink of the closest-pose distance.
+STALL_WINDOW = 10
+STALL_DECREASE = 1e-3
 #: ``H`` is multiplied by this after a second rejection in a row (the first halves it).
 SHRINK = 0.1
 #: ``H`` is halved after a rejected step; below this fraction of the distance scale the run has stalled.
@@ -303,6 +310,7 @@ def evolve(
     H = initial_H * dscale
     mu = 0.0  # Levenberg–Marquardt damping of the safeguard (0: the plain Gauss–Newton flow)
     rejected = False  # was the previous step rejected?
+    merits = [merit]
     status, msg = Status.ITERATION_LIMIT, f"stopped after {max_iterations} iterations"
     for it in range(max_iterations):
         if res <= tolerance * dscale and not pen.names:
@@ -348,9 +356,13 @@ def evolve(
         if accepted:
             decrease = (merit - merit_t) / merit if merit > 0 else 0.0
             pred = float(np.sum(b_all**2) - np.sum((b_all - h * (A_all @ sdot)) ** 2))
-            if h < 1.0 and not rejected and pred > 0 and (merit - merit_t) > GROW_RATIO * pred:
+            ratio = (merit - merit_t) / pred if pred > 0 else 0.0
+            if h < 1.0 and not rejected and ratio > GROW_RATIO:
                 H *= 2.0
-            mu = mu / DAMPING_FACTOR if mu > MIN_DAMPING else 0.0
+            if ratio < POOR_RATIO:  # the linearisation failed even on this short step: damp
+                mu = max(mu * DAMPING_FACTOR, MIN_DAMPING)
+            elif ratio > GROW_RATIO:
+                mu = mu / DAMPING_FACTOR if mu > MIN_DAMPING else 0.0
             fb, cl, pen, merit, res = trial, cl_t, pen_t, merit_t, _rms(cl_t.distance)
             if h == 1.0 and mu == 0.0 and decrease < DECREASE_TOL:
                 status, msg = Status.CONVERGED, "stationary: a full step no longer lowers the residual"
@@ -361,6 +373,14 @@ def evolve(
         rejected = not accepted
         if last:
             status, msg = Status.CONVERGED, "stationary: the Gauss–Newton step is below the tolerance"
+            break
+        merits.append(merit)
+        if len(merits) > STALL_WINDOW and merits[-1 - STALL_WINDOW] - merit < STALL_DECREASE * merit:
+            if accepted and h == 1.0:  # full (possibly damped) Gauss–Newton steps on a plateau
+                status, msg = Status.CONVERGED, "stationary: the residual no longer falls"
+            else:
+                status = Status.STALLED
+                msg = f"the merit fell by less than {STALL_DECREASE:g} in {STALL_WINDOW} iterations"
             break
         if not accepted and pen.names and H < STEP_TOL * dscale:
             # the rows of eq. (5) are not the gradient of a merit function in the activator's

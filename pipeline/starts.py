@@ -23,9 +23,9 @@ from .se2 import Array, apply
 
 #: Radius of the disc (about the coupler origin, coupler frame) the moving pivots are drawn from, as a
 #: fraction of the task scale.
-PIVOT_RADIUS = 0.75
+PIVOT_RADIUS = 1.5
 #: Pivots fitted per generated start.
-CANDIDATES = 32
+CANDIDATES = 64
 #: The dyads of a start are drawn from this best fraction of the candidates.
 BEST_FRACTION = 0.25
 #: Smallest coupler length (|a − b|) and ground length, and largest radius, as fractions of the
@@ -34,7 +34,7 @@ MIN_LINK = 0.05
 MAX_RADIUS = 5.0
 #: Damped Gauss–Newton iterations refining each dyad's geometric circle fit (moving pivot included);
 #: 0 keeps the randomly chosen pivots as they are.
-REFINE_ITERATIONS = 10
+REFINE_ITERATIONS = 20
 #: Initial (relative, Marquardt) damping of that refinement.
 REFINE_DAMPING = 1e-3
 #: Rounds of candidates drawn before giving up on generating a start.

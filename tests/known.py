@@ -27,9 +27,11 @@ assert all(grashof(fb) == kind for kind, fb in KNOWN.items())
 
 
 def sampled_poses(fb: FourBar, n: int, seed: int) -> np.ndarray:
-    """``n`` poses ``(n, 3)`` at random places of the first circuit of ``fb`` (sorted along it)."""
+    """``n`` poses ``(n, 3)`` at random places of the first circuit of ``fb``, one in each of ``n``
+    equal parts of the loop parameter (so they spread along the circuit: five poses bunched on a
+    short arc make a nearly degenerate task, close to a four-pose one with a family of solutions)."""
     rng = np.random.default_rng(seed)
-    phi, sigma = loops(fb)[0].crank(np.sort(rng.uniform(0.0, 1.0, n)))
+    phi, sigma = loops(fb)[0].crank((np.arange(n) + rng.uniform(0.0, 1.0, n)) / n)
     cfg = configuration(fb, phi, sigma)
     assert np.all(cfg.valid)
     return cfg.pose

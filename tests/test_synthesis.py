@@ -1,0 +1,132 @@
+"""Multi-start synthesis: recovery from generated starts, the Hsieh task against the thesis' linkage,
+ranking, determinism across executors, options."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from known import KNOWN, dense_motion, sampled_poses, task_of
+
+from pipeline import load_task, synthesize
+from pipeline.closest import closest_poses
+from pipeline.errors import InputError
+from pipeline.evolution import Status
+from pipeline.executors import ProcessExecutor, SerialExecutor
+from pipeline.fourbar import FourBar, Grashof
+from pipeline.penalties import PenaltySettings
+from pipeline.se2 import angle_difference
+from pipeline.synthesis import Errors, pose_errors
+from pipeline.task import builtin_task_path
+
+RECOVERY_TOL = 1e-9
+#: Generated starts per recovery task (each is local; a few of them find the global fit).
+RECOVERY_STARTS = 6
+#: The issue's bar on the Hsieh task: position RMS at most this fraction of the thesis linkage's.
+HSIEH_FRACTION = 1.0 / 3.0
+
+
+@pytest.fixture(scope="module")
+def hsieh():
+    return load_task(builtin_task_path("hsieh2017-9"))
+
+
+@pytest.mark.parametrize(("kind", "n"), [(k, n) for k in KNOWN for n in (5, 9, 20)])
+def test_recovery_from_generated_starts(kind: Grashof, n: int) -> None:
+    fb = KNOWN[kind]
+    task = task_of(sampled_poses(fb, n, seed=n + 1))
+    res = synthesize(task, starts=RECOVERY_STARTS, seed=n, penalties=PenaltySettings.off())
+    assert res.errors.metric_rms <= RECOVERY_TOL * task.scale
+    assert res.status == Status.CONVERGED
+    assert all(c.generated for c in res.all)
+    if n > 5:  # unique exact four-bar: the recovered motion is the known one
+        on = closest_poses(res.fourbar, dense_motion(fb), task.metric)
+        assert np.max(on.distance) <= 1e-6 * task.scale
+
+
+def test_hsieh_best_result_beats_the_thesis_linkage_threefold(hsieh) -> None:
+    res = synthesize(hsieh, starts=3, seed=0)
+    thesis = pose_errors(hsieh.poses, closest_poses(hsieh.published_solution, hsieh.poses, hsieh.metric))
+    assert res.feasible
+    assert res.errors.position_rms <= HSIEH_FRACTION * thesis.position_rms
+    assert res.errors.metric_rms < thesis.metric_rms
+
+
+def test_errors_are_measured_from_the_closest_poses(hsieh) -> None:
+    fb = hsieh.published_solution
+    cl = closest_poses(fb, hsieh.poses, hsieh.metric)
+    e = pose_errors(hsieh.poses, cl)
+    d = np.linalg.norm(cl.pose[:, :2] - hsieh.poses[:, :2], axis=1)
+    assert e.position_rms == pytest.approx(np.sqrt(np.mean(d**2)))
+    assert e.position_max == pytest.approx(np.max(d))
+    ang = np.degrees(np.abs(angle_difference(cl.pose[:, 2], hsieh.poses[:, 2])))
+    assert e.angle_max_deg == pytest.approx(np.max(ang)) and e.angle_max_deg < 180
+    # the metric RMS is the distance of the task's metric (feature points), by its definition
+    by_points = hsieh.metric.distance_by_points(cl.pose, hsieh.poses)
+    assert e.metric_rms == pytest.approx(np.sqrt(np.mean(by_points**2)), rel=1e-9)
+    assert e["metric_rms"] == e.metric_rms and set(e.to_json()) >= {"metric_rms", "angle_max_deg"}
+    with pytest.raises(KeyError):
+        e["nope"]
+
+
+def test_results_are_ranked_feasible_first_then_by_residual_and_distinct() -> None:
+    fb = KNOWN[Grashof.CRANK_ROCKER]
+    task = task_of(sampled_poses(fb, 9, 3) + np.random.default_rng(0).normal(scale=0.02, size=(9, 3)))
+    res = synthesize(task, starts=8, seed=1, keep=3, penalties=PenaltySettings.off())
+    keys = [(not c.feasible, c.errors.metric_rms) for c in res.candidates]
+    assert keys == sorted(keys)
+    assert res.fourbar is res.candidates[0].fourbar and isinstance(res.errors, Errors)
+    assert res.errors.metric_rms == min(c.errors.metric_rms for c in res.all)
+    for i, a in enumerate(res.candidates):
+        for b in res.candidates[i + 1:]:
+            pa, pb = a.fourbar.params, b.fourbar.params
+            assert min(np.max(np.abs(pa - pb)), np.max(np.abs(pa - np.r_[pb[5:], pb[:5]]))) > 1e-6
+    assert len(res.all) == 8 and len(res.timings["per_start"]) == 8
+
+
+def test_same_results_on_every_executor(hsieh) -> None:
+    a = synthesize(hsieh, starts=2, seed=5, executor=SerialExecutor())
+    b = synthesize(hsieh, starts=2, seed=5, executor=ProcessExecutor(workers=2))
+    assert [c.fourbar.params.tolist() for c in a.all] == [c.fourbar.params.tolist() for c in b.all]
+    c = synthesize(hsieh, starts=2, seed=6)
+    assert c.all[0].start.params.tolist() != a.all[0].start.params.tolist()
+
+
+def test_a_user_start_is_used_first_then_perturbed(hsieh) -> None:
+    init = hsieh.published_solution
+    res = synthesize(hsieh, starts=3, seed=0, initial=init, penalties=PenaltySettings.off())
+    assert np.array_equal(res.all[0].start.params, init.params)
+    assert not any(c.generated for c in res.all)
+    assert not np.array_equal(res.all[1].start.params, init.params)
+    assert res.errors.metric_rms < pose_errors(hsieh.poses, closest_poses(init, hsieh.poses,
+                                                                          hsieh.metric)).metric_rms
+
+
+def test_penalty_settings_default_to_the_tasks_and_can_be_turned_off(hsieh) -> None:
+    on = synthesize(hsieh, starts=1, seed=0)
+    off = synthesize(hsieh, starts=1, seed=0, penalties=PenaltySettings.off())
+    assert not any(r.penalties for r in off.history)
+    # the thesis-like optimum is close to folding: the default folding penalty is active on the way
+    assert any(r.penalties for r in on.history)
+
+
+def test_progress_lines_and_derivative_check(hsieh) -> None:
+    lines: list[str] = []
+    res = synthesize(hsieh, starts=2, seed=0, progress=lines.append, check_derivatives=True)
+    assert len(lines) >= 3 and any("best" in ln for ln in lines)
+    assert all(c.result.derivative_error < 1e-6 for c in res.all)
+
+
+@pytest.mark.parametrize(("opt", "value"), [("starts", 0), ("starts", 2.5), ("seed", -1), ("keep", 0),
+                                            ("max_iterations", 0), ("tolerance", -1.0),
+                                            ("initial", {"ground": 1})])
+def test_bad_options_raise_input_error_naming_the_option(hsieh, opt: str, value) -> None:
+    with pytest.raises(InputError) as e:
+        synthesize(hsieh, **{opt: value})
+    assert e.value.field == opt
+
+
+def test_a_start_that_cannot_assemble_ranks_last_and_reports_diverged(hsieh) -> None:
+    far = FourBar(np.array([[0.0, 0.0], [1000.0, 0.0]]), np.array([[0.0, 0.0], [1.0, 0.0]]), 1.0, 1.0)
+    res = synthesize(hsieh, starts=1, initial=far)
+    assert res.status == Status.DIVERGED and not res.feasible
+    assert not np.isfinite(res.errors.metric_rms)
