@@ -13,7 +13,9 @@
      Open a generated file in the viewer: python -m mujoco.viewer, option mjcf=FILE (two dashes) -->
 <mujoco model="fourbar">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" integrator="RK4" gravity="0 0 0"/>
+  <option timestep="0.002" integrator="RK4" gravity="0 0 0">
+    <flag contact="disable"/>
+  </option>
   <size memory="1M"/>
 
   <visual>

@@ -215,17 +215,24 @@ def simulate(
     xquat = np.empty((n, model.nbody, 4))
     sites = np.empty((n, model.nsite, 3))
     times = np.empty(n)
-    qpos[0], xpos[0], xquat[0], sites[0] = data.qpos, data.xpos, data.xquat, data.site_xpos
+    # the views stay valid for the life of `data`; fetching them once saves a binding call per step
+    v_qpos, v_xpos, v_xquat, v_site = data.qpos, data.xpos, data.xquat, data.site_xpos
+    qpos[0], xpos[0], xquat[0], sites[0] = v_qpos, v_xpos, v_xquat, v_site
     times[0] = data.time
     report_every = max(1, steps // 4)
+    reference = (theta_cmd - q0).tolist()
+    step, kinematics = mujoco.mj_step, mujoco.mj_kinematics
     messages: list[str] = []
     with _collect_warnings(messages):
         for k in range(1, n):
-            drive[0] = theta_cmd[k] - q0
-            mujoco.mj_step(model, data)
-            mujoco.mj_kinematics(model, data)  # xpos is otherwise from the pre-step qpos (P7)
-            qpos[k], xpos[k], xquat[k], sites[k], times[k] = (data.qpos, data.xpos, data.xquat,
-                                                              data.site_xpos, data.time)
+            drive[0] = reference[k]
+            step(model, data)
+            kinematics(model, data)  # xpos is otherwise from the pre-step qpos (P7)
+            qpos[k] = v_qpos
+            xpos[k] = v_xpos
+            xquat[k] = v_xquat
+            sites[k] = v_site
+            times[k] = data.time  # (an auto-reset on BADQACC would show here as well)
             if progress is not None and k % report_every == 0:
                 progress(f"simulate: step {k}/{steps}")
     drive[0] = 0.0

@@ -65,7 +65,7 @@ DEVIATION_LIMIT = 1e-3
 #: Health: a fully turning crank must end within this angle (rad) of its commanded end.
 STALL_TOL = 1e-2
 #: Steps of each dead-point-zone extension, and the fraction of them spent holding the target angle.
-EXTENSION_STEPS = 400
+EXTENSION_STEPS = 200
 EXTENSION_DWELL = 0.3
 
 
@@ -308,7 +308,10 @@ def verify(
         extensions.append(ext)
         esig, ecirc, ebranch = simulated_labels(fourbar, ext)
         eref = np.where(esig == 0, sig0, esig)
-        edev = deviation(fourbar, metric, ext, eref)
+        # near a dead point the pose is a steep function of the crank angle, so the deviation at the
+        # simulated crank angle magnifies the loop gap; the distance to the analytic motion (nearest
+        # point, any crank angle) is the accuracy that matters for "reached"
+        edev = closest_poses(fourbar, ext.coupler_pose, metric).distance
         etol = TOL_FACTOR * ((float(np.nanmax(edev)) if np.any(np.isfinite(edev)) else math.inf)
                              + chord_error(fourbar, metric, ext.crank_angle, sig0)) + TOL_FLOOR * size_m
         if ext.warnings or not np.all(np.isfinite(ext.coupler_pose)):

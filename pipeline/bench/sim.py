@@ -1,0 +1,99 @@
+"""Benchmark: build, compile and sweep one four-bar in MuJoCo (target ≤ 50 ms for 2000 steps).
+
+Lines (times are the minimum over repetitions; the machine has 2 cores shared with other work):
+
+* **build + compile + sweep**: :func:`pipeline.mjcf.build_mjcf` + :func:`pipeline.simulate.simulate`
+  (RK4, per-step drive update, ``mj_kinematics`` and recording), against the bare MuJoCo loop on the
+  same compiled model (``mj_step`` only, no Python-side drive or recording): ratio = bare / project.
+* **per step**: the same two, in µs per step, so the MCAP benchmark's write cost per step can be put
+  next to it.
+* **build + compile**: the MJCF text and ``MjModel.from_xml_string``.
+* **implicitfast sweep**: the same sweep with the cheaper integrator the notes measured, and the loop
+  gap of each (the reason RK4 is the default).
+* **analytic sweep**: :func:`pipeline.fourbar.configuration` at the same 2001 crank angles, the
+  kinematic ground truth the simulation is checked against.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import mujoco
+import numpy as np
+
+from . import BenchLine
+
+#: The crank-rocker of the notes (a=.1, b=.35, c=.3, d=.3) with an offset coupler frame.
+FOURBAR_JSON = {"ground": [[0.0, 0.0], [0.3, 0.0]], "coupler": [[0.02, -0.01], [0.36, 0.05]],
+                "crank": 0.1, "follower": 0.3}
+START_ANGLE = 0.7
+STEPS = 2000
+
+
+def _best(fn: Callable[[], object], repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> list[BenchLine]:
+    from ..fourbar import FourBar, configuration
+    from ..mjcf import build_mjcf, compile_model
+    from ..simulate import simulate
+
+    say = progress or (lambda _s: None)
+    repeats = 2 if quick else 7
+    fb = FourBar.from_json(FOURBAR_JSON)
+    size = fb.size
+
+    say(f"build + compile + sweep {STEPS} steps × {repeats}")
+    gaps: dict[str, float] = {}
+
+    def project() -> None:
+        tr = simulate(fb, START_ANGLE, 1.0, steps=STEPS, xml=build_mjcf(fb, START_ANGLE, 1.0))
+        gaps["RK4"] = tr.max_gap
+
+    t_project = _best(project, repeats)
+    t_build = _best(lambda: compile_model(build_mjcf(fb, START_ANGLE, 1.0)), repeats)
+
+    xml = build_mjcf(fb, START_ANGLE, 1.0)
+    model = compile_model(xml)
+    data = mujoco.MjData(model)
+
+    def bare() -> None:
+        mujoco.mj_resetDataKeyframe(model, data, model.key("start").id)
+        for _ in range(STEPS):
+            mujoco.mj_step(model, data)
+
+    say("bare mj_step loop")
+    t_bare = _best(bare, repeats)
+
+    say("implicitfast sweep")
+    xml_if = xml.replace('integrator="RK4"', 'integrator="implicitfast"')
+
+    def implicit() -> None:
+        tr = simulate(fb, START_ANGLE, 1.0, steps=STEPS, xml=xml_if)
+        gaps["implicitfast"] = tr.max_gap
+
+    t_implicit = _best(implicit, repeats)
+
+    phi = START_ANGLE + np.linspace(0.0, 2.0 * np.pi, STEPS + 1)
+    t_analytic = _best(lambda: configuration(fb, phi, 1.0), repeats)
+
+    n = STEPS + 1
+    return [
+        BenchLine("sim build+compile+sweep", "ms", t_project * 1e3, t_bare * 1e3,
+                  "bare mj_step loop (no drive, no recording)",
+                  f"{STEPS} steps, RK4, dt 2 ms; target ≤ 50 ms; loop gap {gaps['RK4'] / size:.1e} of size"),
+        BenchLine("sim per step", "µs/step", t_project / n * 1e6, t_bare / STEPS * 1e6,
+                  "bare mj_step per step", "drive update + mj_step + mj_kinematics + recording"),
+        BenchLine("sim build+compile", "ms", t_build * 1e3, note="MJCF text (ElementTree) + from_xml_string"),
+        BenchLine("sim sweep, implicitfast", "ms", t_implicit * 1e3, t_project * 1e3, "RK4 sweep (default)",
+                  f"loop gap {gaps['implicitfast'] / size:.1e} of size vs RK4 {gaps['RK4'] / size:.1e}"),
+        BenchLine("sim analytic sweep", "ms", t_analytic * 1e3, t_project * 1e3, "MuJoCo sweep",
+                  f"pipeline.fourbar.configuration at the same {n} crank angles"),
+    ]

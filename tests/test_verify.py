@@ -1,0 +1,137 @@
+"""The physics verdict: verified / defect / inconclusive, checked on linkages with known answers and
+against the independent labels of the defect regression corpus (tests/data/defect_corpus.json)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from types import SimpleNamespace
+
+import mujoco
+import numpy as np
+import pytest
+
+from pipeline.closest import closest_poses
+from pipeline.fourbar import FourBar, configuration
+from pipeline.metric import Metric
+from pipeline.verify import nearest_on_polyline, verify
+
+CORPUS = os.path.join(os.path.dirname(__file__), "data", "defect_corpus.json")
+#: Steps per sweep for the corpus run (half the default: the corpus has 268 cases).
+CORPUS_STEPS = 1000
+#: At most this fraction of the corpus may come back inconclusive.
+MAX_INCONCLUSIVE = 0.03
+
+CRANK_ROCKER = FourBar(ground=[[0, 0], [0.3, 0]], coupler=[[0.02, -0.01], [0.36, 0.05]], crank=0.1,
+                       follower=0.3)
+TRIPLE_ROCKER = FourBar(ground=[[0, 0], [0.3, 0]], coupler=[[0.05, 0.02], [0.3, 0.02]], crank=0.2,
+                        follower=0.2)
+
+
+def _task(poses, ordered=False):
+    poses = np.asarray(poses, dtype=float)
+    return SimpleNamespace(poses=poses, metric=Metric.default_for(poses), ordered=ordered)
+
+
+def test_poses_on_one_circuit_are_verified_and_the_json_has_the_interface_keys(tmp_path):
+    poses = configuration(CRANK_ROCKER, np.array([0.3, 1.4, 2.9, 4.4, 5.6]), 1.0).pose
+    path = tmp_path / "model.xml"
+    v = verify(CRANK_ROCKER, _task(poses), mjcf_path=path)
+    assert v.verdict == "verified" and v.verified, v.reason
+    js = json.loads(json.dumps(v.to_json()))
+    for key in ("verdict", "verified", "reason", "per_target", "max_gap", "steps", "circuit_consistent",
+                "analytic", "disagreements"):
+        assert key in js
+    assert js["circuit_consistent"] is True and js["disagreements"] == []
+    assert all(r["reached"] and r["distance"] <= r["tolerance"] for r in js["per_target"])
+    # the tolerance comes from the measured accuracy: far below the linkage size
+    assert v.tolerance < 1e-4 * CRANK_ROCKER.size
+    # the MJCF was written and is the model that was simulated
+    assert path.read_text() == v.mjcf
+    mujoco.MjModel.from_xml_path(str(path))
+    assert v.trajectory is not None and v.trajectory.steps == js["steps"]
+
+
+def test_a_circuit_defect_is_confirmed():
+    p1 = configuration(CRANK_ROCKER, np.array([0.3, 2.0, 4.0]), 1.0).pose
+    p2 = configuration(CRANK_ROCKER, np.array([1.0, 3.0]), -1.0).pose
+    v = verify(CRANK_ROCKER, _task(np.vstack([p1, p2])))
+    assert v.verdict == "defect", v.reason
+    assert [r["reached"] for r in v.per_target] == [True, True, True, False, False]
+    assert v.analytic["defects"]["circuit"] is True
+    assert v.disagreements == []
+    assert v.circuit_consistent  # every reached target is on the simulated circuit
+    missed = [r["distance"] for r in v.per_target if not r["reached"]]
+    assert min(missed) > 1e3 * v.tolerance  # the other circuit is far, not a borderline call
+
+
+def test_a_pose_perturbed_off_the_motion_is_not_reached():
+    """The notes' trap: a 2 mm perturbation must not count as reached (tolerance from accuracy)."""
+    poses = configuration(CRANK_ROCKER, np.array([0.3, 1.4, 2.9]), 1.0).pose
+    task = _task(poses)
+    cp = closest_poses(CRANK_ROCKER, poses, task.metric)
+    # move one closest pose off the motion by 2 mm normal to it: the verifier must see it
+    off = cp.pose.copy()
+    off[1, :2] += [0.0, 0.002]
+    cp2 = type(cp)(pose=off, crank_angle=cp.crank_angle, sigma=cp.sigma, circuit=cp.circuit,
+                   distance=cp.distance)
+    v = verify(CRANK_ROCKER, task, closest=cp2)
+    assert v.verdict == "defect"
+    assert [r["reached"] for r in v.per_target] == [True, False, True]
+
+
+def test_a_branch_defect_of_a_triple_rocker_is_confirmed():
+    p1 = configuration(TRIPLE_ROCKER, np.radians([-60.0, 10.0, 90.0]), 1.0).pose
+    p2 = configuration(TRIPLE_ROCKER, np.radians([30.0]), -1.0).pose
+    v = verify(TRIPLE_ROCKER, _task(np.vstack([p1, p2])))
+    assert v.verdict == "defect", v.reason
+    assert v.analytic["defects"]["branch"] is True
+    assert [r["reached"] for r in v.per_target] == [True, True, True, False]
+    assert v.disagreements == []
+
+
+def test_a_dead_point_pose_is_reached_by_driving_into_the_dead_point_zone():
+    dead = math.acos((0.2**2 + 0.3**2 - 0.45**2) / (2 * 0.2 * 0.3))  # e = h + ρ2 = 0.45
+    poses = configuration(TRIPLE_ROCKER, np.array([0.2, 1.2, dead]), 1.0).pose
+    v = verify(TRIPLE_ROCKER, _task(poses))
+    assert v.verdict == "verified", v.reason
+    assert v.per_target[2]["dead_point_zone"] and v.start["extensions"] == 1
+
+
+def test_a_near_change_point_is_inconclusive():
+    """Notes §5: the family a=.1, b=.35, d=.3, c=.15+ε folds at θ=0; at ε=1e-6 the soft loop cannot
+    tell the circuits apart."""
+    fb = FourBar(ground=[[0, 0], [0.3, 0]], coupler=[[0, 0], [0.35, 0]], crank=0.1, follower=0.15 + 1e-6)
+    poses = configuration(fb, np.array([0.5, 1.5, 2.5, 4.0]), 1.0).pose
+    v = verify(fb, _task(poses))
+    assert v.verdict == "inconclusive" and not v.verified
+    assert "change point" in v.reason
+
+
+def test_nearest_on_polyline_against_brute_force():
+    rng = np.random.default_rng(3)
+    pts = np.cumsum(rng.normal(size=(40, 4)), axis=0)
+    tg = rng.normal(size=(5, 4)) * 3
+    d, _ = nearest_on_polyline(pts, tg)
+    s = np.linspace(0, 1, 2001)[:, None]
+    dense = np.concatenate([pts[k] + s * (pts[k + 1] - pts[k]) for k in range(len(pts) - 1)])
+    brute = np.min(np.linalg.norm(dense[None] - tg[:, None], axis=-1), axis=1)
+    assert np.all(d <= brute + 1e-12) and np.all(brute - d < 1e-2)
+
+
+@pytest.mark.skipif(not os.path.exists(CORPUS), reason="the defect corpus is generated by another issue")
+def test_the_simulated_verdict_agrees_with_the_corpus_labels():
+    cases = json.load(open(CORPUS))["cases"]
+    inconclusive, wrong = [], []
+    for c in cases:
+        fb = FourBar.from_json(c["fourbar"])
+        v = verify(fb, _task(c["poses"], c["ordered"]), steps=CORPUS_STEPS)
+        e = c["expected"]
+        expected = "defect" if (e["circuit"] or e["branch"] or e["order"]) else "verified"
+        if v.verdict == "inconclusive":
+            inconclusive.append(c["name"])
+        elif v.verdict != expected:
+            wrong.append((c["name"], v.verdict, expected, v.reason))
+    assert wrong == []
+    assert len(inconclusive) <= MAX_INCONCLUSIVE * len(cases), inconclusive
