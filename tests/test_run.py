@@ -34,6 +34,8 @@ from pipeline.task import load_fourbar, load_task
 
 #: Agreement of the report with a re-analysis (same code path, rounding only).
 REANALYSIS_RTOL = 1e-9
+#: An exact task must be refitted to this fraction of its scale.
+EXACT_TOL = 1e-6
 STARTS = 3
 SEED = 7
 
@@ -77,8 +79,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 def test_exit_status_and_directory(run: dict[str, Any]) -> None:
     report = _strict((run["dir"] / "report.json").read_text())
-    assert run["code"] in (0, 1), run["stderr"]
     assert run["code"] == report["exit_code"] == (0 if report["status"] == STATUS_OK else 1)
+    assert run["code"] == 0, report["reasons"]  # an exact, drivable task: verified defect-free
     assert len(run["dirs"]) == 1, "one run, one directory, no temporary left behind"
     assert re.fullmatch(r"\d{8}T\d{6}Z-small-crank-rocker", run["dirs"][0])
     assert not any(d.startswith(TMP_PREFIX) for d in run["dirs"])
@@ -152,6 +154,8 @@ def test_report_matches_a_reanalysis_of_fourbar_json(run: dict[str, Any]) -> Non
         assert report["defects"][k] == fresh["defects"][k]
     assert report["grashof"] == fresh["grashof"] == str(grashof(fb))
     assert [r["circuit"] for r in report["closest"]] == [r["circuit"] for r in fresh["closest"]]
+    # an exact task is refitted (recovery of a known answer)
+    assert e["position_max"] <= EXACT_TOL * scale
     # the published linkage (the exact one here) is measured the same way: zero error, no defect
     pub = report["published"]
     assert pub is not None and pub["errors"]["position_max"] <= 1e-9 * scale
