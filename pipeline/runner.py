@@ -387,7 +387,7 @@ def _figures(tmp: str, task: Task, fb: FourBar, closest: Any, result: Any, verif
     def p(role: str) -> str:
         return os.path.join(tmp, FILES[role])
 
-    plots.plot_residual(p("figure_residual"), result.history)
+    plots.plot_residual(p("figure_residual"), result, title=f"{task.name}: residual of the best start")
     if not assembled:
         return
     plots.plot_poses(p("figure_poses"), fb, task, closest)
