@@ -1,0 +1,87 @@
+"""Figures: every plotting function writes a readable PNG at the path it returns."""
+
+from __future__ import annotations
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from pipeline import load_task
+from pipeline.closest import closest_poses
+from pipeline.evolution import evolve
+from pipeline.penalties import PenaltySettings
+from pipeline.plots import (
+    outline,
+    plot_coupler_curve,
+    plot_poses,
+    plot_residual,
+    plot_residuals,
+    plot_snapshots,
+    residual_curve,
+)
+from pipeline.task import builtin_task_path, task_from_json
+
+
+@pytest.fixture(scope="module")
+def run():
+    task = load_task(builtin_task_path("hsieh2017-9"))
+    fb = task.published_solution
+    res = evolve(fb, task.poses, task.metric, scale=task.scale, penalties=PenaltySettings.off())
+    return task, fb, res
+
+
+def _png(path) -> np.ndarray:
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+    assert np.ptp(img[..., :3]) > 0  # not a blank canvas
+    return img
+
+
+def test_each_figure_is_written_where_it_says(tmp_path, run) -> None:
+    task, fb, res = run
+    cl0 = closest_poses(fb, task.poses, task.metric)
+    paths = [
+        plot_poses(tmp_path / "poses.png", res.fourbar, task, res.closest),
+        plot_coupler_curve(tmp_path / "curve.png", res.fourbar, task, res.closest),
+        plot_residual(tmp_path / "res.png", res.history),
+        plot_residuals(tmp_path / "two.png", [("plain", res), ("start only", [cl0.distance.mean()] * 3)]),
+        plot_snapshots(tmp_path / "snap.png", task,
+                       [("initial", fb, cl0), ("final", res.fourbar, res.closest)]),
+    ]
+    for p in paths:
+        assert isinstance(p, str) and p.endswith(".png")
+        _png(p)
+    wide = mpimg.imread(paths[-1])
+    assert wide.shape[1] > wide.shape[0]  # the snapshot row is side by side
+
+
+def test_residual_curve_reads_results_records_and_numbers(run) -> None:
+    _, _, res = run
+    assert np.array_equal(residual_curve(res), res.residuals)
+    assert np.array_equal(residual_curve(res.history), [r.residual for r in res.history])
+    assert np.array_equal(residual_curve([1.0, 0.5]), [1.0, 0.5])
+    assert residual_curve(res)[-1] == res.residual
+
+
+def test_outline_is_the_feature_polygon_or_a_triangle() -> None:
+    poses = [[0, 0, 0], [1, 0, 0.5], [2, 1, 1.0]]
+    default = task_from_json({"poses": poses})
+    tri = outline(default)
+    assert tri.shape == (3, 2)
+    pts = [[0, 0], [1, 0], [1, 1], [0, 1]]
+    given = task_from_json({"poses": poses, "feature_points": [pts[0], pts[2], pts[1], pts[3]]})
+    poly = outline(given)
+    assert poly.shape == (4, 2) and {tuple(p) for p in poly} == {tuple(map(float, p)) for p in pts}
+    # ordered around the centre: consecutive edges never cross the centre (a simple polygon)
+    ang = np.arctan2(poly[:, 1] - 0.5, poly[:, 0] - 0.5)
+    assert np.all(np.diff(ang) > 0)
+
+
+def test_a_four_bar_that_does_not_assemble_still_draws(tmp_path, run) -> None:
+    task, _, _ = run
+    from pipeline.fourbar import FourBar
+
+    far = FourBar(np.array([[0.0, 0.0], [1000.0, 0.0]]), np.array([[0.0, 0.0], [1.0, 0.0]]), 1.0, 1.0)
+    cl = closest_poses(far, task.poses, task.metric)
+    _png(plot_poses(tmp_path / "p.png", far, task, cl))
+    _png(plot_coupler_curve(tmp_path / "c.png", far, task, cl))
