@@ -374,8 +374,9 @@ def _chart_values(s: Array, ch: _Chart, metric: Metric) -> tuple[Array, Array, A
     rot = (B - A) * np.conj(b - a) / h**2
     t = A - rot * a
     pose = np.stack([t.real, t.imag, np.angle(rot)], axis=-1)
-    mu_s = np.angle((A - B) / (B0 - B))
-    sin_a = np.imag(np.conj(B0 - A) * (B - A)) / (np.abs(B0 - A) * h)
+    with np.errstate(invalid="ignore", divide="ignore"):  # NaN where it does not assemble
+        mu_s = np.angle((A - B) / (B0 - B))
+        sin_a = np.imag(np.conj(B0 - A) * (B - A)) / (np.abs(B0 - A) * h)
     return metric.embed(pose), mu_s, sin_a
 
 
