@@ -1,7 +1,7 @@
 """Killing ``fourbar run`` at random moments never leaves a directory that looks complete.
 
 Each trial starts a real ``fourbar run`` process and sends it SIGKILL or SIGINT after a delay drawn
-from a seeded generator (spread over the whole run: start-up, synthesis, simulation, writing). Then
+from a seeded generator (stratified over the whole run: start-up, synthesis, simulation, writing). Then
 every folder in the output directory is either
 
 * a complete run (every file of :data:`pipeline.runner.FILES` present and ``report.json`` valid JSON
@@ -30,7 +30,7 @@ from pipeline.runner import FILES, TMP_PREFIX
 SEED = 20261213
 #: Trials per signal.
 TRIALS = 3
-#: Kill moments are drawn uniformly from [0, KILL_WINDOW_FACTOR × the duration of a full run].
+#: Kill moments are drawn from [0, KILL_WINDOW_FACTOR × the duration of a full run], one per slice.
 KILL_WINDOW_FACTOR = 1.1
 #: Longest a run (or its clean-up after SIGINT) may take before the test gives up.
 TIMEOUT_S = 120.0
@@ -80,7 +80,10 @@ def full_duration(task: Path, tmp_path_factory: pytest.TempPathFactory) -> float
 def test_killed_runs_never_look_complete(sig: signal.Signals, task: Path, full_duration: float,
                                          tmp_path: Path) -> None:
     rng = np.random.default_rng(SEED + int(sig))
-    delays = rng.uniform(0.0, KILL_WINDOW_FACTOR * full_duration, TRIALS)
+    # stratified: trial k falls in the k-th slice of the window, so start-up, synthesis, simulation
+    # and the writing of the files all get a trial
+    window = KILL_WINDOW_FACTOR * full_duration
+    delays = (np.arange(TRIALS) + rng.uniform(0.0, 1.0, TRIALS)) * window / TRIALS
     outcomes = []
     for k, delay in enumerate(delays):
         out = tmp_path / f"out{k}"
