@@ -2,34 +2,52 @@
 
 For a target ``q`` the closest pose is ``p = argmin dist(q, ·)`` over the *whole* motion: every circuit
 and both assembly branches. The seed paper used a local constrained optimiser (1–2 ms a point, "no
-guarantee that we really end up in the global minimum"). Here it is global and batched:
+guarantee that we really end up in the global minimum"). Here it is global and batched.
+
+**The torus form.** Write the crank pin ``A = A0 + ρ1 e^{iφ}`` and the follower pin
+``B = B0 + ρ2 e^{iψ}`` (complex numbers). The coupler pose is fixed by the two pins: its rotation is
+``e^{iθ} = (B − A)/(b − a)`` and the barycenter of the feature points is ``c = (1 − w) A + w B`` with
+``w = (c̄ − a)/(b − a)``, ``c̄`` the barycenter in the coupler frame. The metric (SPEC §2; on SE(2) only
+the mass M, barycenter and polar moment J matter) is then a Hermitian quadratic form in ``(A, B)``, so
+on the torus ``(φ, ψ)``
+
+    f = dist² = f0 + 2 Re(α e^{iφ} + β e^{iψ} + γ e^{i(ψ−φ)}),
+    g = |B − A|² − h² = g0 + 2 Re(α' e^{iφ} + β' e^{iψ} + γ' e^{i(ψ−φ)}),
+
+with α, β depending on the target and γ, α', β', γ' on the four-bar only. The motion is the curve
+``g = 0``; every derivative of ``f`` and ``g`` is a fixed linear combination of the six products
+``α e^{iφ}, …, γ' e^{i(ψ−φ)}``, so all of them come out of one small matrix product.
 
 1. **Coarse search.** Every circuit is sampled uniformly in its loop parameter (see
-   :mod:`pipeline.fourbar`: on a rocking crank the samples cluster at the dead points, where the two
-   σ-branches join, so each loop is one closed sequence). In the metric's Euclidean embedding of SE(2)
-   (:meth:`Metric.embed`) all target–sample distances are one matrix product. The lowest discrete
-   local minima of each target's distance sequence become candidates.
-2. **Refinement.** Each candidate is refined by safeguarded Newton iterations on ``f(angle) = dist²``
-   in a chart of the motion: driven by the crank angle φ, or by the follower angle ψ where the crank
-   chart is ill-conditioned (near a crank dead point the follower angle is a smooth parameter, and
-   the two charts are singular together only at a folding four-bar). Derivatives are analytic
-   (implicit differentiation of the circle constraints, first and second order).
-3. **Warm start.** A previous result adds its crank angles as extra candidates, so the evolution never
-   loses a minimum it was tracking; ``global_search=False`` refines only those.
+   :mod:`pipeline.fourbar`; on a rocking crank the samples cluster at the dead points, where the two
+   σ-branches join, so each loop is one closed sequence). ``f`` at all target–sample pairs is one
+   matrix product (up to a per-target constant); the lowest discrete local minima of each target's
+   sequence become candidates.
+2. **Refinement.** Newton's method on the two equations ``g = 0`` and ``∂f/∂φ ∂g/∂ψ − ∂f/∂ψ ∂g/∂φ = 0``
+   (the gradient of ``f`` normal to the curve) in the two angles at once. Unlike a chart of the motion
+   by the crank or the follower angle, this has no singularity at the dead points of either link: its
+   Jacobian is regular at every non-degenerate closest pose of a four-bar that does not fold.
+3. **Safeguard.** The distance is then computed directly (``M|c − c_q|² + J|e^{iθ} − e^{iθ_q}|²``,
+   without cancellation) at the refined and at the starting sample of every candidate; a refined point
+   that left the motion, or did worse than its sample, is discarded, and the best survivor per target
+   is the answer.
+4. **Warm start.** A previous result adds its poses as extra candidates, so the evolution never loses a
+   minimum it was tracking; ``global_search=False`` refines only those.
 
-The result reports, per target, the pose, crank angle φ, assembly sign σ, circuit (loop index), the
-metric distance, and the loop parameter.
+The result reports, per target, the pose, crank angle φ, assembly sign σ, circuit (loop index) and the
+metric distance.
 """
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .fourbar import FourBar, circuit_of, dyad_solve, loops
+from .fourbar import FourBar, Loop, loops
 from .metric import Metric
 from .se2 import Array
 
@@ -37,12 +55,15 @@ from .se2 import Array
 DEFAULT_SAMPLES = 128
 #: Lowest discrete local minima refined per target.
 DEFAULT_CANDIDATES = 3
-#: Newton iterations (quadratic convergence from a sample spacing; extra ones cost little).
-NEWTON_ITERATIONS = 4
-#: Largest Newton step in a chart angle (radians).
+#: Newton iterations at most (quadratic convergence from a sample; it stops early when converged).
+NEWTON_ITERATIONS = 5
+#: Largest Newton step in either angle (radians).
 MAX_STEP = 0.3
-#: Step halvings tried when a Newton step leaves the motion or increases the distance.
-HALVINGS = 4
+#: Newton stops when no angle moved by more than this (radians): convergence is quadratic, so the
+#: error left after such a step is of the order of its square.
+STEP_TOL = 1e-9
+#: A refined point is on the motion if ``| |B − A|² − h² | ≤ ON_MOTION_TOL · h²``.
+ON_MOTION_TOL = 1e-10
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,93 +87,91 @@ class ClosestPoses:
         return bool(np.all(np.isfinite(self.distance)))
 
 
-def _c(p: ArrayLike) -> Array:
-    p = np.asarray(p, dtype=float)
-    return p[..., 0] + 1j * p[..., 1]
+# --- constant tables ------------------------------------------------------------------------------
+# Rows of the derivative table D = Re(W @ T), T = (αEp, βEs, γEps, α'Ep, β'Es, γ'Eps) with
+# Ep = e^{iφ}, Es = e^{iψ}, Eps = e^{i(ψ−φ)}; f̃ = (f − f0)/2 and G = g/2 − g0/2:
+# f̃φ, f̃ψ, f̃φφ, f̃ψψ, f̃φψ, G, Gφ, Gψ, Gφφ, Gψψ, Gφψ.
+_W = np.array(
+    [
+        [1j, 0, -1j, 0, 0, 0],
+        [0, 1j, 1j, 0, 0, 0],
+        [-1, 0, -1, 0, 0, 0],
+        [0, -1, -1, 0, 0, 0],
+        [0, 0, 1, 0, 0, 0],
+        [0, 0, 0, 1, 1, 1],
+        [0, 0, 0, 1j, 0, -1j],
+        [0, 0, 0, 0, 1j, 1j],
+        [0, 0, 0, -1, 0, -1],
+        [0, 0, 0, 0, -1, -1],
+        [0, 0, 0, 0, 0, 1],
+    ],
+    dtype=complex,
+)
+# H = f̃φ Gψ − f̃ψ Gφ (the gradient of f across the curve) and its two derivatives, from ten products.
+_P1 = np.array([0, 1, 2, 0, 4, 1, 4, 0, 3, 1])
+_P2 = np.array([7, 6, 7, 10, 6, 8, 7, 9, 6, 10])
+_SH = np.array(
+    [
+        [1, -1, 0, 0, 0, 0, 0, 0, 0, 0],  # H
+        [0, 0, 1, 1, -1, -1, 0, 0, 0, 0],  # Hφ
+        [0, 0, 0, 0, 0, 0, 1, 1, -1, -1],  # Hψ
+    ],
+    dtype=float,
+)
+# Newton on (G, H): with Z = (G, Gφ, Gψ, H, Hφ, Hψ), det = Gφ Hψ − Gψ Hφ and the steps
+# Δφ = −(G Hψ − Gψ H)/det, Δψ = −(Gφ H − G Hφ)/det, from six products.
+_Q1 = np.array([1, 2, 0, 2, 1, 0])
+_Q2 = np.array([5, 4, 5, 3, 3, 4])
+_SQ = np.array([[1, -1, 0, 0, 0, 0], [0, 0, -1, 1, 0, 0], [0, 0, 0, 0, -1, 1]], dtype=float)
 
 
-@dataclass(frozen=True, eq=False)
-class _Chart:
-    """A dyad chart, per candidate: the linkage driven at pivot ``P0`` by the angle of its pin
-    ``A = P0 + r e^{i angle}``; the other pin B lies at ``|B − Q0| = rho``, on side ``sign``.
-
-    Constants are folded for speed: ``k1 = h² − rho²``, ``cw = conj(w)/h²`` with ``w`` the coupler
-    vector from the driven moving pivot to the other one, ``vc`` the barycenter of the feature points
-    relative to the driven moving pivot (coupler frame).
-    """
-
-    P0: Array
-    r: Array
-    Q0: Array
-    k1: Array
-    sign: Array
-    cw: Array
-    vc: Array
+#: ``X = exp(_LJ @ (φ, ψ)) = (e^{iφ}, e^{iψ}, e^{i(ψ−φ)})``.
+_LJ = 1j * np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 1.0]])
+_PP = np.stack([_P1, _P2])
+_QQ = np.stack([_Q1, _Q2])
 
 
-class _Objective:
-    """``f = M|c − c_q|² + J|e^{iθ} − e^{iθ_q}|²``, c the coupler barycenter (see the metric doc)."""
-
-    def __init__(self, metric: Metric, targets: Array) -> None:
-        self.M = metric.mass
-        self.J = metric.polar_moment
-        self.cbar = complex(*metric.barycenter)
-        self.rot_q = np.exp(1j * targets[:, 2])
-        self.c_q = targets[:, 0] + 1j * targets[:, 1] + self.rot_q * self.cbar
+@lru_cache(maxsize=16)
+def _grid(samples: int) -> tuple[Array, Array]:
+    """``2πu`` and ``−cos 2πu`` for the loop parameters ``u = k / samples``."""
+    u = np.arange(samples) / samples
+    return 2.0 * np.pi * u, -np.cos(2.0 * np.pi * u)
 
 
-def _pins(ch: _Chart, hh: float, ang: Array) -> tuple[Array, Array, Array, Array]:
-    """Crank pin A, coupler vector d = B − A, rotation e^{iθ} and the validity mask."""
-    A = ch.P0 + ch.r * np.exp(1j * ang)
-    v = ch.Q0 - A
-    e = np.abs(v)
-    x = (ch.k1 + e * e) / (2.0 * e)
-    h2 = hh - x * x
-    d = (v / e) * (x + 1j * ch.sign * np.sqrt(np.maximum(h2, 0.0)))
-    return A, d, d * ch.cw, h2 >= 0.0
+@lru_cache(maxsize=32)
+def _loop_signs(kinds: tuple[str, ...], sigmas: tuple[float, ...], samples: int) -> Array:
+    """``i σ`` along the loops, loop after loop: a full loop has one sign, a rocking loop σ = +1 for
+    ``u ≤ ½`` and −1 after."""
+    u = np.arange(samples) / samples
+    rows = [np.full(samples, sg) if kd == "full" else np.where(u <= 0.5, 1.0, -1.0)
+            for kd, sg in zip(kinds, sigmas, strict=True)]
+    return 1j * np.concatenate(rows)
 
 
-def _value(ch: _Chart, hh: float, ang: Array, obj: _Objective, tq: Array, rq: Array) -> Array:
-    """``f = dist²`` along the chart (``inf`` where it does not assemble)."""
-    A, _, rot, valid = _pins(ch, hh, ang)
-    delta = A + rot * ch.vc - tq
-    dr = rot - rq  # |dr|² = 2(1 − cos Δθ), without the cancellation
-    f = obj.M * np.abs(delta) ** 2 + obj.J * np.abs(dr) ** 2
-    return np.where(valid, f, np.inf)
+@lru_cache(maxsize=16)
+def _neighbours(n_loops: int, samples: int) -> Array:
+    """Indices ``(2, n_loops · samples)`` of the previous and next sample on the same (closed) loop."""
+    idx = np.arange(n_loops * samples)
+    base = (idx // samples) * samples
+    return np.stack([base + (idx - base - 1) % samples, base + (idx - base + 1) % samples])
 
 
-def _derivatives(ch: _Chart, hh: float, ang: Array, obj: _Objective, tq: Array, rq: Array
-                 ) -> tuple[Array, Array, Array]:
-    """``f, f', f''`` along the chart angle, by implicit differentiation of the circle constraints.
+_METRIC_CACHE: weakref.WeakKeyDictionary[Metric, tuple[float, float, complex]] = weakref.WeakKeyDictionary()
 
-    With ``Ar = A − P0``: ``A' = i Ar``, ``A'' = −Ar``; the other pin moves on its circle,
-    ``B' = ψ' i bq`` (``bq = B − Q0``) with ``ψ' = Re(d̄ A')/k``, ``k = Im(b̄q d)``, from
-    ``d·d' = 0``; differentiating once more gives ψ''. The coupler angle has ``θ' = Im(d̄ d')/h²``.
-    """
-    A, d, rot, valid = _pins(ch, hh, ang)
-    rvc = rot * ch.vc
-    delta = A + rvc - tq
-    z = rot * np.conj(rq)  # e^{i(θ − θq)}
-    dr = rot - rq
-    f = np.where(valid, obj.M * np.abs(delta) ** 2 + obj.J * np.abs(dr) ** 2, np.inf)
-    Ar = A - ch.P0
-    A1 = 1j * Ar
-    bq = A + d - ch.Q0
-    cd = np.conj(d)
-    k = (np.conj(bq) * d).imag
-    psi1 = (cd * A1).real / k
-    d1 = psi1 * 1j * bq - A1
-    th1 = (cd * d1).imag / hh
-    psi2 = (psi1 * psi1 * (cd * bq).real - (cd * Ar).real - np.abs(d1) ** 2) / k
-    d2 = (psi2 * 1j - psi1 * psi1) * bq + Ar
-    th2 = (cd * d2).imag / hh
-    c1 = A1 + 1j * th1 * rvc
-    c2 = (1j * th2 - th1 * th1) * rvc - Ar
-    cdel = np.conj(delta)
-    f1 = 2.0 * (obj.M * (cdel * c1).real + obj.J * th1 * z.imag)
-    f2 = 2.0 * (obj.M * (np.abs(c1) ** 2 + (cdel * c2).real)
-                + obj.J * (th2 * z.imag + th1 * th1 * z.real))
-    return f, f1, f2
+
+def _metric_constants(metric: Metric) -> tuple[float, float, complex]:
+    """``(M, J, c̄)``: mass, polar moment and barycenter (as x + iy) of the feature points."""
+    got = _METRIC_CACHE.get(metric)
+    if got is None:
+        c = metric.barycenter
+        got = (metric.mass, metric.polar_moment, complex(c[0], c[1]))
+        _METRIC_CACHE[metric] = got
+    return got
+
+
+def _empty(n: int) -> ClosestPoses:
+    nan = np.full(n, np.nan)
+    return ClosestPoses(np.full((n, 3), np.nan), nan, nan.copy(), np.full(n, -1), np.full(n, np.inf))
 
 
 def closest_poses(
@@ -169,143 +188,139 @@ def closest_poses(
     """Closest poses of the motion of ``fourbar`` to target ``poses (n, 3)`` in ``metric``.
 
     Global over all circuits and branches (module doc). ``warm_start`` (a previous result for the same
-    targets) adds its crank angles as candidates; with ``global_search=False`` only those are refined.
+    targets) adds its poses as candidates; with ``global_search=False`` only those are refined.
     A four-bar that does not assemble gives ``distance = inf`` and NaN poses.
     """
     q = np.asarray(poses, dtype=float).reshape(-1, 3)
     n = len(q)
     lp = loops(fourbar)
     if not lp or n == 0:
-        nan = np.full(n, np.nan)
-        return ClosestPoses(np.full((n, 3), np.nan), nan, nan.copy(), np.full(n, -1),
-                            np.full(n, np.inf))
-    A0, B0 = _c(fourbar.ground[0]), _c(fourbar.ground[1])
-    a, b = _c(fourbar.coupler[0]), _c(fourbar.coupler[1])
-    h = fourbar.coupler_length
-    obj = _Objective(metric, q)
+        return _empty(n)
+    (x1, y1), (x2, y2) = fourbar.ground.tolist()
+    (u1, v1), (u2, v2) = fourbar.coupler.tolist()
+    A0, B0, a, b = complex(x1, y1), complex(x2, y2), complex(u1, v1), complex(u2, v2)
+    r1, r2 = fourbar.crank, fourbar.follower
+    hh = abs(b - a) ** 2
+    M, J, cbar = _metric_constants(metric)
 
-    hh = h * h
-    cbar = obj.cbar
-    sm, sj = np.sqrt(obj.M), np.sqrt(obj.J)
-    starts_phi: list[Array] = []
-    starts_sig: list[Array] = []
+    # the quadratic form: c = (1 − w) A + w B, e^{iθ} = k0 (B − A)
+    k0 = 1.0 / (b - a)
+    vca = cbar - a
+    w = k0 * vca
+    C0 = (1.0 - w) * A0 + w * B0
+    R0 = k0 * (B0 - A0)
+    D0c = (B0 - A0).conjugate()
+    gamma = r1 * r2 * (M * (1.0 - w).conjugate() * w - J * abs(k0) ** 2)
+    g0h = 0.5 * (abs(B0 - A0) ** 2 + r1 * r1 + r2 * r2 - hh)
+    rq = np.exp(1j * q[:, 2])
+    cq = q[:, 0] + 1j * q[:, 1] + rq * cbar
+    # coefficients (6, n): α, β (affine in the target), γ, α', β', γ' (the four-bar only)
+    lin = np.array([[M * (1.0 - w) * r1, -J * k0 * r1, 0.0], [M * w * r2, J * k0 * r2, 0.0],
+                    [0.0, 0.0, gamma], [0.0, 0.0, -r1 * D0c], [0.0, 0.0, r2 * D0c], [0.0, 0.0, -r1 * r2]])
+    coef = lin @ np.stack([np.conj(C0 - cq), np.conj(R0 - rq), np.ones(n)])
+
+    starts: list[Array] = []  # each (2, n, k): φ, ψ of the candidates
     if global_search or warm_start is None:
-        # coarse search: every circuit sampled uniformly in its loop parameter u
-        u = np.arange(samples) / samples
-        kinds = np.array([lo.kind == "full" for lo in lp])
-        start = np.array([lo.start for lo in lp])[:, None]
-        half = np.array([lo.half for lo in lp])[:, None]
-        fixed = np.array([lo.sigma for lo in lp])[:, None]
-        phi_s = np.where(kinds[:, None], start + 2.0 * np.pi * u, start - half * np.cos(2.0 * np.pi * u))
-        sig_s = np.where(kinds[:, None], fixed, np.where(u <= 0.5, 1.0, -1.0))
-        A, B, valid = dyad_solve(A0, fourbar.crank, B0, fourbar.follower, h, phi_s.ravel(),
-                                 sig_s.ravel())
-        rot = (B - A) * (np.conj(b - a) / hh)
-        c = A + rot * (cbar - a)
-        Ys = np.stack([sm * c.real, sm * c.imag, sj * rot.real, sj * rot.imag], axis=1)
-        Yq = np.stack([sm * obj.c_q.real, sm * obj.c_q.imag, sj * obj.rot_q.real,
-                       sj * obj.rot_q.imag], axis=1)
-        D = (Yq * Yq).sum(1)[:, None] + (Ys * Ys).sum(1)[None, :] - 2.0 * (Yq @ Ys.T)
-        D = np.where(valid, D, np.inf)  # (n, samples · loops): distances²
-        prev, nxt = _neighbours(len(lp), samples)
-        Dp, Dn = D[:, prev], D[:, nxt]
-        Dm = np.where((D <= Dp) & (D < Dn), D, np.inf)
-        M = D.shape[1]
-        k = min(candidates, M)
-        pick = np.argpartition(Dm, k - 1, axis=1)[:, :k] if k < M else np.tile(np.arange(M), (n, 1))
-        ok = np.isfinite(np.take_along_axis(Dm, pick, 1))
-        pick = np.where(ok, pick, np.argmin(D, axis=1)[:, None])  # fewer than k local minima
-        # parabolic interpolation of the samples around each minimum, in u
-        d0 = np.take_along_axis(D, pick, 1)
-        dp, dn = np.take_along_axis(Dp, pick, 1), np.take_along_axis(Dn, pick, 1)
-        curv = dp - 2.0 * d0 + dn
-        off = np.where(np.isfinite(curv) & (curv > 0), 0.5 * (dp - dn) / np.where(curv > 0, curv, 1.0), 0.0)
-        loop_i, ui = np.divmod(pick, samples)
-        uu = (ui + np.clip(off, -0.5, 0.5)) / samples
-        full = kinds[loop_i]
-        st, hf = start[loop_i, 0], half[loop_i, 0]
-        starts_phi.append(np.where(full, st + 2.0 * np.pi * uu, st - hf * np.cos(2.0 * np.pi * uu)))
-        starts_sig.append(np.where(full, fixed[loop_i, 0], np.where(np.mod(uu, 1.0) <= 0.5, 1.0, -1.0)))
+        starts.append(_coarse(lp, samples, candidates, A0, B0, r1, r2, hh, coef[:3]))
     if warm_start is not None and len(warm_start.crank_angle) == n:
-        wp, ws = warm_start.crank_angle, warm_start.sigma
-        good = np.isfinite(wp)
-        fallback_phi = starts_phi[0][:, 0] if starts_phi else np.zeros(n)
-        fallback_sig = starts_sig[0][:, 0] if starts_sig else np.ones(n)
-        starts_phi.append(np.where(good, wp, fallback_phi)[:, None])
-        starts_sig.append(np.where(good & (ws != 0), ws, fallback_sig)[:, None])
-    phi0 = np.concatenate(starts_phi, axis=1)
-    kc = phi0.shape[1]
-    phi0 = phi0.ravel()
-    sig0 = np.concatenate(starts_sig, axis=1).ravel()
-    tq = np.repeat(obj.c_q, kc)
-    rq = np.repeat(obj.rot_q, kc)
+        starts.append(_warm(warm_start, A0, B0, b))
+    ang0 = np.concatenate(starts, axis=2) if len(starts) > 1 else starts[0]
+    k = ang0.shape[2]
+    ang = _newton(ang0, coef.reshape(2, 3, n, 1), g0h, iterations)
 
-    # the better-conditioned chart for each candidate: the crank angle, or the follower angle
-    # near a crank dead point (|sin μ| small); both are singular together only when it folds
-    A, B, _ = dyad_solve(A0, fourbar.crank, B0, fourbar.follower, h, phi0, sig0)
-    sin_mu = np.abs((np.conj(B - A) * (B - B0)).imag) / fourbar.follower
-    sin_la = np.abs((np.conj(A - B) * (A - A0)).imag) / fourbar.crank
-    crank = ~(sin_mu < sin_la)
-    tau = np.sign((np.conj(A0 - B) * (A - B)).imag)
-    ch = _Chart(
-        P0=np.where(crank, A0, B0),
-        r=np.where(crank, fourbar.crank, fourbar.follower),
-        Q0=np.where(crank, B0, A0),
-        k1=np.where(crank, hh - fourbar.follower**2, hh - fourbar.crank**2),
-        sign=np.where(crank, sig0, np.where(tau == 0, 1.0, tau)),
-        cw=np.where(crank, np.conj(b - a), np.conj(a - b)) / hh,
-        vc=np.where(crank, cbar - a, cbar - b),
-    )
-    ang = np.where(crank, phi0, np.angle(B - B0))
-    ang, f = _newton(ch, hh, ang, obj, tq, rq, iterations)
-
-    # the best candidate per target
-    f = f.reshape(n, kc)
+    # the distance without cancellation, at the refined points and at their starts
+    E = np.exp(1j * np.stack([ang, ang0]))  # (2 refined/start, 2 φ/ψ, n, k)
+    A = A0 + r1 * E[:, 0]
+    d = (B0 + r2 * E[:, 1]) - A  # B − A
+    rot = d * k0
+    dc, dr = A + rot * vca - cq[:, None], rot - rq[:, None]
+    f = M * (dc.real**2 + dc.imag**2) + J * (dr.real**2 + dr.imag**2)
+    f[np.abs(d.real**2 + d.imag**2 - hh) > ON_MOTION_TOL * hh] = np.inf  # left the motion
+    f = f.transpose(1, 0, 2).reshape(n, 2 * k)
     best = np.argmin(f, axis=1)
-    sel = np.arange(n) * kc + best
-    Ap, d, rot, _ = _pins(_Chart(*(np.asarray(x)[sel] for x in (
-        ch.P0, ch.r, ch.Q0, ch.k1, ch.sign, ch.cw, ch.vc))), hh, ang[sel])
-    on_crank = crank[sel]
-    A = np.where(on_crank, Ap, Ap + d)
-    B = np.where(on_crank, Ap + d, Ap)
-    rot = (B - A) * np.conj(b - a) / hh
+    rows = np.arange(n)
+    sel = best // k, rows, best % k
+    A, d = A[sel], d[sel]
+    dist2 = f[rows, best]
+    rot = d * (k0 / np.abs(d) * abs(b - a))  # e^{iθ} = (B − A)/(b − a), unit
     t = A - rot * a
     pose = np.stack([t.real, t.imag, np.angle(rot)], axis=-1)
     phi = np.angle(A - A0)
-    sigma = np.sign((np.conj(B0 - A) * (B - A)).imag)
-    dist = np.sqrt(np.maximum(f[np.arange(n), best], 0.0))
-    return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma,
-                        circuit=circuit_of(fourbar, phi, sigma), distance=dist)
+    sigma = np.sign((np.conj(B0 - A) * d).imag)
+    found = np.isfinite(dist2)
+    if not found.all():  # no candidate on the motion (cannot happen for a sample; kept as a status)
+        pose[~found], phi[~found], sigma[~found] = np.nan, np.nan, np.nan
+    return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma, circuit=_circuit(lp, phi, sigma),
+                        distance=np.sqrt(dist2))
 
 
-@lru_cache(maxsize=64)
-def _neighbours(n_loops: int, samples: int) -> tuple[Array, Array]:
-    """Indices of the previous and next sample on the same (closed) loop."""
-    idx = np.arange(n_loops * samples)
-    base = (idx // samples) * samples
-    return base + (idx - base - 1) % samples, base + (idx - base + 1) % samples
+def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: complex, r1: float, r2: float,
+            hh: float, abg: Array) -> Array:
+    """Candidates ``(2, n, k)`` (φ, ψ) at the lowest discrete local minima of ``f`` along every loop,
+    sampled uniformly in its parameter; ``abg (3, n)`` holds α, β, γ."""
+    two_pi_u, mcos_u = _grid(samples)
+    if lp[0].kind == "full":  # both loops: the same crank angles, opposite signs
+        phi = np.concatenate([lp[0].start + two_pi_u] * len(lp))
+    elif len(lp) == 1:
+        phi = lp[0].start + lp[0].half * mcos_u
+    else:
+        phi = np.concatenate([lo.start + lo.half * mcos_u for lo in lp])
+    isig = _loop_signs(tuple(lo.kind for lo in lp), tuple(lo.sigma for lo in lp), samples)
+    # the dyad: B − A = v (X + iσY), v = B0 − A, X = (h² − ρ2² + |v|²)/(2|v|²), Y = √(h²/|v|² − X²);
+    # the loops assemble everywhere by construction, so Y² < 0 is rounding at a dead point
+    Ep = np.exp(1j * phi)
+    v = (B0 - A0) - r1 * Ep
+    inv = 1.0 / (v.real * v.real + v.imag * v.imag)
+    X = (0.5 * (hh - r2 * r2)) * inv + 0.5
+    Y = np.sqrt(np.maximum(hh * inv - X * X, 0.0))
+    Es = (v * (1.0 / r2)) * ((X - 1.0) + isig * Y)  # (B − B0)/ρ2
+    # f − f0 (per target) = 2 Re(α Ep + β Es + γ Eps)
+    D = (abg.T @ np.stack([Ep, Es, Es * np.conj(Ep)])).real  # (n, loops · samples)
+    nb = _neighbours(len(lp), samples)
+    Dm = np.where(D <= np.minimum(D[:, nb[0]], D[:, nb[1]]), D, np.inf)
+    m = D.shape[1]
+    kc = min(candidates, m)
+    pick = np.argpartition(Dm, kc - 1, axis=1)[:, :kc] if kc < m else np.broadcast_to(np.arange(m), D.shape)
+    # fewer than k local minima: the spare candidates repeat the best one (not an arbitrary sample)
+    pick = np.where(np.isfinite(np.take_along_axis(Dm, pick, 1)), pick, np.argmin(Dm, axis=1)[:, None])
+    return np.stack([phi, np.angle(Es)])[:, pick]
 
 
-def _newton(ch: _Chart, hh: float, ang: Array, obj: _Objective, tq: Array, rq: Array,
-            iterations: int) -> tuple[Array, Array]:
-    """Safeguarded Newton on ``f'(angle) = 0``.
+def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> Array:
+    """Candidates ``(2, n, 1)`` at a previous result's crank angle and the follower angle of its pose."""
+    p = prev.pose
+    ok = np.isfinite(p[:, 0]) & np.isfinite(prev.crank_angle)
+    p = np.where(ok[:, None], p, 0.0)
+    B = p[:, 0] + 1j * p[:, 1] + np.exp(1j * p[:, 2]) * b
+    return np.stack([np.where(ok, prev.crank_angle, 0.0), np.angle(B - B0)])[:, :, None]
 
-    Steps are clamped to ``MAX_STEP``; a step that leaves the motion or raises ``f`` is rejected and
-    the candidate's trust factor halved (restored on the next accepted step).
-    """
-    f, f1, f2 = _derivatives(ch, hh, ang, obj, tq, rq)
-    trust = np.ones_like(ang)
-    for _ in range(iterations):
-        newton = -f1 / np.where(f2 > 0, f2, np.inf)
-        step = np.where(f2 > 0, newton, -np.sign(f1) * MAX_STEP)
-        step = np.clip(step, -MAX_STEP, MAX_STEP) * trust
-        if not np.any(np.abs(step) > 1e-14):
-            break
-        ft, f1t, f2t = _derivatives(ch, hh, ang + step, obj, tq, rq)
-        accept = ft <= f
-        ang = np.where(accept, ang + step, ang)
-        f = np.where(accept, ft, f)
-        f1 = np.where(accept, f1t, f1)
-        f2 = np.where(accept, f2t, f2)
-        trust = np.where(accept, 1.0, 0.5 * trust)
-    return ang, f
+
+def _newton(ang: Array, coef: Array, g0h: float, iterations: int) -> Array:
+    """Newton's method on ``(G, H) = 0`` in both angles at once (module doc); ``ang (2, n, k)`` holds
+    φ, ψ; ``coef (2, 3, n, 1)`` the coefficients of f̃ and G. Steps are clamped to ``MAX_STEP``; a
+    singular Jacobian gives a bounded step (the result is checked against its start)."""
+    shape = ang.shape
+    m = shape[1] * shape[2]
+    ang = ang.reshape(2, m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for it in range(iterations):
+            X = np.exp(_LJ @ ang)  # Ep, Es, Eps
+            D = (_W @ (coef * X.reshape(3, *shape[1:])).reshape(6, m)).real
+            D[5] += g0h
+            Z = np.concatenate([D[5:8], _SH @ np.multiply(*D[_PP])])
+            S = _SQ @ np.multiply(*Z[_QQ])
+            step = np.fmin(np.fmax(S[1:] / S[0], -MAX_STEP), MAX_STEP)  # NaN (singular) → a bounded step
+            ang = ang + step
+            if it >= 1 and step.max() <= STEP_TOL and step.min() >= -STEP_TOL:
+                break
+    return ang.reshape(shape)
+
+
+def _circuit(lp: list[Loop], phi: Array, sigma: Array) -> Array:
+    """Loop index of configurations ``(phi, sigma)`` (as :func:`pipeline.fourbar.circuit_of`)."""
+    if lp[0].kind == "full":
+        return np.where(sigma >= 0, 0, 1)
+    if len(lp) == 1:
+        return np.zeros(phi.shape, dtype=int)
+    off = np.abs(np.angle(np.exp(1j * (phi - lp[0].start))))
+    return np.where(off <= lp[0].half + 1e-9, 0, 1)

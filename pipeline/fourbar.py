@@ -127,12 +127,14 @@ class FourBar:
     @property
     def ground_length(self) -> float:
         """``g = |A0 B0|``."""
-        return float(np.hypot(*(self.ground[1] - self.ground[0])))
+        (x1, y1), (x2, y2) = self.ground.tolist()
+        return math.hypot(x2 - x1, y2 - y1)
 
     @property
     def coupler_length(self) -> float:
         """``h = |a − b|``."""
-        return float(np.hypot(*(self.coupler[1] - self.coupler[0])))
+        (x1, y1), (x2, y2) = self.coupler.tolist()
+        return math.hypot(x2 - x1, y2 - y1)
 
     @property
     def lengths(self) -> dict[str, float]:
@@ -331,8 +333,8 @@ def crank_interval_cosines(fb: FourBar) -> tuple[float, float, float]:
     """``(γ, c_lo, c_hi)``: the linkage assembles where ``c_lo ≤ cos(φ − γ) ≤ c_hi``, γ the angle of
     A0→B0 (law of cosines on the triangle A0, A, B0)."""
     g, r1, h, r2 = fb.ground_length, fb.crank, fb.coupler_length, fb.follower
-    d = fb.ground[1] - fb.ground[0]
-    gamma = math.atan2(d[1], d[0])
+    (x1, y1), (x2, y2) = fb.ground.tolist()
+    gamma = math.atan2(y2 - y1, x2 - x1)
     e_lo, e_hi = abs(h - r2), h + r2
     c_hi = (g * g + r1 * r1 - e_lo * e_lo) / (2 * g * r1)
     c_lo = (g * g + r1 * r1 - e_hi * e_hi) / (2 * g * r1)
