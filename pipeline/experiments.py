@@ -63,6 +63,10 @@ FIGURE3_ITERATIONS = 300
 FIGURE3_STARTS = 40
 TRADEOFF_STARTS = 60
 TRADEOFF_MINIMA = (0.0, 10.0, 20.0, 30.0, 40.0)
+#: Iteration limit of each trade-off evolution.
+TRADEOFF_ITERATIONS = 200
+#: Perturbed starts around a neighbouring point's best four-bar, as a fraction of the starts.
+CONTINUATION_FRACTION = 0.25
 
 
 def figure3_start() -> FourBar:
@@ -302,33 +306,67 @@ def _summary(a: Analysis) -> dict[str, Any]:
 
 def transmission_tradeoff(task: Task | None = None, minima: Sequence[float] = TRADEOFF_MINIMA,
                           starts: int = TRADEOFF_STARTS, seed: int = 1, executor: Any = None,
-                          progress: Progress = None) -> TradeoffResult:
-    """Best defect-free position RMS for each minimum transmission angle (module doc)."""
+                          continuation: bool = True, progress: Progress = None) -> TradeoffResult:
+    """Best defect-free position RMS for each minimum transmission angle (module doc).
+
+    Each point runs ``starts`` generated starts. With ``continuation`` the neighbouring points also
+    seed each other (``CONTINUATION_FRACTION`` of ``starts`` perturbations of the neighbour's best
+    four-bar, see :func:`pipeline.synthesis.synthesize` with ``initial``): upwards from the next lower
+    μ_min, then downwards from the next higher one (a result for a higher bound is feasible for a lower
+    one, so the downward pass can only improve)."""
     from .synthesis import synthesize
 
     task = task or load_task(builtin_task_path("hsieh2017-9"))
-    points = []
-    for mu in minima:
-        settings = tradeoff_settings(mu)
-        r = synthesize(task, starts=starts, seed=seed, penalties=settings, executor=executor,
-                       max_iterations=200, keep=1)
-        feas = [c for c in r.all if c.feasible]
+    order = sorted(float(m) for m in minima)
+    best: dict[float, Any] = {}
+    count: dict[float, int] = {}
+    runs: dict[float, int] = {}
+
+    def consider(mu: float, result: Any) -> None:
+        feas = [c for c in result.all if c.feasible]
+        count[mu] = count.get(mu, 0) + len(feas)
+        runs[mu] = runs.get(mu, 0) + len(result.all)
+        for c in feas:
+            if mu not in best or c.errors.position_rms < best[mu].errors.position_rms:
+                best[mu] = c
+
+    def run(mu: float, n: int, initial: FourBar | None) -> Any:
+        return synthesize(task, starts=n, seed=seed, penalties=tradeoff_settings(mu), executor=executor,
+                          max_iterations=TRADEOFF_ITERATIONS, keep=1, initial=initial)
+
+    n_cont = max(2, int(round(CONTINUATION_FRACTION * starts)))
+    for k, mu in enumerate(order):
+        consider(mu, run(mu, starts, None))
+        if continuation and k > 0 and order[k - 1] in best:
+            consider(mu, run(mu, n_cont, best[order[k - 1]].fourbar))
         if progress:
-            progress(f"min transmission {mu:g}°: {len(feas)} of {starts} starts defect-free")
-        if not feas:
-            points.append(TradeoffPoint(mu, 0, starts, None, None, None, None, None, None, None))
+            rms = f"{best[mu].errors.position_rms:.4g}" if mu in best else "—"
+            progress(f"min transmission {mu:g}°: {count.get(mu, 0)} of {runs[mu]} defect-free; best "
+                     f"position RMS {rms}")
+    if continuation:
+        for k in range(len(order) - 2, -1, -1):
+            mu, up = order[k], order[k + 1]
+            if up in best:
+                consider(mu, run(mu, n_cont, best[up].fourbar))
+                if progress:
+                    progress(f"min transmission {mu:g}° (from {up:g}°): best position RMS "
+                             f"{best[mu].errors.position_rms:.4g}")
+    points = []
+    for mu in order:
+        if mu not in best:
+            points.append(TradeoffPoint(mu, 0, runs[mu], None, None, None, None, None, None, None))
             continue
-        best = min(feas, key=lambda c: c.errors.position_rms)
-        s = _summary(analyse(best.fourbar, task, best.closest))
-        points.append(TradeoffPoint(min_deg=float(mu), feasible=len(feas), starts=starts,
+        c = best[mu]
+        s = _summary(analyse(c.fourbar, task, c.closest))
+        points.append(TradeoffPoint(min_deg=mu, feasible=count[mu], starts=runs[mu],
                                     position_rms=s["position_rms"], metric_rms=s["metric_rms"],
                                     angle_max_deg=s["angle_max_deg"],
                                     transmission_min_deg=s["transmission_min_deg"],
                                     transmission_max_deg=s["transmission_max_deg"],
-                                    fourbar=best.fourbar.to_json(), defects=s["defects"]))
+                                    fourbar=c.fourbar.to_json(), defects=s["defects"]))
     ref = _summary(analyse(task.published_solution, task)) if task.published_solution is not None else None
     return TradeoffResult(task=task.name, points=points, reference=ref,
-                          settings={str(m): tradeoff_settings(m).to_json() for m in minima})
+                          settings={str(m): tradeoff_settings(m).to_json() for m in order})
 
 
 def plot_tradeoff(result: TradeoffResult, path: str | os.PathLike[str]) -> str:

@@ -63,7 +63,7 @@ def test_figure3_both_outcomes(tmp_path):
 
 def test_hsieh_with_penalties_at_30_degrees_is_defect_free_and_drivable(tmp_path):
     task = load_task(builtin_task_path("hsieh2017-9"))
-    tr = transmission_tradeoff(task, minima=(30.0,), starts=8, seed=1)
+    tr = transmission_tradeoff(task, minima=(30.0,), starts=8, seed=1, continuation=False)
     (p,) = tr.points
     assert p.feasible >= 1 and p.fourbar is not None
     assert p.defects == {"circuit": False, "branch": False, "order": False}
