@@ -29,7 +29,7 @@ from ..evolution import evolve
 from ..fourbar import FourBar
 from ..penalties import PenaltySettings
 from ..starts import generated_start
-from ..synthesis import DEFAULT_STARTS, make_starts, pose_errors, synthesize
+from ..synthesis import DEFAULT_STARTS, pose_errors, synthesize
 from ..task import Task, builtin_task_path, load_task
 from . import BenchLine
 
@@ -161,7 +161,8 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     # the flow's time to the mark: its starts one after another until one gets there
     t = time.perf_counter()
     t_flow = None
-    for fb, _ in make_starts(task, DEFAULT_STARTS, 0):
+    for ss in np.random.SeedSequence(0).spawn(DEFAULT_STARTS):  # the starts of make_starts, lazily
+        fb = generated_start(task.poses, task.scale, np.random.default_rng(ss))
         r = evolve(fb, task.poses, task.metric, penalties=off, scale=task.scale)
         if r.residual <= mark:
             t_flow = time.perf_counter() - t
