@@ -107,14 +107,16 @@ class _Slsqp:
         def cons_jac(p: Array) -> Array:
             ex, ey, ux, uy = pin(p, self.a, self.A0)
             fx, fy, vx, vy = pin(p, self.b, self.B0)
-            return np.array([[2 * ex, 2 * ey, 2 * (ex * ux + ey * uy)], [2 * fx, 2 * fy, 2 * (fx * vx + fy * vy)]])
+            return np.array([[2 * ex, 2 * ey, 2 * (ex * ux + ey * uy)],
+                             [2 * fx, 2 * fy, 2 * (fx * vx + fy * vy)]])
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             res = minimize(objective, np.asarray(target, dtype=float), jac=True, method="SLSQP",
                            constraints=[{"type": "eq", "fun": cons, "jac": cons_jac}],
                            options={"ftol": SLSQP_FTOL, "maxiter": SLSQP_MAXITER})
-        ok = bool(np.all(np.isfinite(res.x))) and float(np.max(np.abs(cons(res.x)))) <= CONSTRAINT_TOL * self.fb.size**2
+        ok = bool(np.all(np.isfinite(res.x)))
+        ok = ok and float(np.max(np.abs(cons(res.x)))) <= CONSTRAINT_TOL * self.fb.size**2
         return res.x, ok
 
     def on_motion(self, pose: Array) -> Array | None:
@@ -188,7 +190,8 @@ def run(quick: bool = False, progress: Callable[[str], Any] | None = None) -> li
 
     base_name = "scipy SLSQP per pose (paper §4)"
     return [
-        BenchLine("closest pose, Hsieh task (9 poses)", "µs/pose", t_hsieh[0] * 1e6, t_hsieh[1] * 1e6, base_name),
+        BenchLine("closest pose, Hsieh task (9 poses)", "µs/pose", t_hsieh[0] * 1e6, t_hsieh[1] * 1e6,
+                  base_name),
         BenchLine(f"closest pose, all {len(cases)} cases ({poses} poses)", "µs/pose", t_proj / poses * 1e6,
                   t_base / poses * 1e6, base_name, note="project: best of repeated batched calls"),
         BenchLine("worst distance difference, project − baseline", "distance", worst_diff, None, base_name,
