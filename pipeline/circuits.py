@@ -19,6 +19,9 @@ Defects, judged at the closest poses (SPEC §6):
   dead point, so it cannot visit them all);
 * *order defect* (ordered tasks only): moving along the circuit one way (either way) does not meet
   them in the task's order within one cycle, i.e. their loop parameters are not cyclically monotone.
+  On a rocking crank the motion along the circuit is the loop parameter u (through both branches and
+  the dead points between them), not the crank angle φ, which goes back and forth; within one branch
+  u and φ move together. Whether a crank drive can pass the dead points is the branch defect.
   A task whose poses are on several circuits cannot be met in order at all: it has an order defect
   too. Unordered tasks never have one.
 
