@@ -308,3 +308,21 @@ def test_numerical_trouble_is_a_status_not_an_exception(tmp_path: Path,
     assert report["errors"]["metric_rms"] is None
     assert "does not assemble" in report["reasons"][0]
     assert set(report["files"].values()) == set(os.listdir(outcome.run_dir))
+
+
+def test_publish_never_overwrites(tmp_path: Path) -> None:
+    """Two runs of one task in the same second get distinct names; an existing run is untouched."""
+    from pipeline.runner import _publish
+
+    out = tmp_path / "out"
+    (out / "20261213T000000Z-t").mkdir(parents=True)
+    (out / "20261213T000000Z-t" / "report.json").write_text("{}")
+    names = []
+    for _ in range(2):
+        tmp = out / f"{TMP_PREFIX}x"
+        tmp.mkdir()
+        (tmp / "report.json").write_text('{"new": true}')
+        names.append(os.path.basename(_publish(str(tmp), str(out), "20261213T000000Z-t")))
+    assert names == ["20261213T000000Z-t-2", "20261213T000000Z-t-3"]
+    assert (out / "20261213T000000Z-t" / "report.json").read_text() == "{}"
+    assert not any(n.startswith(TMP_PREFIX) for n in os.listdir(out))
