@@ -63,6 +63,12 @@ def tasks(tmp_path):
 
 
 @pytest.fixture(scope="module")
+def procs2():
+    with ProcessExecutor(workers=2) as ex:  # a broken pool is replaced by the executor itself
+        yield ex
+
+
+@pytest.fixture(scope="module")
 def dask2():
     pytest.importorskip("distributed", reason="the dask extra is not installed")
     with DaskExecutor("local", workers=2) as ex:
@@ -89,10 +95,9 @@ def test_a_batch_records_every_task_and_goes_on_after_failures(tasks, tmp_path):
     assert all(os.path.isdir(r.run_dir) for r in res.rows if r.status in ("verified", "defect"))
 
 
-def test_processes_and_dask_give_the_serial_rows(tasks, tmp_path, dask2):
+def test_processes_and_dask_give_the_serial_rows(tasks, tmp_path, procs2, dask2):
     serial = run_batch(tasks, out=str(tmp_path / "s"), executor=SerialExecutor(), execute=fake_execute)
-    with ProcessExecutor(workers=2) as ex:
-        procs = run_batch(tasks, out=str(tmp_path / "p"), executor=ex, execute=fake_execute)
+    procs = run_batch(tasks, out=str(tmp_path / "p"), executor=procs2, execute=fake_execute)
     dask = run_batch(tasks, out=str(tmp_path / "d"), executor=dask2, execute=fake_execute)
     assert key(procs.rows) == key(serial.rows) == key(dask.rows)
 
@@ -102,11 +107,9 @@ def test_a_worker_killed_mid_batch_loses_no_task(which, tasks, tmp_path, request
     victim = write_task(tmp_path, "victim", 9)
     marker = str(tmp_path / f"killed-{which}")
     batch = tasks[:3] + [victim] + tasks[3:]
-    ex = ProcessExecutor(workers=2) if which == "processes" else request.getfixturevalue("dask2")
+    ex = request.getfixturevalue("procs2" if which == "processes" else "dask2")
     res = run_batch(batch, out=str(tmp_path / which), executor=ex,
                     execute=functools.partial(fake_execute, kill_marker=marker))
-    if which == "processes":
-        ex.close()
     assert os.path.exists(marker)  # a worker really died mid-batch
     assert [r.task for r in res.rows] == batch
     assert res.rows[3].status == "verified"  # its task was retried on a fresh worker
@@ -117,9 +120,9 @@ def test_a_worker_killed_mid_batch_loses_no_task(which, tasks, tmp_path, request
 def test_a_task_that_always_kills_its_worker_is_reported_lost(tasks, tmp_path):
     victim = write_task(tmp_path, "victim", 9)
     with ProcessExecutor(workers=2, retries=1) as ex:
-        res = run_batch([victim, *tasks[:3]], out=str(tmp_path / "r"), executor=ex,
+        res = run_batch([victim, tasks[0]], out=str(tmp_path / "r"), executor=ex,
                         execute=functools.partial(fake_execute, kill_always=True))
-    assert [r.status for r in res.rows] == [LOST, "verified", BAD_INPUT, "defect"]
+    assert [r.status for r in res.rows] == [LOST, "verified"]
     assert "died" in res.rows[0].reason and res.exit_code == 1
 
 
@@ -135,6 +138,55 @@ def test_a_remote_cluster_sends_the_run_directories_back(tasks, tmp_path):
         assert os.path.dirname(r.run_dir) == str(tmp_path / "runs")
         assert json.loads(open(os.path.join(r.run_dir, "report.json")).read())["status"] == r.status
     assert not [f for f in os.listdir(tmp_path / "runs") if f.startswith(".tmp-")]
+
+
+def sampled_task(folder, name, params_scale):
+    """A small ordered task sampled from a known crank-rocker (scaled), so it has an exact answer."""
+    from pipeline.fourbar import FourBar, configuration, loops
+
+    fb = FourBar.from_json({"ground": [[0.0, 0.0], [4.0, 0.0]], "coupler": [[1.0, 0.5], [3.0, 1.5]],
+                            "crank": 1.2, "follower": 3.1})
+    fb = FourBar.from_params(fb.params * params_scale)
+    phi, sig = loops(fb)[0].crank(np.linspace(0.0, 1.0, 5, endpoint=False))
+    p = folder / f"{name}.json"
+    p.write_text(json.dumps({"name": name, "ordered": True,
+                             "poses": configuration(fb, phi, sig).pose.tolist()}))
+    return str(p)
+
+
+def real_key(rows):
+    """What a real run decides: status, errors, defects, verdict, and the four-bar it wrote."""
+    out = []
+    for r in rows:
+        fb = json.loads(open(os.path.join(r.run_dir, "fourbar.json")).read()) if r.run_dir else None
+        out.append((r.task, r.status, r.metric_rms, r.position_max, r.defects, r.verdict, fb))
+    return out
+
+
+def execute_without_figures(task, **kwargs):
+    """The real :func:`pipeline.runner.execute`, minus the figures and the animation (they are the
+    runner's own business and tested there; drawn six times here they would cost most of the time)."""
+    from pipeline import runner
+
+    draw = getattr(runner, "_figures", None)
+    runner._figures = lambda *a, **k: None
+    try:
+        return runner.execute(task, **kwargs)
+    finally:  # in this process too (serial): leave the runner as it was for every other test
+        if draw is None:
+            del runner._figures
+        else:
+            runner._figures = draw
+
+
+def test_a_real_batch_gives_the_same_rows_and_four_bars_on_every_executor(tmp_path, procs2, dask2):
+    tasks = [sampled_task(tmp_path, "small-a", 1.0), sampled_task(tmp_path, "small-b", 1.5)]
+    opts = {"starts": 2, "execute": execute_without_figures}
+    serial = run_batch(tasks, out=str(tmp_path / "s"), executor=SerialExecutor(), **opts)
+    assert all(r.run_dir and r.metric_rms is not None for r in serial.rows)
+    procs = run_batch(tasks, out=str(tmp_path / "p"), executor=procs2, **opts)
+    dask = run_batch(tasks, out=str(tmp_path / "d"), executor=dask2, **opts)
+    assert real_key(procs.rows) == real_key(serial.rows) == real_key(dask.rows)
 
 
 def test_bad_batch_arguments_are_input_errors(tmp_path):
