@@ -176,13 +176,20 @@ def normal_rows(fourbar: FourBar, closest_pose: ArrayLike, targets: ArrayLike, m
     ``closest_pose, targets : (n, 3)``. Returns ``A (n, 5, 10)``, ``b (n, 5)`` and the orthonormal
     normal bases ``Q (n, 6, 5)`` in the metric's Euclidean coordinates.
     """
-    X = to_affine(closest_pose)
+    L = metric.L
+    return _rows(fourbar, to_affine(closest_pose), metric.coords(to_affine(targets)), L,
+                 np.linalg.inv(L).T)
+
+
+def _rows(fourbar: FourBar, X: Array, Yq: Array, L: Array, Linv_T: Array) -> tuple[Array, Array, Array]:
+    """:func:`normal_rows` with the closest poses as affine matrices ``X (n, 2, 3)``, the targets'
+    coordinates ``Yq (n, 6)`` and the metric's factors precomputed."""
+    n = len(X)
     dX, Fs = constraint_gradients(fourbar, X)
-    Linv_T = np.linalg.inv(metric.L).T
-    N = (dX @ Linv_T).reshape(len(X), 5, 6).transpose(0, 2, 1)  # gradients in Y = X L, as columns
+    N = (dX @ Linv_T).reshape(n, 5, 6).transpose(0, 2, 1)  # gradients in Y = X L, as columns
     Q, R = np.linalg.qr(N)
     A = -np.linalg.solve(np.swapaxes(R, -1, -2), Fs)
-    diff = metric.coords(to_affine(targets)) - metric.coords(X)
+    diff = Yq - (X @ L).reshape(n, 6)
     b = np.einsum("nki,nk->ni", Q, diff)
     return A, b, Q
 
@@ -271,6 +278,7 @@ def evolve(
     check_derivatives: bool = False,
     progress: Callable[[IterationRecord], None] | None = None,
     global_search: bool = True,
+    safeguard: bool = True,
 ) -> EvolutionResult:
     """Evolve ``fourbar`` towards the targets ``(n, 3)`` by the Gauss–Newton flow (module doc).
 
@@ -280,7 +288,8 @@ def evolve(
     ``initial_H`` are fractions of it. ``penalties`` (default off) are passed to
     :func:`pipeline.penalties.penalty_rows` with the distance scale as the row weight. ``progress``
     is called with every :class:`IterationRecord`. ``global_search=False`` lets the closest poses only
-    follow the previous ones (faster, but a closer branch can be missed).
+    follow the previous ones (faster, but a closer branch can be missed). ``safeguard=False`` accepts
+    every step whose four-bar assembles (the plain flow of the paper, no merit test, no damping).
     """
     q = np.asarray(targets, dtype=float).reshape(-1, 3)
     settings = penalties if penalties is not None else PenaltySettings.off()
@@ -288,6 +297,9 @@ def evolve(
         spread = float(np.max(np.ptp(q[:, :2], axis=0))) if len(q) else 0.0
         scale = spread if spread > 0 else 1.0
     dscale = float(np.sqrt(metric.mass) * scale)
+    L = metric.L
+    Linv_T = np.linalg.inv(L).T
+    Yq = metric.coords(to_affine(q))
     limit = MAX_SIZE_FACTOR * (scale + float(np.max(np.abs(q[:, :2]))))
     history: list[IterationRecord] = []
 
@@ -316,7 +328,7 @@ def evolve(
         if res <= tolerance * dscale and not pen.names:
             status, msg = Status.CONVERGED, "the residual vanished"
             break
-        A, b, _ = normal_rows(fb, cl.pose, q, metric)
+        A, b, _ = _rows(fb, to_affine(cl.pose), Yq, L, Linv_T)
         A_all = np.concatenate([A.reshape(-1, 10), pen.A])
         b_all = np.concatenate([b.reshape(-1), pen.b])
         if not (np.all(np.isfinite(A_all)) and np.all(np.isfinite(b_all))):
@@ -347,7 +359,7 @@ def evolve(
             if cl_t.assembled:
                 pen_t = penalty_rows(trial, cl_t, settings, dscale)
                 merit_t = _merit(cl_t, pen_t)
-                accepted = bool(np.isfinite(merit_t) and merit_t <= merit)
+                accepted = bool(np.isfinite(merit_t) and (merit_t <= merit or not safeguard))
         rec = IterationRecord(iteration=it, residual=res, step=h if accepted else 0.0, H=H,
                               max_delta=max_delta, accepted=accepted, penalties=tuple(pen.names))
         history.append(rec)
