@@ -63,6 +63,8 @@ FIGURE3_ITERATIONS = 300
 FIGURE3_STARTS = 40
 TRADEOFF_STARTS = 60
 TRADEOFF_MINIMA = (0.0, 10.0, 20.0, 30.0, 40.0)
+#: Width (degrees) of the transmission penalty's activation zone in the trade-off study.
+TRADEOFF_OFFSET_DEG = 0.5
 #: Iteration limit of each trade-off evolution.
 TRADEOFF_ITERATIONS = 200
 #: Perturbed starts around a neighbouring point's best four-bar, as a fraction of the starts.
@@ -289,10 +291,12 @@ def _fmt(x: float | None) -> str:
 
 def tradeoff_settings(min_deg: float) -> PenaltySettings:
     """The penalties of one trade-off point: folding and one branch; the transmission angle bound
-    when ``min_deg > 0``."""
+    when ``min_deg > 0``, with the narrow activation zone ``TRADEOFF_OFFSET_DEG`` (the results end
+    closer to the bound than with the library default of 2°: at 30°, position RMS 0.213 against
+    0.225 in a 12-start comparison)."""
     opts: dict[str, Any] = {"folding": True, "branch": True}
     if min_deg > 0:
-        opts["transmission"] = {"min_deg": float(min_deg)}
+        opts["transmission"] = {"min_deg": float(min_deg), "offset_deg": TRADEOFF_OFFSET_DEG}
     return PenaltySettings.from_json(opts)
 
 
