@@ -40,6 +40,7 @@ metric distance.
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass
 from functools import lru_cache
@@ -59,9 +60,9 @@ DEFAULT_CANDIDATES = 3
 NEWTON_ITERATIONS = 5
 #: Largest Newton step in either angle (radians).
 MAX_STEP = 0.3
-#: Newton stops when no angle moved by more than this (radians): convergence is quadratic, so the
-#: error left after such a step is of the order of its square.
-STEP_TOL = 1e-9
+#: Newton stops when the steps' root mean square is below this (radians): convergence is quadratic,
+#: so the error left after such a step is of the order of its square.
+STEP_TOL = 1e-8
 #: A refined point is on the motion if ``| |B − A|² − h² | ≤ ON_MOTION_TOL · h²``.
 ON_MOTION_TOL = 1e-10
 
@@ -125,35 +126,29 @@ _Q2 = np.array([5, 4, 5, 3, 3, 4])
 _SQ = np.array([[1, -1, 0, 0, 0, 0], [0, 0, -1, 1, 0, 0], [0, 0, 0, 0, -1, 1]], dtype=float)
 
 
-#: ``X = exp(_LJ @ (φ, ψ)) = (e^{iφ}, e^{iψ}, e^{i(ψ−φ)})``.
-_LJ = 1j * np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 1.0]])
-_PP = np.stack([_P1, _P2])
-_QQ = np.stack([_Q1, _Q2])
+#: Rows of X taken to form T: (Ep, Es, Eps) for f̃, then again for G.
+_I6 = np.array([0, 1, 2, 0, 1, 2])
 
 
 @lru_cache(maxsize=16)
-def _grid(samples: int) -> tuple[Array, Array]:
-    """``2πu`` and ``−cos 2πu`` for the loop parameters ``u = k / samples``."""
+def _grid(samples: int) -> tuple[Array, Array, Array, Array]:
+    """For ``u = k / samples``: ``e^{2πiu}``; ``−cos 2πu`` on the first half ``u ≤ ½``; the index map
+    that mirrors the half onto the whole loop (``cos`` is symmetric about ½); and ``i σ`` on a rocking
+    loop (σ = +1 for ``u ≤ ½``, −1 after)."""
     u = np.arange(samples) / samples
-    return 2.0 * np.pi * u, -np.cos(2.0 * np.pi * u)
-
-
-@lru_cache(maxsize=32)
-def _loop_signs(kinds: tuple[str, ...], sigmas: tuple[float, ...], samples: int) -> Array:
-    """``i σ`` along the loops, loop after loop: a full loop has one sign, a rocking loop σ = +1 for
-    ``u ≤ ½`` and −1 after."""
-    u = np.arange(samples) / samples
-    rows = [np.full(samples, sg) if kd == "full" else np.where(u <= 0.5, 1.0, -1.0)
-            for kd, sg in zip(kinds, sigmas, strict=True)]
-    return 1j * np.concatenate(rows)
+    half = samples // 2 + 1
+    mirror = np.minimum(np.arange(samples), samples - np.arange(samples))
+    return (np.exp(2j * np.pi * u), -np.cos(2.0 * np.pi * u[:half]), mirror,
+            1j * np.where(u <= 0.5, 1.0, -1.0))
 
 
 @lru_cache(maxsize=16)
-def _neighbours(n_loops: int, samples: int) -> Array:
-    """Indices ``(2, n_loops · samples)`` of the previous and next sample on the same (closed) loop."""
+def _neighbour_min_index(n_loops: int, samples: int) -> tuple[Array, Array]:
+    """Flat indices (into an ``(n, n_loops · samples)`` row) of the previous and next sample on the
+    same closed loop."""
     idx = np.arange(n_loops * samples)
     base = (idx // samples) * samples
-    return np.stack([base + (idx - base - 1) % samples, base + (idx - base + 1) % samples])
+    return base + (idx - base - 1) % samples, base + (idx - base + 1) % samples
 
 
 _METRIC_CACHE: weakref.WeakKeyDictionary[Metric, tuple[float, float, complex]] = weakref.WeakKeyDictionary()
@@ -214,10 +209,11 @@ def closest_poses(
     g0h = 0.5 * (abs(B0 - A0) ** 2 + r1 * r1 + r2 * r2 - hh)
     rq = np.exp(1j * q[:, 2])
     cq = q[:, 0] + 1j * q[:, 1] + rq * cbar
-    # coefficients (6, n): α, β (affine in the target), γ, α', β', γ' (the four-bar only)
-    lin = np.array([[M * (1.0 - w) * r1, -J * k0 * r1, 0.0], [M * w * r2, J * k0 * r2, 0.0],
+    # coefficients (6, n): α, β (affine in the conjugate target), γ, α', β', γ' (the four-bar only)
+    lin = np.array([[M * (1.0 - w) * r1, -J * k0 * r1, 0.0],
+                    [M * w * r2, J * k0 * r2, 0.0],
                     [0.0, 0.0, gamma], [0.0, 0.0, -r1 * D0c], [0.0, 0.0, r2 * D0c], [0.0, 0.0, -r1 * r2]])
-    coef = lin @ np.stack([np.conj(C0 - cq), np.conj(R0 - rq), np.ones(n)])
+    coef = lin @ np.array([np.conj(C0 - cq), np.conj(R0 - rq), np.ones(n)])
 
     starts: list[Array] = []  # each (2, n, k): φ, ψ of the candidates
     if global_search or warm_start is None:
@@ -226,25 +222,27 @@ def closest_poses(
         starts.append(_warm(warm_start, A0, B0, b))
     ang0 = np.concatenate(starts, axis=2) if len(starts) > 1 else starts[0]
     k = ang0.shape[2]
-    ang = _newton(ang0, coef.reshape(2, 3, n, 1), g0h, iterations)
+    ang = _newton(ang0.reshape(2, n * k), np.repeat(coef, k, axis=1), g0h, iterations)
 
     # the distance without cancellation, at the refined points and at their starts
-    E = np.exp(1j * np.stack([ang, ang0]))  # (2 refined/start, 2 φ/ψ, n, k)
-    A = A0 + r1 * E[:, 0]
-    d = (B0 + r2 * E[:, 1]) - A  # B − A
+    E = np.exp(1j * np.concatenate([ang, ang0.reshape(2, n * k)]))  # φ, ψ refined; φ, ψ start
+    A = A0 + r1 * E[0::2]  # (2, n·k)
+    d = (B0 + r2 * E[1::2]) - A  # B − A
     rot = d * k0
-    dc, dr = A + rot * vca - cq[:, None], rot - rq[:, None]
+    dc = (A + rot * vca).reshape(2, n, k) - cq[:, None]
+    dr = rot.reshape(2, n, k) - rq[:, None]
     f = M * (dc.real**2 + dc.imag**2) + J * (dr.real**2 + dr.imag**2)
-    f[np.abs(d.real**2 + d.imag**2 - hh) > ON_MOTION_TOL * hh] = np.inf  # left the motion
+    f[(np.abs((d.real**2 + d.imag**2) - hh) > ON_MOTION_TOL * hh).reshape(2, n, k)] = np.inf
     f = f.transpose(1, 0, 2).reshape(n, 2 * k)
-    best = np.argmin(f, axis=1)
+    best = f.argmin(axis=1)
     rows = np.arange(n)
-    sel = best // k, rows, best % k
-    A, d = A[sel], d[sel]
-    dist2 = f[rows, best]
+    flat = (best // k) * (n * k) + rows * k + best % k
+    A, d = A.take(flat), d.take(flat)
+    dist2 = f.ravel().take(rows * (2 * k) + best)
     rot = d * (k0 / np.abs(d) * abs(b - a))  # e^{iθ} = (B − A)/(b − a), unit
     t = A - rot * a
-    pose = np.stack([t.real, t.imag, np.angle(rot)], axis=-1)
+    pose = np.empty((n, 3))
+    pose[:, 0], pose[:, 1], pose[:, 2] = t.real, t.imag, np.angle(rot)
     phi = np.angle(A - A0)
     sigma = np.sign((np.conj(B0 - A) * d).imag)
     found = np.isfinite(dist2)
@@ -258,32 +256,41 @@ def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: comp
             hh: float, abg: Array) -> Array:
     """Candidates ``(2, n, k)`` (φ, ψ) at the lowest discrete local minima of ``f`` along every loop,
     sampled uniformly in its parameter; ``abg (3, n)`` holds α, β, γ."""
-    two_pi_u, mcos_u = _grid(samples)
+    e_u, mcos_half, mirror, isig_rock = _grid(samples)
     if lp[0].kind == "full":  # both loops: the same crank angles, opposite signs
-        phi = np.concatenate([lp[0].start + two_pi_u] * len(lp))
-    elif len(lp) == 1:
-        phi = lp[0].start + lp[0].half * mcos_u
-    else:
-        phi = np.concatenate([lo.start + lo.half * mcos_u for lo in lp])
-    isig = _loop_signs(tuple(lo.kind for lo in lp), tuple(lo.sigma for lo in lp), samples)
+        Ep1 = complex(math.cos(lp[0].start), math.sin(lp[0].start)) * e_u
+        Ep = np.concatenate([Ep1, Ep1])
+        isig = np.concatenate([np.full(samples, 1j), np.full(samples, -1j)])
+    else:  # φ = m − w cos 2πu: the second half of each loop mirrors the first
+        phs = [lo.start + lo.half * mcos_half for lo in lp]
+        Eh = np.exp(1j * (np.concatenate(phs) if len(lp) > 1 else phs[0])).reshape(len(lp), -1)
+        Ep = Eh.take(mirror, axis=1).ravel()
+        isig = np.concatenate([isig_rock] * len(lp)) if len(lp) > 1 else isig_rock
     # the dyad: B − A = v (X + iσY), v = B0 − A, X = (h² − ρ2² + |v|²)/(2|v|²), Y = √(h²/|v|² − X²);
     # the loops assemble everywhere by construction, so Y² < 0 is rounding at a dead point
-    Ep = np.exp(1j * phi)
     v = (B0 - A0) - r1 * Ep
     inv = 1.0 / (v.real * v.real + v.imag * v.imag)
     X = (0.5 * (hh - r2 * r2)) * inv + 0.5
     Y = np.sqrt(np.maximum(hh * inv - X * X, 0.0))
     Es = (v * (1.0 / r2)) * ((X - 1.0) + isig * Y)  # (B − B0)/ρ2
     # f − f0 (per target) = 2 Re(α Ep + β Es + γ Eps)
-    D = (abg.T @ np.stack([Ep, Es, Es * np.conj(Ep)])).real  # (n, loops · samples)
-    nb = _neighbours(len(lp), samples)
-    Dm = np.where(D <= np.minimum(D[:, nb[0]], D[:, nb[1]]), D, np.inf)
-    m = D.shape[1]
-    kc = min(candidates, m)
-    pick = np.argpartition(Dm, kc - 1, axis=1)[:, :kc] if kc < m else np.broadcast_to(np.arange(m), D.shape)
-    # fewer than k local minima: the spare candidates repeat the best one (not an arbitrary sample)
-    pick = np.where(np.isfinite(np.take_along_axis(Dm, pick, 1)), pick, np.argmin(Dm, axis=1)[:, None])
-    return np.stack([phi, np.angle(Es)])[:, pick]
+    D = (abg.T @ np.array([Ep, Es, Es * Ep.conj()])).real  # (n, loops · samples)
+    ip, inx = _neighbour_min_index(len(lp), samples)
+    Dm = np.where(D <= np.minimum(D.take(ip, axis=1), D.take(inx, axis=1)), D, np.inf)
+    # the k lowest local minima by repeated argmin; spare candidates repeat the best one
+    n, m = D.shape
+    base = np.arange(n) * m
+    flat = Dm.ravel()  # a view: the picked minima are struck out in place
+    picks: list[Array] = []
+    for j in range(min(candidates, m)):
+        p = Dm.argmin(axis=1)
+        idx = base + p
+        if j:  # fewer local minima than candidates: repeat the best one, not an arbitrary sample
+            p = np.where(flat.take(idx) < np.inf, p, picks[0])
+        picks.append(p)
+        flat[idx] = np.inf
+    pick = np.array(picks).T  # (n, k)
+    return np.angle(np.array([Ep.take(pick), Es.take(pick)]))
 
 
 def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> Array:
@@ -292,28 +299,32 @@ def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> Array:
     ok = np.isfinite(p[:, 0]) & np.isfinite(prev.crank_angle)
     p = np.where(ok[:, None], p, 0.0)
     B = p[:, 0] + 1j * p[:, 1] + np.exp(1j * p[:, 2]) * b
-    return np.stack([np.where(ok, prev.crank_angle, 0.0), np.angle(B - B0)])[:, :, None]
+    return np.array([np.where(ok, prev.crank_angle, 0.0), np.angle(B - B0)])[:, :, None]
 
 
 def _newton(ang: Array, coef: Array, g0h: float, iterations: int) -> Array:
-    """Newton's method on ``(G, H) = 0`` in both angles at once (module doc); ``ang (2, n, k)`` holds
-    φ, ψ; ``coef (2, 3, n, 1)`` the coefficients of f̃ and G. Steps are clamped to ``MAX_STEP``; a
-    singular Jacobian gives a bounded step (the result is checked against its start)."""
-    shape = ang.shape
-    m = shape[1] * shape[2]
-    ang = ang.reshape(2, m)
+    """Newton's method on ``(G, H) = 0`` in both angles at once (module doc); ``ang (2, m)`` holds
+    φ, ψ; ``coef (6, m)`` the coefficients α, β, γ, α', β', γ' of f̃ and G. Steps are clamped to
+    ``MAX_STEP``; a singular Jacobian gives a bounded step (the result is checked against its start)."""
+    m = ang.shape[1]
+    a3 = np.empty((3, m))
+    tol2 = STEP_TOL * STEP_TOL * 2 * m
     with np.errstate(divide="ignore", invalid="ignore"):
         for it in range(iterations):
-            X = np.exp(_LJ @ ang)  # Ep, Es, Eps
-            D = (_W @ (coef * X.reshape(3, *shape[1:])).reshape(6, m)).real
+            a3[:2] = ang
+            np.subtract(ang[1], ang[0], out=a3[2])
+            X = np.exp(1j * a3)  # Ep, Es, Eps
+            D = (_W @ (coef * X.take(_I6, axis=0))).real
             D[5] += g0h
-            Z = np.concatenate([D[5:8], _SH @ np.multiply(*D[_PP])])
-            S = _SQ @ np.multiply(*Z[_QQ])
+            Z = np.concatenate([D[5:8], _SH @ (D.take(_P1, axis=0) * D.take(_P2, axis=0))])
+            S = _SQ @ (Z.take(_Q1, axis=0) * Z.take(_Q2, axis=0))
             step = np.fmin(np.fmax(S[1:] / S[0], -MAX_STEP), MAX_STEP)  # NaN (singular) → a bounded step
             ang = ang + step
-            if it >= 1 and step.max() <= STEP_TOL and step.min() >= -STEP_TOL:
-                break
-    return ang.reshape(shape)
+            if it >= 1:
+                s = step.ravel()
+                if s @ s <= tol2:
+                    break
+    return ang
 
 
 def _circuit(lp: list[Loop], phi: Array, sigma: Array) -> Array:
