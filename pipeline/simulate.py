@@ -185,8 +185,8 @@ def simulate(
     ``steps + 1`` rows (the start, then after every step): see :class:`Trajectory`. The crank angle
     is unwrapped (continuous). ``waypoints (k,)`` replaces the sweep of :func:`sweep_waypoints` (its
     first entry should be ``crank_angle``); the last ``dwell`` fraction of the steps holds the last
-    waypoint. ``info`` holds the waypoints, the commanded angles
-    ``command (T,)``, the crank lag and the sweep kind.
+    waypoint. ``info`` (plain JSON values) holds the waypoints, the
+    crank's largest and final lag behind the command, the sweep kind and MuJoCo's warning texts.
     """
     if xml is None:
         xml = build_mjcf(fourbar, crank_angle, sigma)
@@ -250,7 +250,6 @@ def simulate(
     info = {
         "kind": "full" if crank_turns_fully(fourbar) else "rock",
         "waypoints": waypoints.tolist(),
-        "command": theta_cmd,
         "max_lag": float(np.max(np.abs(lag))),
         "final_lag": float(abs(lag[-1])),
         "dead_point_stop": stop,

@@ -54,8 +54,11 @@ from .se2 import Array
 from .simulate import DEAD_POINT_STOP, DEFAULT_STEPS, crank_stops, simulate
 from .trajectory import Trajectory
 
-#: The reach tolerance is this multiple of the measured simulation error (deviation + chord error).
+#: The reach tolerance is this multiple of the measured simulation error (the larger of the deviation
+#: from the analytic motion and the loop gap, in metric units) ...
 TOL_FACTOR = 10.0
+#: ... plus this multiple of the polyline's chord error (a deterministic bound, not a noisy measurement)
+CHORD_FACTOR = 2.0
 #: ... and never below this fraction of the linkage size (in metric units, ``√M · size``).
 TOL_FLOOR = 1e-9
 #: Health: the loop gap must stay below this fraction of the folding margin δ of the swept range.
@@ -64,6 +67,9 @@ GAP_FOLD_RATIO = 0.1
 DEVIATION_LIMIT = 1e-3
 #: Health: a fully turning crank must end within this angle (rad) of its commanded end.
 STALL_TOL = 1e-2
+#: A dead-point-zone target whose two branch configurations are closer than this multiple of the
+#: simulation's resolution there is "at the dead point" (branches not distinguishable).
+JUNCTION_FACTOR = 2.0
 #: Steps of each dead-point-zone extension, and the fraction of them spent holding the target angle.
 EXTENSION_STEPS = 200
 EXTENSION_DWELL = 0.3
@@ -245,7 +251,12 @@ def verify(
     chord = chord_error(fourbar, metric, traj.crank_angle, sig0)
     finite = bool(np.all(np.isfinite(traj.coupler_pose)) and np.all(np.isfinite(traj.gap)))
     dev_max = float(np.nanmax(dev)) if np.any(np.isfinite(dev)) else math.inf
-    tol = TOL_FACTOR * (dev_max + chord) + TOL_FLOOR * size_m
+    sqrt_m = math.sqrt(metric.mass)
+
+    def tolerance(dev_max: float, gap_max: float, chord: float) -> float:
+        return TOL_FACTOR * max(dev_max, sqrt_m * gap_max) + CHORD_FACTOR * chord + TOL_FLOOR * size_m
+
+    tol = tolerance(dev_max, traj.max_gap, chord)
     delta = float(np.min(folding_distance(fourbar, traj.crank_angle)))
     flips = int(np.count_nonzero(np.diff(np.sign(sig_ref)) != 0))
     target_end = float(traj.info["waypoints"][-1])
@@ -293,6 +304,9 @@ def verify(
     sim_sig = sig_ref[idx].copy()
     tol_j = np.full(n, tol)
     zone = np.zeros(n, dtype=bool)
+    junction = np.zeros(n, dtype=bool)
+    source: list[tuple[str, int, float, float]] = [  # (trajectory, step, time, crank angle)
+        ("main", int(k), float(traj.time[k]), float(traj.crank_angle[k])) for k in idx]
     for j in range(n):
         if stops is None or int(closest.circuit[j]) != circ0:
             continue
@@ -312,16 +326,41 @@ def verify(
         # simulated crank angle magnifies the loop gap; the distance to the analytic motion (nearest
         # point, any crank angle) is the accuracy that matters for "reached"
         edev = closest_poses(fourbar, ext.coupler_pose, metric).distance
-        etol = TOL_FACTOR * ((float(np.nanmax(edev)) if np.any(np.isfinite(edev)) else math.inf)
-                             + chord_error(fourbar, metric, ext.crank_angle, sig0)) + TOL_FLOOR * size_m
+        etol = tolerance(float(np.nanmax(edev)) if np.any(np.isfinite(edev)) else math.inf, ext.max_gap,
+                         chord_error(fourbar, metric, ext.crank_angle, sig0))
         if ext.warnings or not np.all(np.isfinite(ext.coupler_pose)):
             problems.append(f"dead-point extension for target {j}: warnings {ext.warnings}")
-        ed, ei = nearest_on_polyline(metric.embed(ext.coupler_pose), y[j:j + 1])
+        # At the dead point the two branches meet, and near it the soft loop leaves the linkage up to
+        # the gap-magnified crank-chart deviation `fuzz` from its own branch's configuration at the
+        # simulated crank angle (it does not settle there: the loop Jacobian is singular). Where the
+        # two branches' configurations at the target's crank angle are closer than JUNCTION_FACTOR ×
+        # fuzz, the run cannot tell them apart: the target is "at the dead point", reached within fuzz.
+        e_emb = metric.embed(ext.coupler_pose)
+        own = metric.embed(configuration(fourbar, ext.crank_angle, sig0).pose)
+        other = metric.embed(configuration(fourbar, ext.crank_angle, -sig0).pose)
+        d_own = np.linalg.norm(e_emb - own, axis=-1)
+        d_other = np.linalg.norm(e_emb - other, axis=-1)
+        fuzz = float(np.nanmax(d_own)) if np.any(np.isfinite(d_own)) else math.inf
+        both = metric.embed(configuration(fourbar, np.array([pj, pj]), np.array([sig0, -sig0])).pose)
+        separation = float(np.linalg.norm(both[0] - both[1]))
+        at_dead = not separation > JUNCTION_FACTOR * fuzz
+        if at_dead:
+            etol = max(etol, fuzz)
+        junction[j] = at_dead
+        # Otherwise only the part still on the simulated branch counts (which branch it continues on
+        # after the dead point is random, notes P12): a step has left the branch when it is nearer the
+        # other branch's configuration at its crank angle than its own, the two farther apart than
+        # the tolerance.
+        left = (d_other < d_own) & (np.linalg.norm(own - other, axis=-1) > etol)
+        flip = np.nonzero(left)[0]
+        keep = int(flip[0]) if len(flip) else ext.steps
+        ed, ei = nearest_on_polyline(e_emb[:max(keep, 1)], y[j:j + 1])
         if ed[0] < dist[j]:
             dist[j] = ed[0]
             k = int(ei[0])
             sim_circ[j], sim_branch[j], sim_sig[j] = ecirc[k], ebranch[k], eref[k]
             tol_j[j] = max(etol, tol)
+            source[j] = (f"extension {len(extensions) - 1}", k, float(ext.time[k]), float(ext.crank_angle[k]))
             sim_u[j] = _loop_u(fourbar, float(ext.crank_angle[k]), float(eref[k]))
     reached = dist <= tol_j
     for j in range(n):
@@ -335,13 +374,15 @@ def verify(
             "reached": bool(reached[j]),
             "distance": float(dist[j]),
             "tolerance": float(tol_j[j]),
-            "step": k,
-            "time": float(traj.time[k]),
-            "crank_angle_deg": float(np.degrees(traj.crank_angle[k])),
+            "trajectory": source[j][0],
+            "step": source[j][1],
+            "time": source[j][2],
+            "crank_angle_deg": math.degrees(source[j][3]),
             "circuit": int(sim_circ[j]),
             "branch": int(sim_branch[j]),
             "sigma": float(sim_sig[j]),
             "dead_point_zone": bool(zone[j]),
+            "at_dead_point": bool(junction[j]),
             "analytic_circuit": int(analytic.circuit[j]),
             "analytic_branches": bs,
             "analytic_reachable": bool(expected),
