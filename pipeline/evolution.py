@@ -354,9 +354,11 @@ def evolve(
         h = min(1.0, H / max_delta)
         trial = FourBar.from_params(fb.params + h * sdot)
         accepted = False
+        broke = True  # the trial four-bar does not assemble or has an invalid length
         if _valid(trial, limit):
             cl_t = closest_poses(trial, q, metric, warm_start=cl, global_search=global_search)
             if cl_t.assembled:
+                broke = False
                 pen_t = penalty_rows(trial, cl_t, settings, dscale)
                 merit_t = _merit(cl_t, pen_t)
                 accepted = bool(np.isfinite(merit_t) and (merit_t <= merit or not safeguard))
@@ -400,7 +402,10 @@ def evolve(
             status, msg = Status.CONVERGED, "balanced against the penalties: no step longer than H pays"
             break
         if not accepted and H < MIN_H * dscale:
-            status, msg = Status.STALLED, "no step lowers the residual"
+            if broke:
+                status, msg = Status.DIVERGED, "every step, however short, breaks the four-bar"
+            else:
+                status, msg = Status.STALLED, "no step lowers the residual"
             break
     if check_derivatives:
         derr = max(derr or 0.0, derivative_error(fb, cl, q, metric, scale))
