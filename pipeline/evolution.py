@@ -37,7 +37,20 @@ move further than ``H``. Choices made here where the paper is silent:
   Gauss–Newton direction can fail at any length; ``H`` is doubled again after a short step that
   delivered the decrease the linearisation predicted (``GROW_RATIO``).
 
-Ends with a :class:`Status`, never an exception for numerical trouble.
+**Stopping** (a :class:`Status`, never an exception for numerical trouble):
+
+* ``converged`` — the metric RMS is below ``tolerance`` (an exact fit), or the full Gauss–Newton
+  step would move no closest pose further than ``STEP_TOL`` (it is still taken), or full steps no
+  longer lower the merit (``DECREASE_TOL``, or less than ``STALL_DECREASE`` over ``STALL_WINDOW``
+  iterations), or — with active penalty rows — rejections have shrunk ``H`` below ``STEP_TOL``: the
+  rows of eq. (5) are not the gradient of any merit in the activator's transition zone, so at the
+  balance of targets and penalties the flow still asks for a step that the merit refuses;
+* ``stalled`` — the merit stopped falling while steps were still short or damped, or ``H`` fell
+  below ``MIN_H`` without an acceptable step;
+* ``diverged`` — the start does not assemble or has a non-positive or non-finite length, the rows or
+  the step are not finite, or even the shortest steps break the four-bar (not assembling, a
+  non-positive length, or larger than ``MAX_SIZE_FACTOR`` times the task);
+* ``iteration_limit`` — ``max_iterations`` iterations (closest-pose computations) were spent.
 """
 
 from __future__ import annotations
