@@ -10,11 +10,17 @@ Procedure (``shared/notes/mujoco.md`` §4–6):
    of the dead-point zone (folding distance ``DEAD_POINT_STOP · size``).
 3. **Dead-point zone.** A target whose closest crank angle lies between a stop and its dead point is
    checked by a short extra simulation: assembled on the simulated branch at the stop, the crank is
-   driven on to the target's crank angle and held. That reaches a dead-point pose (which is on both
-   branches), and misses a pose of the other branch near the dead point by their separation.
+   driven on to the target's crank angle and held. Near the dead point the soft loop leaves the
+   linkage up to ``fuzz`` (the largest crank-chart deviation of that run) from its branch: where the
+   two branches' configurations at the target's crank angle are closer than ``JUNCTION_FACTOR · fuzz``
+   the target is *at the dead point* (on both branches as far as the run can tell) and is reached
+   within ``fuzz``; otherwise only the part of the run still on the simulated branch counts, so a pose
+   of the other branch near the dead point is missed by the branch separation.
 4. **Accuracy.** The simulated coupler pose is compared at every step with the analytic configuration
-   (:func:`pipeline.fourbar.configuration`) at the *simulated* crank angle and sign; the largest
-   deviation, plus the chord error of the sampled polyline, times ``TOL_FACTOR`` is the tolerance.
+   (:func:`pipeline.fourbar.configuration`) at the *simulated* crank angle and sign (for extensions:
+   with the nearest pose of the analytic motion, since the crank chart magnifies the gap there). The
+   tolerance is ``TOL_FACTOR ×`` the larger of that deviation and the loop gap, plus ``CHORD_FACTOR ×``
+   the chord error of the sampled polyline (a bound on the interpolation error).
 5. **Reached** means the metric distance from the closest pose to the simulated polyline (segments
    between consecutive steps, in the metric's Euclidean embedding) is within that tolerance. The
    simulated circuit and branch of a target are those of the nearest simulated configuration.

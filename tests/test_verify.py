@@ -49,7 +49,7 @@ def test_poses_on_one_circuit_are_verified_and_the_json_has_the_interface_keys(t
     assert v.tolerance < 1e-4 * CRANK_ROCKER.size
     # the MJCF was written and is the model that was simulated
     assert path.read_text() == v.mjcf
-    mujoco.MjModel.from_xml_path(str(path))
+    mujoco.MjModel.from_xml_path(str(path))  # what `python -m mujoco.viewer --mjcf=FILE` calls
     assert v.trajectory is not None and v.trajectory.steps == js["steps"]
 
 
@@ -64,6 +64,17 @@ def test_a_circuit_defect_is_confirmed():
     assert v.circuit_consistent  # every reached target is on the simulated circuit
     missed = [r["distance"] for r in v.per_target if not r["reached"]]
     assert min(missed) > 1e3 * v.tolerance  # the other circuit is far, not a borderline call
+
+
+def test_an_ordered_task_met_out_of_order_is_an_order_defect():
+    in_order = configuration(CRANK_ROCKER, np.array([0.3, 1.4, 2.9, 4.4, 5.6]), 1.0).pose
+    v = verify(CRANK_ROCKER, _task(in_order, ordered=True))
+    assert v.verdict == "verified" and v.order_consistent is True
+    shuffled = in_order[[0, 2, 1, 3, 4]]
+    v = verify(CRANK_ROCKER, _task(shuffled, ordered=True))
+    assert v.verdict == "defect" and v.order_consistent is False and "order" in v.reason
+    assert v.analytic["defects"]["order"] is True
+    assert all(r["reached"] for r in v.per_target)
 
 
 def test_a_pose_perturbed_off_the_motion_is_not_reached():
