@@ -11,9 +11,11 @@ than the executor retries is a row of the summary with its status (``bad input``
 and the reason, and the other tasks go on. The summary is written as CSV (``batch-<time>.csv`` in the
 output folder) and returned as :class:`BatchRow` rows.
 
-On a remote Dask cluster (a scheduler address) the workers may not see this machine's disk: each task
-then runs in a temporary folder on its worker, and the files of its run directory come back with the
-result and are written here (under a hidden temporary name, renamed when complete, as a local run).
+The task files are read and validated here, before anything is dispatched, and the workers get the
+tasks themselves. On a remote Dask cluster (a scheduler address) the workers may not see this
+machine's disk at all: each task then runs in a temporary folder on its worker, and the files of its
+run directory come back with the result and are written here (under a hidden temporary name, renamed
+when complete, as a local run).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from typing import Any
 
 from .errors import InputError
 from .executors import DaskExecutor, Executor, Outcome, SerialExecutor, WorkerLost, get_executor
+from .task import Task, load_task
 
 Progress = Callable[[str], None]
 
@@ -103,7 +106,8 @@ class _Item:
     """A task as a piece of work (pickled to the worker)."""
 
     index: int
-    task: str
+    task: str  # the path, as given (the row's label)
+    spec: Task  # the task itself, read here: a remote worker need not see the file
     out: str
     starts: int | None
     seed: int
@@ -147,7 +151,7 @@ def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[Ba
     out = tempfile.mkdtemp(prefix="fourbar-batch-") if item.ship else item.out
     try:
         try:
-            outcome = execute(item.task, out=out, starts=item.starts, seed=item.seed,
+            outcome = execute(item.spec, out=out, starts=item.starts, seed=item.seed,
                               penalties=item.penalties, executor=SerialExecutor(), progress=None)
         except InputError as e:
             return BatchRow(item.index, item.task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
@@ -215,9 +219,10 @@ def run_batch(tasks: Sequence[str], *, out: str = "runs", starts: int | None = N
               execute: Callable[..., Any] | None = None) -> BatchResult:
     """Run every task of ``tasks`` (paths of task files) and write the summary CSV in ``out``.
 
-    ``executor`` spreads the tasks (default: local processes); ``progress(line)`` gets a line as each
-    task ends; ``execute`` replaces :func:`pipeline.runner.execute` (same signature; for tests; it must
-    pickle). Raises :class:`InputError` only for bad batch arguments, before anything is written.
+    The task files are read here (a bad one is its row at once); ``executor`` spreads the tasks
+    (default: local processes); ``progress(line)`` gets a line as each task ends; ``execute``
+    replaces :func:`pipeline.runner.execute` (same signature; for tests; it must pickle). Raises
+    :class:`InputError` only for bad batch arguments, before anything is written.
     """
     t0 = time.perf_counter()
     out = check_batch_options(tasks, out, starts, seed)
@@ -241,11 +246,22 @@ def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, s
               progress: Progress | None, execute: Callable[..., Any] | None) -> list[BatchRow]:
     ship = isinstance(ex, DaskExecutor) and ex.scheduler != "local"
     n = len(tasks)
-    if n == 1:  # spread the starts of the one task instead of the tasks
-        return [_single(tasks[0], ex, out=out, starts=starts, seed=seed, penalties=penalties,
-                        progress=progress, execute=execute)]
-    items = [_Item(i, t, out, starts, seed, penalties, ship) for i, t in enumerate(tasks)]
-    done = 0
+    rows: dict[int, BatchRow] = {}
+    specs: dict[int, Task] = {}
+    for i, path in enumerate(tasks):  # read here: a bad file is its row at once, and nothing ships
+        try:
+            specs[i] = load_task(path)
+        except InputError as e:
+            rows[i] = BatchRow(i, path, status=BAD_INPUT, exit_code=2, reason=_one_line(e))
+            if progress is not None:
+                progress(f"{path}: bad input ({rows[i].reason})")
+    if len(specs) == 1:  # spread the starts of the one task instead of the tasks
+        (i, spec), = specs.items()
+        rows[i] = _single(i, tasks[i], spec, ex, out=out, starts=starts, seed=seed, penalties=penalties,
+                          progress=progress, execute=execute)
+        return [rows[k] for k in range(n)]
+    items = [_Item(i, tasks[i], spec, out, starts, seed, penalties, ship) for i, spec in specs.items()]
+    done = len(rows)
 
     def on_done(i: int, o: Outcome) -> None:
         nonlocal done
@@ -256,14 +272,13 @@ def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, s
             progress(f"[{done}/{n}] {row.name or row.task}: {row.status}{why}, {row.seconds:.1f} s")
 
     fn = partial(run_task, execute=execute) if execute is not None else run_task
-    outcomes = ex.run(fn, items, on_done=on_done if progress is not None else None)
-    rows = []
+    outcomes = ex.run(fn, items, on_done=on_done if progress is not None else None) if items else []
     for item, o in zip(items, outcomes, strict=True):  # every item has its final outcome
         row = _row_of(item, o)
         if o.ok and o.value[1]:  # files shipped back from a remote worker
             row = replace(row, run_dir=_write_tree(out, o.value[1]))
-        rows.append(row)
-    return rows
+        rows[item.index] = row
+    return [rows[k] for k in range(n)]
 
 
 def _row_of(item: _Item, o: Outcome) -> BatchRow:
@@ -273,20 +288,20 @@ def _row_of(item: _Item, o: Outcome) -> BatchRow:
     return replace(o.value[0], attempts=o.attempts)
 
 
-def _single(task: str, ex: Executor, *, out: str, starts: int | None, seed: int, penalties: bool,
-            progress: Progress | None, execute: Callable[..., Any] | None) -> BatchRow:
+def _single(index: int, task: str, spec: Task, ex: Executor, *, out: str, starts: int | None, seed: int,
+            penalties: bool, progress: Progress | None, execute: Callable[..., Any] | None) -> BatchRow:
     execute = execute or _runner_execute()
     t0 = time.perf_counter()
     try:
-        outcome = execute(task, out=out, starts=starts, seed=seed, penalties=penalties, executor=ex,
+        outcome = execute(spec, out=out, starts=starts, seed=seed, penalties=penalties, executor=ex,
                           progress=progress)
     except InputError as e:
-        return BatchRow(0, task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
+        return BatchRow(index, task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
                         seconds=round(time.perf_counter() - t0, 3))
     except Exception as e:  # noqa: BLE001 - recorded as the task's row
-        return BatchRow(0, task, status=ERROR, exit_code=1, reason=_one_line(e),
+        return BatchRow(index, task, status=ERROR, exit_code=1, reason=_one_line(e),
                         seconds=round(time.perf_counter() - t0, 3))
-    return row_from_report(0, task, outcome.report, outcome.run_dir, time.perf_counter() - t0)
+    return row_from_report(index, task, outcome.report, outcome.run_dir, time.perf_counter() - t0)
 
 
 def _unique(path: str) -> str:

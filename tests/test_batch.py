@@ -15,7 +15,7 @@ from pipeline.cli import main
 from pipeline.errors import InputError
 from pipeline.executors import DaskExecutor, ProcessExecutor, SerialExecutor
 from pipeline.runner import RunOutcome
-from pipeline.task import load_task
+from pipeline.task import Task, load_task
 
 
 def fake_execute(task, *, out, starts, seed, penalties, executor, progress, kill_marker=None,
@@ -24,7 +24,7 @@ def fake_execute(task, *, out, starts, seed, penalties, executor, progress, kill
     mean of the target positions, the status depends on the number of poses. With ``kill_marker`` it
     kills its own worker process the first time it runs the task named ``victim`` (every time with
     ``kill_always``)."""
-    t = load_task(task)  # bad input raises InputError here, as the real runner does
+    t = task if isinstance(task, Task) else load_task(task)  # as the real runner's resolve_task
     if t.name == "boom":
         raise RuntimeError("the run crashed")
     if t.name == "victim" and (kill_always or kill_marker and not os.path.exists(kill_marker)):
