@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .errors import InputError
 from .fourbar import FourBar, crank_interval_cosines, crank_turns_fully, loops
 from .mjcf import COUPLER, CRANK, DRIVE, FOLLOWER, START, build_mjcf, compile_model
 from .se2 import Array
@@ -177,6 +178,7 @@ def simulate(
     stop: float = DEAD_POINT_STOP,
     waypoints: ArrayLike | None = None,
     dwell: float = 0.0,
+    integrator: str | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Trajectory:
     """Drive the crank of ``fourbar`` through its range, starting assembled at ``(crank_angle, sigma)``.
@@ -185,12 +187,19 @@ def simulate(
     ``steps + 1`` rows (the start, then after every step): see :class:`Trajectory`. The crank angle
     is unwrapped (continuous). ``waypoints (k,)`` replaces the sweep of :func:`sweep_waypoints` (its
     first entry should be ``crank_angle``); the last ``dwell`` fraction of the steps holds the last
-    waypoint. ``info`` (plain JSON values) holds the waypoints, the
-    crank's largest and final lag behind the command, the sweep kind and MuJoCo's warning texts.
+    waypoint. ``integrator`` (``"RK4"``, ``"implicitfast"``, …) overrides the template's. ``info``
+    (plain JSON values) holds the waypoints, the crank's largest and final lag behind the command, the
+    sweep kind and MuJoCo's warning texts.
     """
     if xml is None:
         xml = build_mjcf(fourbar, crank_angle, sigma)
     model = compile_model(xml)
+    if integrator is not None:
+        names = {k.removeprefix("mjINT_").lower(): v for k, v in mujoco.mjtIntegrator.__members__.items()}
+        if integrator.lower() not in names:
+            raise InputError("integrator", f"unknown integrator {integrator!r}; choose from "
+                             f"{', '.join(names)}")
+        model.opt.integrator = names[integrator.lower()]
     data = mujoco.MjData(model)
     dt = float(model.opt.timestep)
     if waypoints is None:

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from pipeline.errors import InputError
 from pipeline.fourbar import FourBar, configuration, loops, pins_of_pose, sigma_of
 from pipeline.simulate import DEAD_POINT_STOP, _profile, command, crank_stops, simulate, sweep_waypoints
 from pipeline.trajectory import Trajectory
@@ -131,3 +132,10 @@ def test_warnings_are_collected_not_printed(tmp_path, monkeypatch, capfd):
     out = capfd.readouterr()
     assert "WARNING" not in out.out + out.err
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_integrator_override_and_bad_name():
+    tr = simulate(CRANK_ROCKER, 0.7, 1.0, steps=100, integrator="implicitfast")
+    assert tr.info["integrator"] == "mjINT_IMPLICITFAST"
+    with pytest.raises(InputError, match="integrator"):
+        simulate(CRANK_ROCKER, 0.7, 1.0, steps=10, integrator="leapfrog")

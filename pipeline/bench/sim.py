@@ -73,10 +73,8 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     t_bare = _best(bare, repeats)
 
     say("implicitfast sweep")
-    xml_if = xml.replace('integrator="RK4"', 'integrator="implicitfast"')
-
     def implicit() -> None:
-        tr = simulate(fb, START_ANGLE, 1.0, steps=STEPS, xml=xml_if)
+        tr = simulate(fb, START_ANGLE, 1.0, steps=STEPS, xml=xml, integrator="implicitfast")
         gaps["implicitfast"] = tr.max_gap
 
     t_implicit = _best(implicit, repeats)
