@@ -92,19 +92,20 @@ class ClosestPoses:
 # Rows of the derivative table D = Re(W @ T), T = (αEp, βEs, γEps, α'Ep, β'Es, γ'Eps) with
 # Ep = e^{iφ}, Es = e^{iψ}, Eps = e^{i(ψ−φ)}; f̃ = (f − f0)/2 and G = g/2 − g0/2:
 # f̃φ, f̃ψ, f̃φφ, f̃ψψ, f̃φψ, G, Gφ, Gψ, Gφφ, Gψψ, Gφψ.
+# The seventh column adds the constant g0/2 (times the row of ones in X) to G.
 _W = np.array(
     [
-        [1j, 0, -1j, 0, 0, 0],
-        [0, 1j, 1j, 0, 0, 0],
-        [-1, 0, -1, 0, 0, 0],
-        [0, -1, -1, 0, 0, 0],
-        [0, 0, 1, 0, 0, 0],
-        [0, 0, 0, 1, 1, 1],
-        [0, 0, 0, 1j, 0, -1j],
-        [0, 0, 0, 0, 1j, 1j],
-        [0, 0, 0, -1, 0, -1],
-        [0, 0, 0, 0, -1, -1],
-        [0, 0, 0, 0, 0, 1],
+        [1j, 0, -1j, 0, 0, 0, 0],
+        [0, 1j, 1j, 0, 0, 0, 0],
+        [-1, 0, -1, 0, 0, 0, 0],
+        [0, -1, -1, 0, 0, 0, 0],
+        [0, 0, 1, 0, 0, 0, 0],
+        [0, 0, 0, 1, 1, 1, 1],
+        [0, 0, 0, 1j, 0, -1j, 0],
+        [0, 0, 0, 0, 1j, 1j, 0],
+        [0, 0, 0, -1, 0, -1, 0],
+        [0, 0, 0, 0, -1, -1, 0],
+        [0, 0, 0, 0, 0, 1, 0],
     ],
     dtype=complex,
 )
@@ -126,8 +127,8 @@ _Q2 = np.array([5, 4, 5, 3, 3, 4])
 _SQ = np.array([[1, -1, 0, 0, 0, 0], [0, 0, -1, 1, 0, 0], [0, 0, 0, 0, -1, 1]], dtype=float)
 
 
-#: Rows of X taken to form T: (Ep, Es, Eps) for f̃, then again for G.
-_I6 = np.array([0, 1, 2, 0, 1, 2])
+#: Rows of X = (Ep, Es, Eps, 1) taken to form T: (Ep, Es, Eps) for f̃, again for G, and the constant.
+_I7 = np.array([0, 1, 2, 0, 1, 2, 3])
 
 
 @lru_cache(maxsize=16)
@@ -209,43 +210,45 @@ def closest_poses(
     g0h = 0.5 * (abs(B0 - A0) ** 2 + r1 * r1 + r2 * r2 - hh)
     rq = np.exp(1j * q[:, 2])
     cq = q[:, 0] + 1j * q[:, 1] + rq * cbar
-    # coefficients (6, n): α, β (affine in the conjugate target), γ, α', β', γ' (the four-bar only)
-    lin = np.array([[M * (1.0 - w) * r1, -J * k0 * r1, 0.0],
-                    [M * w * r2, J * k0 * r2, 0.0],
-                    [0.0, 0.0, gamma], [0.0, 0.0, -r1 * D0c], [0.0, 0.0, r2 * D0c], [0.0, 0.0, -r1 * r2]])
-    coef = lin @ np.array([np.conj(C0 - cq), np.conj(R0 - rq), np.ones(n)])
+    # residual of the embedding: (√M (c − c_q), √J (e^{iθ} − e^{iθq})) = L0 + P (Ep, Es); and B − A
+    sm, sj = math.sqrt(M), math.sqrt(J)
+    L0 = np.array([sm * (C0 - cq), sj * (R0 - rq)])  # (2, n)
+    P = np.array([[sm * (1.0 - w) * r1, sm * w * r2], [-sj * k0 * r1, sj * k0 * r2], [-r1, r2]])
+    # coefficients (7, n): α, β = conj(L0)·P (per target), γ, α', β', γ', g0/2 (the four-bar only)
+    coef = P[:2].T @ L0.conj()
+    coef = np.concatenate([coef, np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h]])
+                           * np.ones(n)])
 
-    starts: list[Array] = []  # each (2, n, k): φ, ψ of the candidates
+    starts: list[Array] = []  # each (2, n, k): e^{iφ}, e^{iψ} of the candidates
     if global_search or warm_start is None:
         starts.append(_coarse(lp, samples, candidates, A0, B0, r1, r2, hh, coef[:3]))
     if warm_start is not None and len(warm_start.crank_angle) == n:
         starts.append(_warm(warm_start, A0, B0, b))
-    ang0 = np.concatenate(starts, axis=2) if len(starts) > 1 else starts[0]
-    k = ang0.shape[2]
-    ang = _newton(ang0.reshape(2, n * k), np.repeat(coef, k, axis=1), g0h, iterations)
+    E0 = np.concatenate(starts, axis=2) if len(starts) > 1 else starts[0]
+    k = E0.shape[2]
+    nk = n * k
+    E0 = E0.reshape(2, nk)
+    ang = _newton(np.angle(E0), np.repeat(coef, k, axis=1), iterations)
 
-    # the distance without cancellation, at the refined points and at their starts
-    E = np.exp(1j * np.concatenate([ang, ang0.reshape(2, n * k)]))  # φ, ψ refined; φ, ψ start
-    A = A0 + r1 * E[0::2]  # (2, n·k)
-    d = (B0 + r2 * E[1::2]) - A  # B − A
-    rot = d * k0
-    dc = (A + rot * vca).reshape(2, n, k) - cq[:, None]
-    dr = rot.reshape(2, n, k) - rq[:, None]
-    f = M * (dc.real**2 + dc.imag**2) + J * (dr.real**2 + dr.imag**2)
-    f[(np.abs((d.real**2 + d.imag**2) - hh) > ON_MOTION_TOL * hh).reshape(2, n, k)] = np.inf
-    f = f.transpose(1, 0, 2).reshape(n, 2 * k)
-    best = f.argmin(axis=1)
-    rows = np.arange(n)
-    flat = (best // k) * (n * k) + rows * k + best % k
-    A, d = A.take(flat), d.take(flat)
-    dist2 = f.ravel().take(rows * (2 * k) + best)
-    rot = d * (k0 / np.abs(d) * abs(b - a))  # e^{iθ} = (B − A)/(b − a), unit
+    # the distance without cancellation, at the refined points and at their starts (on the motion)
+    E = np.concatenate([np.exp(1j * ang), E0], axis=1)  # (2, 2nk)
+    R = P @ E
+    R[:2] += np.tile(np.repeat(L0, k, axis=1), 2)
+    R[2] += B0 - A0  # B − A
+    sq = R.real**2 + R.imag**2
+    f = sq[0] + sq[1]
+    f[np.abs(sq[2] - hh) > ON_MOTION_TOL * hh] = np.inf  # left the motion
+    best = f.reshape(2, n, k).transpose(1, 0, 2).reshape(n, 2 * k).argmin(axis=1)
+    col = (best // k) * nk + np.arange(n) * k + best % k
+    Ep, d, dist2 = E[0].take(col), R[2].take(col), f.take(col)
+    A = A0 + r1 * Ep
+    rot = d * ((k0 * abs(b - a)) / np.abs(d))  # e^{iθ} = (B − A)/(b − a), unit
     t = A - rot * a
     pose = np.empty((n, 3))
     pose[:, 0], pose[:, 1], pose[:, 2] = t.real, t.imag, np.angle(rot)
-    phi = np.angle(A - A0)
-    sigma = np.sign((np.conj(B0 - A) * d).imag)
-    found = np.isfinite(dist2)
+    phi = np.angle(Ep)
+    sigma = np.sign(((B0 - A).conj() * d).imag)
+    found = dist2 < np.inf
     if not found.all():  # no candidate on the motion (cannot happen for a sample; kept as a status)
         pose[~found], phi[~found], sigma[~found] = np.nan, np.nan, np.nan
     return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma, circuit=_circuit(lp, phi, sigma),
@@ -254,7 +257,7 @@ def closest_poses(
 
 def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: complex, r1: float, r2: float,
             hh: float, abg: Array) -> Array:
-    """Candidates ``(2, n, k)`` (φ, ψ) at the lowest discrete local minima of ``f`` along every loop,
+    """Candidates ``(2, n, k)`` (``e^{iφ}, e^{iψ}``) at the lowest discrete local minima of ``f`` along every loop,
     sampled uniformly in its parameter; ``abg (3, n)`` holds α, β, γ."""
     e_u, mcos_half, mirror, isig_rock = _grid(samples)
     if lp[0].kind == "full":  # both loops: the same crank angles, opposite signs
@@ -290,32 +293,32 @@ def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: comp
         picks.append(p)
         flat[idx] = np.inf
     pick = np.array(picks).T  # (n, k)
-    return np.angle(np.array([Ep.take(pick), Es.take(pick)]))
+    return np.array([Ep.take(pick), Es.take(pick)])
 
 
 def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> Array:
-    """Candidates ``(2, n, 1)`` at a previous result's crank angle and the follower angle of its pose."""
+    """Candidates ``(2, n, 1)`` (``e^{iφ}, e^{iψ}``) at a previous result's crank angle and the follower
+    angle of its pose."""
     p = prev.pose
     ok = np.isfinite(p[:, 0]) & np.isfinite(prev.crank_angle)
     p = np.where(ok[:, None], p, 0.0)
-    B = p[:, 0] + 1j * p[:, 1] + np.exp(1j * p[:, 2]) * b
-    return np.array([np.where(ok, prev.crank_angle, 0.0), np.angle(B - B0)])[:, :, None]
+    B = p[:, 0] + 1j * p[:, 1] + np.exp(1j * p[:, 2]) * b - B0
+    return np.array([np.exp(1j * np.where(ok, prev.crank_angle, 0.0)), B / np.maximum(np.abs(B), 1e-300)])[
+        :, :, None]
 
 
-def _newton(ang: Array, coef: Array, g0h: float, iterations: int) -> Array:
+def _newton(ang: Array, coef: Array, iterations: int) -> Array:
     """Newton's method on ``(G, H) = 0`` in both angles at once (module doc); ``ang (2, m)`` holds
-    φ, ψ; ``coef (6, m)`` the coefficients α, β, γ, α', β', γ' of f̃ and G. Steps are clamped to
-    ``MAX_STEP``; a singular Jacobian gives a bounded step (the result is checked against its start)."""
+    φ, ψ; ``coef (7, m)`` the coefficients α, β, γ, α', β', γ', g0/2 of f̃ and G. Steps are clamped
+    to ``MAX_STEP``; a singular Jacobian gives a bounded step (the result is checked against its start)."""
     m = ang.shape[1]
-    a3 = np.empty((3, m))
+    a4 = np.zeros((4, m))  # φ, ψ, ψ − φ, 0
     tol2 = STEP_TOL * STEP_TOL * 2 * m
     with np.errstate(divide="ignore", invalid="ignore"):
         for it in range(iterations):
-            a3[:2] = ang
-            np.subtract(ang[1], ang[0], out=a3[2])
-            X = np.exp(1j * a3)  # Ep, Es, Eps
-            D = (_W @ (coef * X.take(_I6, axis=0))).real
-            D[5] += g0h
+            a4[:2] = ang
+            np.subtract(ang[1], ang[0], out=a4[2])
+            D = (_W @ (coef * np.exp(1j * a4).take(_I7, axis=0))).real
             Z = np.concatenate([D[5:8], _SH @ (D.take(_P1, axis=0) * D.take(_P2, axis=0))])
             S = _SQ @ (Z.take(_Q1, axis=0) * Z.take(_Q2, axis=0))
             step = np.fmin(np.fmax(S[1:] / S[0], -MAX_STEP), MAX_STEP)  # NaN (singular) → a bounded step
@@ -325,7 +328,6 @@ def _newton(ang: Array, coef: Array, g0h: float, iterations: int) -> Array:
                 if s @ s <= tol2:
                     break
     return ang
-
 
 def _circuit(lp: list[Loop], phi: Array, sigma: Array) -> Array:
     """Loop index of configurations ``(phi, sigma)`` (as :func:`pipeline.fourbar.circuit_of`)."""
