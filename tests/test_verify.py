@@ -120,6 +120,14 @@ def test_a_near_change_point_is_inconclusive():
     assert "change point" in v.reason
 
 
+def test_a_four_bar_that_does_not_assemble_is_inconclusive_not_an_exception():
+    fb = FourBar(ground=[[0, 0], [10, 0]], coupler=[[0, 0], [1, 0]], crank=1.0, follower=1.0)
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1], [0.0, 1.0, 0.2]])
+    v = verify(fb, _task(poses))
+    assert v.verdict == "inconclusive" and "does not assemble" in v.reason
+    json.dumps(v.to_json())
+
+
 def test_nearest_on_polyline_against_brute_force():
     rng = np.random.default_rng(3)
     pts = np.cumsum(rng.normal(size=(40, 4)), axis=0)
