@@ -53,7 +53,7 @@ from .metric import Metric
 from .se2 import Array
 
 #: Samples per circuit in the coarse search.
-DEFAULT_SAMPLES = 128
+DEFAULT_SAMPLES = 384
 #: Lowest discrete local minima refined per target.
 DEFAULT_CANDIDATES = 3
 #: Newton iterations at most (quadratic convergence from a sample; it stops early when converged).
@@ -121,10 +121,9 @@ _SH = np.array(
     dtype=float,
 )
 # Newton on (G, H): with Z = (G, Gφ, Gψ, H, Hφ, Hψ), det = Gφ Hψ − Gψ Hφ and the steps
-# Δφ = −(G Hψ − Gψ H)/det, Δψ = −(Gφ H − G Hφ)/det, from six products.
-_Q1 = np.array([1, 2, 0, 2, 1, 0])
-_Q2 = np.array([5, 4, 5, 3, 3, 4])
-_SQ = np.array([[1, -1, 0, 0, 0, 0], [0, 0, -1, 1, 0, 0], [0, 0, 0, 0, -1, 1]], dtype=float)
+# Δφ = (Gψ H − G Hψ)/det, Δψ = (G Hφ − Gφ H)/det: six products, differences of consecutive pairs.
+_Q1 = np.array([1, 2, 2, 0, 0, 1])
+_Q2 = np.array([5, 4, 3, 5, 4, 3])
 
 
 #: Rows of X = (Ep, Es, Eps, 1) taken to form T: (Ep, Es, Eps) for f̃, again for G, and the constant.
@@ -132,24 +131,25 @@ _I7 = np.array([0, 1, 2, 0, 1, 2, 3])
 
 
 @lru_cache(maxsize=16)
-def _grid(samples: int) -> tuple[Array, Array, Array, Array]:
-    """For ``u = k / samples``: ``e^{2πiu}``; ``−cos 2πu`` on the first half ``u ≤ ½``; the index map
-    that mirrors the half onto the whole loop (``cos`` is symmetric about ½); and ``i σ`` on a rocking
-    loop (σ = +1 for ``u ≤ ½``, −1 after)."""
+def _grid(samples: int, n_loops: int) -> tuple[Array, Array, Array, Array, Array]:
+    """Sample tables for ``u = k / samples`` on loops extended by one sample at either end (the last
+    sample before the first and the first after the last, so that every sample's neighbours on its
+    closed loop are plain slices): ``e^{2πiu}``; ``−cos 2πu`` on the half ``u ≤ ½`` and the index map
+    that mirrors it onto the extended loop (``cos`` is symmetric about ½); ``i σ`` on a rocking loop
+    (σ = +1 for ``u ≤ ½``, −1 after); and the map from interior sample to extended index over all loops."""
     u = np.arange(samples) / samples
-    half = samples // 2 + 1
-    mirror = np.minimum(np.arange(samples), samples - np.arange(samples))
-    return (np.exp(2j * np.pi * u), -np.cos(2.0 * np.pi * u[:half]), mirror,
-            1j * np.where(u <= 0.5, 1.0, -1.0))
+    ext = (np.arange(samples + 2) - 1) % samples
+    mirror = np.minimum(ext, samples - ext)
+    interior = np.arange(n_loops * samples)
+    to_ext = interior + 2 * (interior // samples) + 1
+    return (np.exp(2j * np.pi * u[ext]), -np.cos(2.0 * np.pi * u[: samples // 2 + 1]), mirror,
+            1j * np.where(u[ext] <= 0.5, 1.0, -1.0), to_ext)
 
 
-@lru_cache(maxsize=16)
-def _neighbour_min_index(n_loops: int, samples: int) -> tuple[Array, Array]:
-    """Flat indices (into an ``(n, n_loops · samples)`` row) of the previous and next sample on the
-    same closed loop."""
-    idx = np.arange(n_loops * samples)
-    base = (idx // samples) * samples
-    return base + (idx - base - 1) % samples, base + (idx - base + 1) % samples
+@lru_cache(maxsize=64)
+def _row_starts(n: int, m: int) -> Array:
+    """``[0, m, 2m, …]``: flat index of the first element of each of ``n`` rows of length ``m``."""
+    return np.arange(0, n * m, m)
 
 
 _METRIC_CACHE: weakref.WeakKeyDictionary[Metric, tuple[float, float, complex]] = weakref.WeakKeyDictionary()
@@ -215,31 +215,32 @@ def closest_poses(
     L0 = np.array([sm * (C0 - cq), sj * (R0 - rq)])  # (2, n)
     P = np.array([[sm * (1.0 - w) * r1, sm * w * r2], [-sj * k0 * r1, sj * k0 * r2], [-r1, r2]])
     # coefficients (7, n): α, β = conj(L0)·P (per target), γ, α', β', γ', g0/2 (the four-bar only)
-    coef = P[:2].T @ L0.conj()
-    coef = np.concatenate([coef, np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h]])
-                           * np.ones(n)])
+    coef = np.empty((7, n), dtype=complex)
+    coef[:2] = P[:2].T @ L0.conj()
+    coef[2:] = np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h]])
 
-    starts: list[Array] = []  # each (2, n, k): e^{iφ}, e^{iψ} of the candidates
+    starts: list[tuple[Array, Array]] = []  # each: (e^{iφ}, e^{iψ}) (2, n, k) to fall back on, (φ, ψ) to refine
     if global_search or warm_start is None:
         starts.append(_coarse(lp, samples, candidates, A0, B0, r1, r2, hh, coef[:3]))
     if warm_start is not None and len(warm_start.crank_angle) == n:
         starts.append(_warm(warm_start, A0, B0, b))
-    E0 = np.concatenate(starts, axis=2) if len(starts) > 1 else starts[0]
+    if len(starts) > 1:
+        E0, ang0 = (np.concatenate([st[i] for st in starts], axis=2) for i in (0, 1))
+    else:
+        E0, ang0 = starts[0]
     k = E0.shape[2]
     nk = n * k
-    E0 = E0.reshape(2, nk)
-    ang = _newton(np.angle(E0), np.repeat(coef, k, axis=1), iterations)
+    ang = _newton(ang0.reshape(2, nk), np.repeat(coef, k, axis=1), iterations)
 
     # the distance without cancellation, at the refined points and at their starts (on the motion)
-    E = np.concatenate([np.exp(1j * ang), E0], axis=1)  # (2, 2nk)
-    R = P @ E
-    R[:2] += np.tile(np.repeat(L0, k, axis=1), 2)
+    E = np.concatenate([np.exp(1j * ang).reshape(2, n, k), E0], axis=2)  # (2, n, 2k)
+    R = (P @ E.reshape(2, 2 * nk)).reshape(3, n, 2 * k)
+    R[:2] += L0[:, :, None]
     R[2] += B0 - A0  # B − A
     sq = R.real**2 + R.imag**2
     f = sq[0] + sq[1]
     f[np.abs(sq[2] - hh) > ON_MOTION_TOL * hh] = np.inf  # left the motion
-    best = f.reshape(2, n, k).transpose(1, 0, 2).reshape(n, 2 * k).argmin(axis=1)
-    col = (best // k) * nk + np.arange(n) * k + best % k
+    col = np.arange(0, 2 * nk, 2 * k) + f.argmin(axis=1)
     Ep, d, dist2 = E[0].take(col), R[2].take(col), f.take(col)
     A = A0 + r1 * Ep
     rot = d * ((k0 * abs(b - a)) / np.abs(d))  # e^{iθ} = (B − A)/(b − a), unit
@@ -256,19 +257,21 @@ def closest_poses(
 
 
 def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: complex, r1: float, r2: float,
-            hh: float, abg: Array) -> Array:
-    """Candidates ``(2, n, k)`` (``e^{iφ}, e^{iψ}``) at the lowest discrete local minima of ``f`` along every loop,
-    sampled uniformly in its parameter; ``abg (3, n)`` holds α, β, γ."""
-    e_u, mcos_half, mirror, isig_rock = _grid(samples)
+            hh: float, abg: Array) -> tuple[Array, Array]:
+    """Candidates at the lowest discrete local minima of ``f`` along every loop, sampled uniformly in
+    its parameter (``abg (3, n)`` holds α, β, γ): ``(e^{iφ}, e^{iψ})`` of the samples and ``(φ, ψ)``,
+    each ``(2, n, k)``."""
+    L, S = len(lp), samples
+    e_u, mcos_half, mirror, isig_rock, to_ext = _grid(S, L)
     if lp[0].kind == "full":  # both loops: the same crank angles, opposite signs
         Ep1 = complex(math.cos(lp[0].start), math.sin(lp[0].start)) * e_u
         Ep = np.concatenate([Ep1, Ep1])
-        isig = np.concatenate([np.full(samples, 1j), np.full(samples, -1j)])
+        isig = np.concatenate([np.full(S + 2, 1j), np.full(S + 2, -1j)])
     else:  # φ = m − w cos 2πu: the second half of each loop mirrors the first
         phs = [lo.start + lo.half * mcos_half for lo in lp]
-        Eh = np.exp(1j * (np.concatenate(phs) if len(lp) > 1 else phs[0])).reshape(len(lp), -1)
+        Eh = np.exp(1j * (np.concatenate(phs) if L > 1 else phs[0])).reshape(L, -1)
         Ep = Eh.take(mirror, axis=1).ravel()
-        isig = np.concatenate([isig_rock] * len(lp)) if len(lp) > 1 else isig_rock
+        isig = np.concatenate([isig_rock] * L) if L > 1 else isig_rock
     # the dyad: B − A = v (X + iσY), v = B0 − A, X = (h² − ρ2² + |v|²)/(2|v|²), Y = √(h²/|v|² − X²);
     # the loops assemble everywhere by construction, so Y² < 0 is rounding at a dead point
     v = (B0 - A0) - r1 * Ep
@@ -276,35 +279,38 @@ def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: comp
     X = (0.5 * (hh - r2 * r2)) * inv + 0.5
     Y = np.sqrt(np.maximum(hh * inv - X * X, 0.0))
     Es = (v * (1.0 / r2)) * ((X - 1.0) + isig * Y)  # (B − B0)/ρ2
-    # f − f0 (per target) = 2 Re(α Ep + β Es + γ Eps)
-    D = (abg.T @ np.array([Ep, Es, Es * Ep.conj()])).real  # (n, loops · samples)
-    ip, inx = _neighbour_min_index(len(lp), samples)
-    Dm = np.where(D <= np.minimum(D.take(ip, axis=1), D.take(inx, axis=1)), D, np.inf)
-    # the k lowest local minima by repeated argmin; spare candidates repeat the best one
-    n, m = D.shape
-    base = np.arange(n) * m
-    flat = Dm.ravel()  # a view: the picked minima are struck out in place
-    picks: list[Array] = []
-    for j in range(min(candidates, m)):
-        p = Dm.argmin(axis=1)
-        idx = base + p
-        if j:  # fewer local minima than candidates: repeat the best one, not an arbitrary sample
-            p = np.where(flat.take(idx) < np.inf, p, picks[0])
-        picks.append(p)
-        flat[idx] = np.inf
-    pick = np.array(picks).T  # (n, k)
-    return np.array([Ep.take(pick), Es.take(pick)])
+    # f − f0 (per target) = 2 Re(α Ep + β Es + γ Eps); discrete local minima along each closed loop
+    D = (abg.T @ np.array([Ep, Es, Es * Ep.conj()])).real.reshape(-1, L, S + 2)  # (n, loops, samples + 2)
+    Dc = D[:, :, 1:-1]
+    n = D.shape[0]
+    Dm = np.where(Dc <= np.minimum(D[:, :, :-2], D[:, :, 2:]), Dc, np.inf).reshape(n, L * S)
+    # the k lowest by repeated argmin (struck out in place); spare candidates repeat the best one
+    base = _row_starts(n, L * S)
+    flat = Dm.ravel()
+    picks, values = [], []
+    for j in range(min(candidates, L * S)):
+        idx = base + Dm.argmin(axis=1)
+        picks.append(idx)
+        values.append(flat.take(idx))
+        if j + 1 < candidates:
+            flat[idx] = np.inf
+    pick = np.array(picks).T - base[:, None]  # (n, k)
+    if len(picks) > 1:
+        pick = np.where(np.array(values).T < np.inf, pick, pick[:, :1])
+    ext = to_ext.take(pick)
+    E0 = np.array([Ep.take(ext), Es.take(ext)])
+    return E0, np.angle(E0)
 
 
-def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> Array:
+def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> tuple[Array, Array]:
     """Candidates ``(2, n, 1)`` (``e^{iφ}, e^{iψ}``) at a previous result's crank angle and the follower
     angle of its pose."""
     p = prev.pose
     ok = np.isfinite(p[:, 0]) & np.isfinite(prev.crank_angle)
     p = np.where(ok[:, None], p, 0.0)
     B = p[:, 0] + 1j * p[:, 1] + np.exp(1j * p[:, 2]) * b - B0
-    return np.array([np.exp(1j * np.where(ok, prev.crank_angle, 0.0)), B / np.maximum(np.abs(B), 1e-300)])[
-        :, :, None]
+    E = np.array([np.exp(1j * np.where(ok, prev.crank_angle, 0.0)), B / np.maximum(np.abs(B), 1e-300)])
+    return E[:, :, None], np.angle(E)[:, :, None]
 
 
 def _newton(ang: Array, coef: Array, iterations: int) -> Array:
@@ -313,14 +319,19 @@ def _newton(ang: Array, coef: Array, iterations: int) -> Array:
     to ``MAX_STEP``; a singular Jacobian gives a bounded step (the result is checked against its start)."""
     m = ang.shape[1]
     a4 = np.zeros((4, m))  # φ, ψ, ψ − φ, 0
+    X = np.empty((4, m), dtype=complex)  # e^{i a4}: Ep, Es, Eps, 1
+    Xv = X.view(float).reshape(4, m, 2)
     tol2 = STEP_TOL * STEP_TOL * 2 * m
     with np.errstate(divide="ignore", invalid="ignore"):
         for it in range(iterations):
             a4[:2] = ang
             np.subtract(ang[1], ang[0], out=a4[2])
-            D = (_W @ (coef * np.exp(1j * a4).take(_I7, axis=0))).real
+            np.cos(a4, out=Xv[..., 0])
+            np.sin(a4, out=Xv[..., 1])
+            D = (_W @ (coef * X.take(_I7, axis=0))).real
             Z = np.concatenate([D[5:8], _SH @ (D.take(_P1, axis=0) * D.take(_P2, axis=0))])
-            S = _SQ @ (Z.take(_Q1, axis=0) * Z.take(_Q2, axis=0))
+            Q = (Z.take(_Q1, axis=0) * Z.take(_Q2, axis=0)).reshape(3, 2, m)
+            S = Q[:, 0] - Q[:, 1]  # det, det·Δφ, det·Δψ
             step = np.fmin(np.fmax(S[1:] / S[0], -MAX_STEP), MAX_STEP)  # NaN (singular) → a bounded step
             ang = ang + step
             if it >= 1:
