@@ -219,7 +219,8 @@ def closest_poses(
     coef[:2] = P[:2].T @ L0.conj()
     coef[2:] = np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h]])
 
-    starts: list[tuple[Array, Array]] = []  # each: (e^{iφ}, e^{iψ}) (2, n, k) to fall back on, (φ, ψ) to refine
+    # each start: (e^{iφ}, e^{iψ}) (2, n, k) to fall back on, and (φ, ψ) to refine
+    starts: list[tuple[Array, Array]] = []
     if global_search or warm_start is None:
         starts.append(_coarse(lp, samples, candidates, A0, B0, r1, r2, hh, coef[:3]))
     if warm_start is not None and len(warm_start.crank_angle) == n:
