@@ -27,7 +27,7 @@ Procedure (``shared/notes/mujoco.md`` §4–6):
 6. **Health.** No MuJoCo warning (BADQACC …), finite state, no change of assembly sign during the
    sweep (a circuit or branch jump), loop gap ≤ ``GAP_FOLD_RATIO`` × the folding margin δ of the swept
    range (else the run cannot tell circuits apart: "near change point"), the deviation small against
-   the linkage, and for a crank that turns fully, no stall (it ends where it was commanded to).
+   the linkage, and no crank stall (it ends where it was commanded to: a full turn, or back at φ0).
 7. **Verdict.** Unhealthy → ``"inconclusive"``; all targets reached (and, for an ordered task, met in
    order along the simulated motion) → ``"verified"``; otherwise ``"defect"``. The analytic labels of
    :func:`pipeline.circuits.defects` are reported beside the simulated ones, with every disagreement.
@@ -71,7 +71,8 @@ TOL_FLOOR = 1e-9
 GAP_FOLD_RATIO = 0.1
 #: Health: the deviation from the analytic motion must stay below this fraction of the size.
 DEVIATION_LIMIT = 1e-3
-#: Health: a fully turning crank must end within this angle (rad) of its commanded end.
+#: Health: the crank must end within this angle (rad) of its commanded end (a full turn, or back at
+#: the start of a rocking sweep), else it stalled.
 STALL_TOL = 1e-2
 #: A dead-point-zone target whose two branch configurations are closer than this multiple of the
 #: simulation's resolution there is "at the dead point" (branches not distinguishable).
@@ -111,7 +112,7 @@ class Verification:
         """Plain JSON: ``verdict``, ``verified``, ``reason``, ``per_target``, ``max_gap``, ``steps``,
         ``circuit_consistent``, ``order_consistent``, ``tolerance``, ``health``, ``start``,
         ``analytic``, ``disagreements``."""
-        return {
+        return _plain({
             "verdict": self.verdict,
             "verified": self.verified,
             "reason": self.reason,
@@ -125,7 +126,18 @@ class Verification:
             "start": self.start,
             "analytic": self.analytic,
             "disagreements": self.disagreements,
-        }
+        })
+
+
+def _plain(obj: Any) -> Any:
+    """Strict JSON values: non-finite floats become ``None`` (JSON has no NaN or infinity)."""
+    if isinstance(obj, dict):
+        return {k: _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
 
 
 # --- measurements on a trajectory ----------------------------------------------------------------
@@ -266,7 +278,7 @@ def verify(
     delta = float(np.min(folding_distance(fourbar, traj.crank_angle)))
     flips = int(np.count_nonzero(np.diff(np.sign(sig_ref)) != 0))
     target_end = float(traj.info["waypoints"][-1])
-    stalled = full and abs(float(traj.crank_angle[-1]) - target_end) > STALL_TOL
+    stalled = abs(float(traj.crank_angle[-1]) - target_end) > STALL_TOL
     problems = []
     if traj.warnings:
         problems.append(f"MuJoCo warnings {traj.warnings}")

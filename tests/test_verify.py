@@ -39,7 +39,7 @@ def test_poses_on_one_circuit_are_verified_and_the_json_has_the_interface_keys(t
     path = tmp_path / "model.xml"
     v = verify(CRANK_ROCKER, _task(poses), mjcf_path=path)
     assert v.verdict == "verified" and v.verified, v.reason
-    js = json.loads(json.dumps(v.to_json()))
+    js = json.loads(json.dumps(v.to_json(), allow_nan=False))  # strict JSON
     for key in ("verdict", "verified", "reason", "per_target", "max_gap", "steps", "circuit_consistent",
                 "analytic", "disagreements"):
         assert key in js
@@ -125,7 +125,7 @@ def test_a_four_bar_that_does_not_assemble_is_inconclusive_not_an_exception():
     poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.1], [0.0, 1.0, 0.2]])
     v = verify(fb, _task(poses))
     assert v.verdict == "inconclusive" and "does not assemble" in v.reason
-    json.dumps(v.to_json())
+    json.dumps(v.to_json(), allow_nan=False)
 
 
 def test_nearest_on_polyline_against_brute_force():

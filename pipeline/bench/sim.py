@@ -10,6 +10,8 @@ Lines (times are the minimum over repetitions; the machine has 2 cores shared wi
 * **build + compile**: the MJCF text and ``MjModel.from_xml_string``.
 * **implicitfast sweep**: the same sweep with the cheaper integrator the notes measured, and the loop
   gap of each (the reason RK4 is the default).
+* **verify**: :func:`pipeline.verify.verify` end to end for five targets on one circuit (closest
+  poses, model, sweep, distances, health), next to the sweep alone.
 * **analytic sweep**: :func:`pipeline.fourbar.configuration` at the same 2001 crank angles, the
   kinematic ground truth the simulation is checked against.
 """
@@ -79,6 +81,17 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
 
     t_implicit = _best(implicit, repeats)
 
+    say("verify")
+    from types import SimpleNamespace
+
+    from ..metric import Metric
+    from ..verify import verify
+
+    poses = configuration(fb, np.array([0.3, 1.4, 2.9, 4.4, 5.6]), 1.0).pose
+    task = SimpleNamespace(poses=poses, metric=Metric.default_for(poses), ordered=False)
+    verdicts: list[str] = []
+    t_verify = _best(lambda: verdicts.append(verify(fb, task, steps=STEPS).verdict), repeats)
+
     phi = START_ANGLE + np.linspace(0.0, 2.0 * np.pi, STEPS + 1)
     t_analytic = _best(lambda: configuration(fb, phi, 1.0), repeats)
 
@@ -92,6 +105,8 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         BenchLine("sim build+compile", "ms", t_build * 1e3, note="MJCF text (ElementTree) + from_xml_string"),
         BenchLine("sim sweep, implicitfast", "ms", t_implicit * 1e3, t_project * 1e3, "RK4 sweep (default)",
                   f"loop gap {gaps['implicitfast'] / size:.1e} of size vs RK4 {gaps['RK4'] / size:.1e}"),
+        BenchLine("sim verify (5 targets)", "ms", t_verify * 1e3, t_project * 1e3, "the sweep alone",
+                  f"closest poses + model + sweep + distances + health; verdict {verdicts[-1]}"),
         BenchLine("sim analytic sweep", "ms", t_analytic * 1e3, t_project * 1e3, "MuJoCo sweep",
                   f"pipeline.fourbar.configuration at the same {n} crank angles"),
     ]
