@@ -58,8 +58,10 @@ DEFAULT_SAMPLES = 384
 DEFAULT_CANDIDATES = 3
 #: Newton iterations at most (quadratic convergence from a sample; it stops early when converged).
 NEWTON_ITERATIONS = 5
-#: Largest Newton step in either angle (radians).
+#: Largest Newton step in either angle (radians), in the first ``CLAMPED_STEPS`` steps (later ones are
+#: small wherever Newton converges; a diverging candidate is discarded by the final check).
 MAX_STEP = 0.3
+CLAMPED_STEPS = 2
 #: Newton stops when the steps' root mean square is below this (radians): convergence is quadratic,
 #: so the error left after such a step is of the order of its square.
 STEP_TOL = 1e-8
@@ -188,10 +190,16 @@ def closest_poses(
     A four-bar that does not assemble gives ``distance = inf`` and NaN poses.
     """
     q = np.asarray(poses, dtype=float).reshape(-1, 3)
-    n = len(q)
     lp = loops(fourbar)
-    if not lp or n == 0:
-        return _empty(n)
+    if not lp or len(q) == 0:
+        return _empty(len(q))
+    with np.errstate(divide="ignore", invalid="ignore"):  # a degenerate (folded) configuration gives NaN
+        return _closest(fourbar, lp, q, metric, samples, candidates, warm_start, global_search, iterations)
+
+
+def _closest(fourbar: FourBar, lp: list[Loop], q: Array, metric: Metric, samples: int, candidates: int,
+             warm_start: ClosestPoses | None, global_search: bool, iterations: int) -> ClosestPoses:
+    n = len(q)
     (x1, y1), (x2, y2) = fourbar.ground.tolist()
     (u1, v1), (u2, v2) = fourbar.coupler.tolist()
     A0, B0, a, b = complex(x1, y1), complex(x2, y2), complex(u1, v1), complex(u2, v2)
@@ -209,14 +217,15 @@ def closest_poses(
     gamma = r1 * r2 * (M * (1.0 - w).conjugate() * w - J * abs(k0) ** 2)
     g0h = 0.5 * (abs(B0 - A0) ** 2 + r1 * r1 + r2 * r2 - hh)
     rq = np.exp(1j * q[:, 2])
-    cq = q[:, 0] + 1j * q[:, 1] + rq * cbar
+    cq = np.ascontiguousarray(q[:, :2]).view(complex)[:, 0] + rq * cbar
     # residual of the embedding: (√M (c − c_q), √J (e^{iθ} − e^{iθq})) = L0 + P (Ep, Es); and B − A
     sm, sj = math.sqrt(M), math.sqrt(J)
     L0 = np.array([sm * (C0 - cq), sj * (R0 - rq)])  # (2, n)
-    P = np.array([[sm * (1.0 - w) * r1, sm * w * r2], [-sj * k0 * r1, sj * k0 * r2], [-r1, r2]])
+    P = np.array([[sm * (1.0 - w) * r1, sm * w * r2, 0.0], [-sj * k0 * r1, sj * k0 * r2, 0.0],
+                  [-r1, r2, B0 - A0]])
     # coefficients (7, n): α, β = conj(L0)·P (per target), γ, α', β', γ', g0/2 (the four-bar only)
     coef = np.empty((7, n), dtype=complex)
-    coef[:2] = P[:2].T @ L0.conj()
+    coef[:2] = P[:2, :2].T @ L0.conj()
     coef[2:] = np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h]])
 
     # each start: (e^{iφ}, e^{iψ}) (2, n, k) to fall back on, and (φ, ψ) to refine
@@ -234,13 +243,17 @@ def closest_poses(
     ang = _newton(ang0.reshape(2, nk), np.repeat(coef, k, axis=1), iterations)
 
     # the distance without cancellation, at the refined points and at their starts (on the motion)
-    E = np.concatenate([np.exp(1j * ang).reshape(2, n, k), E0], axis=2)  # (2, n, 2k)
-    R = (P @ E.reshape(2, 2 * nk)).reshape(3, n, 2 * k)
+    E = np.empty((3, n, 2 * k), dtype=complex)  # e^{iφ}, e^{iψ}, 1: refined points, then their starts
+    Ev = E.view(float).reshape(3, n, 2 * k, 2)
+    np.cos(ang.reshape(2, n, k), out=Ev[:2, :, :k, 0])
+    np.sin(ang.reshape(2, n, k), out=Ev[:2, :, :k, 1])
+    E[:2, :, k:] = E0
+    E[2] = 1.0
+    R = (P @ E.reshape(3, 2 * nk)).reshape(3, n, 2 * k)  # residual rows, then B − A
     R[:2] += L0[:, :, None]
-    R[2] += B0 - A0  # B − A
-    sq = R.real**2 + R.imag**2
+    sq = np.abs(R) ** 2
     f = sq[0] + sq[1]
-    f[np.abs(sq[2] - hh) > ON_MOTION_TOL * hh] = np.inf  # left the motion
+    f[~(np.abs(sq[2] - hh) <= ON_MOTION_TOL * hh)] = np.inf  # left the motion (or NaN)
     col = np.arange(0, 2 * nk, 2 * k) + f.argmin(axis=1)
     Ep, d, dist2 = E[0].take(col), R[2].take(col), f.take(col)
     A = A0 + r1 * Ep
@@ -316,30 +329,34 @@ def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> tuple[Arr
 
 def _newton(ang: Array, coef: Array, iterations: int) -> Array:
     """Newton's method on ``(G, H) = 0`` in both angles at once (module doc); ``ang (2, m)`` holds
-    φ, ψ; ``coef (7, m)`` the coefficients α, β, γ, α', β', γ', g0/2 of f̃ and G. Steps are clamped
-    to ``MAX_STEP``; a singular Jacobian gives a bounded step (the result is checked against its start)."""
+    φ, ψ; ``coef (7, m)`` the coefficients α, β, γ, α', β', γ', g0/2 of f̃ and G. The first steps are
+    clamped to ``MAX_STEP`` (a singular Jacobian gives a bounded step); every result is checked against
+    its start by the caller."""
     m = ang.shape[1]
-    a4 = np.zeros((4, m))  # φ, ψ, ψ − φ, 0
+    a4 = np.zeros((4, m))  # φ, ψ, ψ − φ, 0: the iterate is a4[:2]
+    a4[:2] = ang
     X = np.empty((4, m), dtype=complex)  # e^{i a4}: Ep, Es, Eps, 1
     Xv = X.view(float).reshape(4, m, 2)
+    Z = np.empty((6, m))  # G, Gφ, Gψ, H, Hφ, Hψ
     tol2 = STEP_TOL * STEP_TOL * 2 * m
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for it in range(iterations):
-            a4[:2] = ang
-            np.subtract(ang[1], ang[0], out=a4[2])
-            np.cos(a4, out=Xv[..., 0])
-            np.sin(a4, out=Xv[..., 1])
-            D = (_W @ (coef * X.take(_I7, axis=0))).real
-            Z = np.concatenate([D[5:8], _SH @ (D.take(_P1, axis=0) * D.take(_P2, axis=0))])
-            Q = (Z.take(_Q1, axis=0) * Z.take(_Q2, axis=0)).reshape(3, 2, m)
-            S = Q[:, 0] - Q[:, 1]  # det, det·Δφ, det·Δψ
-            step = np.fmin(np.fmax(S[1:] / S[0], -MAX_STEP), MAX_STEP)  # NaN (singular) → a bounded step
-            ang = ang + step
-            if it >= 1:
-                s = step.ravel()
-                if s @ s <= tol2:
-                    break
-    return ang
+    for it in range(iterations):
+        np.subtract(a4[1], a4[0], out=a4[2])
+        np.cos(a4, out=Xv[..., 0])
+        np.sin(a4, out=Xv[..., 1])
+        D = (_W @ (coef * X.take(_I7, axis=0))).real
+        Z[:3] = D[5:8]
+        np.matmul(_SH, D.take(_P1, axis=0) * D.take(_P2, axis=0), out=Z[3:])
+        Q = (Z.take(_Q1, axis=0) * Z.take(_Q2, axis=0)).reshape(3, 2, m)
+        S = Q[:, 0] - Q[:, 1]  # det, det·Δφ, det·Δψ
+        step = S[1:] / S[0]
+        if it < CLAMPED_STEPS:
+            step = np.fmin(np.fmax(step, -MAX_STEP), MAX_STEP)  # NaN (singular) → a bounded step
+        a4[:2] += step
+        if it >= 1:
+            s = step.ravel()
+            if s @ s <= tol2:
+                break
+    return a4[:2]
 
 def _circuit(lp: list[Loop], phi: Array, sigma: Array) -> Array:
     """Loop index of configurations ``(phi, sigma)`` (as :func:`pipeline.fourbar.circuit_of`)."""
