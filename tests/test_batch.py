@@ -203,3 +203,19 @@ def test_cli_bad_arguments_exit_2_and_run_nothing(tmp_path, capsys):
     assert "starts" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
     assert main(["batch", "a.json", "--executor", "serial", "--scheduler", "local", "--out", str(out)]) == 2
+
+
+def test_cli_prints_the_table_and_exits_1_when_a_task_fails(tmp_path, capsys):
+    bad = tmp_path / "few.json"
+    bad.write_text('{"name": "few", "poses": [[0, 0, 0], [1, 0, 0]]}')
+    out = tmp_path / "runs"
+    missing = str(tmp_path / "nowhere.json")
+    assert main(["batch", str(bad), missing, "--executor", "serial", "--out", str(out)]) == 1
+    text = capsys.readouterr().out
+    assert "bad input" in text and "has 2; a task needs at least 3 poses" in text
+    assert "0/2 verified" in text
+    (csv_file,) = out.glob("batch-*.csv")
+    assert [r["status"] for r in read_csv(str(csv_file))] == [BAD_INPUT, BAD_INPUT]
+    assert main(["batch", str(bad), "--executor", "serial", "--out", str(out), "--json"]) == 1
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["exit_code"] == 1 and doc["rows"][0]["status"] == BAD_INPUT
