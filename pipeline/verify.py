@@ -4,8 +4,8 @@ closest pose on the one simulated circuit?
 Procedure (``shared/notes/mujoco.md`` §4–6):
 
 1. **Assembly.** The model is drawn at the first target's closest pose (its crank angle φ0 and sign σ0;
-   a first target at a dead point takes the branch of the next target on its circuit), clamped to the
-   swept range.
+   a first target exactly at a dead point, on both branches, takes the branch of the next target on
+   its circuit), clamped to the swept range.
 2. **Main sweep** (:func:`pipeline.simulate.simulate`): a full turn, or dead point to dead point short
    of the dead-point zone (folding distance ``DEAD_POINT_STOP · size``).
 3. **Dead-point zone.** A target whose closest crank angle lies between a stop and its dead point is
@@ -77,6 +77,9 @@ STALL_TOL = 1e-2
 #: A dead-point-zone target whose two branch configurations are closer than this multiple of the
 #: simulation's resolution there is "at the dead point" (branches not distinguishable).
 JUNCTION_FACTOR = 2.0
+#: Fraction of the main sweep spent holding its last angle, so the drive's lag (about speed × solref)
+#: settles before the stall check.
+END_DWELL = 0.02
 #: Steps of each dead-point-zone extension, and the fraction of them spent holding the target angle.
 EXTENSION_STEPS = 200
 EXTENSION_DWELL = 0.3
@@ -199,24 +202,22 @@ def folding_distance(fourbar: FourBar, crank: Array) -> Array:
 
 
 # --- the verification --------------------------------------------------------------------------
-def _start(fourbar: FourBar, closest: ClosestPoses, stop: float) -> tuple[float, float, int]:
-    """Start crank angle, sign and circuit: the first target's, its sign replaced by the next
-    target's on the same circuit when it sits at a dead point, the angle clamped to the stops."""
+def _start(fourbar: FourBar, closest: ClosestPoses, at_dead: list[bool], stop: float
+           ) -> tuple[float, float, int]:
+    """Start crank angle, sign and circuit: the first target's, clamped to the stops of a rocking
+    crank. A first target at a dead point (``at_dead[0]``: on both branches) takes the branch of the
+    next target on its circuit that is not."""
     phi0 = float(closest.crank_angle[0])
     circ0 = int(closest.circuit[0])
     sig0 = float(closest.sigma[0])
+    if at_dead[0] or sig0 == 0:
+        for j in range(1, len(closest.sigma)):
+            if int(closest.circuit[j]) == circ0 and closest.sigma[j] != 0 and not at_dead[j]:
+                sig0 = float(closest.sigma[j])
+                break
     stops = crank_stops(fourbar, phi0, stop=stop)
     if stops is not None:
         lo, hi, phi0 = stops
-        outside = not (lo <= phi0 <= hi)
-        if outside or sig0 == 0:
-            for j in range(1, len(closest.sigma)):
-                if int(closest.circuit[j]) != circ0 or closest.sigma[j] == 0:
-                    continue
-                pj = crank_stops(fourbar, float(closest.crank_angle[j]), stop=stop)
-                if pj is not None and pj[0] <= pj[2] <= pj[1]:
-                    sig0 = float(closest.sigma[j])
-                    break
         phi0 = min(max(phi0, lo), hi)
     return phi0, (1.0 if sig0 >= 0 else -1.0), circ0
 
@@ -254,13 +255,14 @@ def verify(
         return Verification("inconclusive", "the four-bar does not assemble; nothing to simulate",
                             [], 0.0, 0, False, {"assembles": False}, 0.0, {}, analytic_json, [])
 
-    phi0, sig0, circ0 = _start(fourbar, closest, stop)
+    phi0, sig0, circ0 = _start(fourbar, closest, [len(b) == 2 for b in analytic.branches], stop)
     if progress is not None:
         progress(f"verify: building the model at crank angle {math.degrees(phi0):.3f}°, σ = {sig0:+.0f}")
     xml = build_mjcf(fourbar, phi0, sig0, feature_points=metric.points)
     if mjcf_path is not None:
         write_mjcf(mjcf_path, xml)
-    traj = simulate(fourbar, phi0, sig0, steps=steps, xml=xml, stop=stop, progress=progress)
+    traj = simulate(fourbar, phi0, sig0, steps=steps, xml=xml, stop=stop, dwell=END_DWELL,
+                    progress=progress)
     full = crank_turns_fully(fourbar)
 
     sig, circ, branch = simulated_labels(fourbar, traj)
