@@ -337,6 +337,12 @@ class DaskExecutor(_Base):
             raise InputError("scheduler", f"cannot reach a Dask scheduler at {self.scheduler!r} ({e}); "
                              "start one with `dask scheduler` or use 'local'") from None
 
+    def __enter__(self) -> DaskExecutor:
+        """Connect (or start the local cluster) now, so a scheduler that does not answer is an
+        :class:`InputError` before any work begins."""
+        _ = self.client
+        return self
+
     def close(self) -> None:
         if self._client is not None:
             self._client.close()

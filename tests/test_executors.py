@@ -144,8 +144,10 @@ def test_executor_options_from_the_command_line():
 def test_an_unreachable_scheduler_is_an_input_error():
     pytest.importorskip("distributed")
     ex = DaskExecutor("tcp://127.0.0.1:9", connect_timeout=0.5)
-    with pytest.raises(InputError, match="cannot reach"), ex:
+    with pytest.raises(InputError, match="cannot reach"):
         ex.map(abs, [1])
+    with pytest.raises(InputError, match="cannot reach"), ex:  # entering connects: fails before any work
+        pytest.fail("entered the context of an unreachable scheduler")
 
 
 def test_missing_dask_extra_names_the_install_command(monkeypatch):
