@@ -39,6 +39,8 @@ DEFAULT_STEPS = 2000
 DEAD_POINT_STOP = 2e-3
 #: A crank angle this far (rad) outside its interval still counts as in it (rounding at a dead point).
 INTERVAL_SLACK = 1e-6
+#: The model's start crank angle and the sweep's first angle must agree to this (rad).
+START_MISMATCH_TOL = 1e-9
 #: Fraction of each segment spent accelerating (and as much decelerating).
 RAMP_FRACTION = 0.15
 
@@ -213,7 +215,12 @@ def simulate(
     drive = model.equality(DRIVE).data  # view of eq_data: polycoef, a model field (pitfall P6)
     q0 = float(model.qpos0[model.joint(CRANK).qposadr[0]])  # the joint equality is relative to qpos0
     drive[:] = 0.0
-    drive[0] = float(data.joint(CRANK).qpos[0]) - q0
+    start = float(data.joint(CRANK).qpos[0])
+    if abs(start - float(waypoints[0])) > START_MISMATCH_TOL:
+        # the command would begin with a setpoint step (notes P6, P9)
+        raise InputError("xml", f"the model starts at crank angle {start!r}, not at the sweep's first "
+                         f"angle {float(waypoints[0])!r}; build it for the same assembly")
+    drive[0] = start - q0
     mujoco.mj_forward(model, data)
 
     # rows are whole-array copies (cheap); the columns are picked afterwards by the ids that the

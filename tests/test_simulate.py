@@ -139,3 +139,10 @@ def test_integrator_override_and_bad_name():
     assert tr.info["integrator"] == "mjINT_IMPLICITFAST"
     with pytest.raises(InputError, match="integrator"):
         simulate(CRANK_ROCKER, 0.7, 1.0, steps=10, integrator="leapfrog")
+
+
+def test_a_model_assembled_elsewhere_is_refused_rather_than_stepped():
+    from pipeline.mjcf import build_mjcf
+
+    with pytest.raises(InputError, match="xml"):
+        simulate(CRANK_ROCKER, 0.7, 1.0, steps=10, xml=build_mjcf(CRANK_ROCKER, 1.2, 1.0))
