@@ -4,7 +4,8 @@ Lines (times are the minimum over repetitions; the machine has 2 cores shared wi
 
 * **build + compile + sweep**: :func:`pipeline.mjcf.build_mjcf` + :func:`pipeline.simulate.simulate`
   (RK4, per-step drive update, ``mj_kinematics`` and recording), against the bare MuJoCo loop on the
-  same compiled model (``mj_step`` only, no Python-side drive or recording): ratio = bare / project.
+  same compiled model with the same drive (``eq_data`` update + ``mj_step`` only, no readout or
+  recording): ratio = bare / project, the share of the time MuJoCo itself takes.
 * **per step**: the same two, in µs per step, so the MCAP benchmark's write cost per step can be put
   next to it.
 * **build + compile**: the MJCF text and ``MjModel.from_xml_string``.
@@ -66,9 +67,18 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     model = compile_model(xml)
     data = mujoco.MjData(model)
 
-    def bare() -> None:
+    from ..simulate import command, sweep_waypoints
+
+    _, theta = command(sweep_waypoints(fb, START_ANGLE), STEPS, float(model.opt.timestep))
+    q0 = float(model.qpos0[model.joint("crank").qposadr[0]])
+    reference = (theta - q0).tolist()
+    drive = model.equality("drive").data
+
+    def bare() -> None:  # the same drive, no mj_kinematics, no recording
         mujoco.mj_resetDataKeyframe(model, data, model.key("start").id)
-        for _ in range(STEPS):
+        drive[0] = 0.0
+        for k in range(1, STEPS + 1):
+            drive[0] = reference[k]
             mujoco.mj_step(model, data)
 
     say("bare mj_step loop")
@@ -98,10 +108,10 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     n = STEPS + 1
     return [
         BenchLine("sim build+compile+sweep", "ms", t_project * 1e3, t_bare * 1e3,
-                  "bare mj_step loop (no drive, no recording)",
+                  "bare driven mj_step loop (no readout)",
                   f"{STEPS} steps, RK4, dt 2 ms; target ≤ 50 ms; loop gap {gaps['RK4'] / size:.1e} of size"),
         BenchLine("sim per step", "µs/step", t_project / n * 1e6, t_bare / STEPS * 1e6,
-                  "bare mj_step per step", "drive update + mj_step + mj_kinematics + recording"),
+                  "bare driven mj_step", "drive update + mj_step + mj_kinematics + recording"),
         BenchLine("sim build+compile", "ms", t_build * 1e3, note="MJCF text (ElementTree) + from_xml_string"),
         BenchLine("sim sweep, implicitfast", "ms", t_implicit * 1e3, t_project * 1e3, "RK4 sweep (default)",
                   f"loop gap {gaps['implicitfast'] / size:.1e} of size vs RK4 {gaps['RK4'] / size:.1e}"),
