@@ -94,42 +94,40 @@ class ClosestPoses:
 # Rows of the derivative table D = Re(W @ T), T = (αEp, βEs, γEps, α'Ep, β'Es, γ'Eps) with
 # Ep = e^{iφ}, Es = e^{iψ}, Eps = e^{i(ψ−φ)}; f̃ = (f − f0)/2 and G = g/2 − g0/2:
 # f̃φ, f̃ψ, f̃φφ, f̃ψψ, f̃φψ, G, Gφ, Gψ, Gφφ, Gψψ, Gφψ.
-# The seventh column adds the constant g0/2 (times the row of ones in X) to G.
+# The seventh column adds the constant g0/2 to G; the eighth makes a row of ones (D[11] = 1), so that
+# G, Gφ, Gψ are "products" too.
 _W = np.array(
     [
-        [1j, 0, -1j, 0, 0, 0, 0],
-        [0, 1j, 1j, 0, 0, 0, 0],
-        [-1, 0, -1, 0, 0, 0, 0],
-        [0, -1, -1, 0, 0, 0, 0],
-        [0, 0, 1, 0, 0, 0, 0],
-        [0, 0, 0, 1, 1, 1, 1],
-        [0, 0, 0, 1j, 0, -1j, 0],
-        [0, 0, 0, 0, 1j, 1j, 0],
-        [0, 0, 0, -1, 0, -1, 0],
-        [0, 0, 0, 0, -1, -1, 0],
-        [0, 0, 0, 0, 0, 1, 0],
+        [1j, 0, -1j, 0, 0, 0, 0, 0],
+        [0, 1j, 1j, 0, 0, 0, 0, 0],
+        [-1, 0, -1, 0, 0, 0, 0, 0],
+        [0, -1, -1, 0, 0, 0, 0, 0],
+        [0, 0, 1, 0, 0, 0, 0, 0],
+        [0, 0, 0, 1, 1, 1, 1, 0],
+        [0, 0, 0, 1j, 0, -1j, 0, 0],
+        [0, 0, 0, 0, 1j, 1j, 0, 0],
+        [0, 0, 0, -1, 0, -1, 0, 0],
+        [0, 0, 0, 0, -1, -1, 0, 0],
+        [0, 0, 0, 0, 0, 1, 0, 0],
+        [0, 0, 0, 0, 0, 0, 0, 1],
     ],
     dtype=complex,
 )
-# H = f̃φ Gψ − f̃ψ Gφ (the gradient of f across the curve) and its two derivatives, from ten products.
-_P1 = np.array([0, 1, 2, 0, 4, 1, 4, 0, 3, 1])
-_P2 = np.array([7, 6, 7, 10, 6, 8, 7, 9, 6, 10])
-_SH = np.array(
-    [
-        [1, -1, 0, 0, 0, 0, 0, 0, 0, 0],  # H
-        [0, 0, 1, 1, -1, -1, 0, 0, 0, 0],  # Hφ
-        [0, 0, 0, 0, 0, 0, 1, 1, -1, -1],  # Hψ
-    ],
-    dtype=float,
-)
-# Newton on (G, H): with Z = (G, Gφ, Gψ, H, Hφ, Hψ), det = Gφ Hψ − Gψ Hφ and the steps
-# Δφ = (Gψ H − G Hψ)/det, Δψ = (G Hφ − Gφ H)/det: six products, differences of consecutive pairs.
-_Q1 = np.array([1, 2, 2, 0, 0, 1])
-_Q2 = np.array([5, 4, 3, 5, 4, 3])
+# Z = (G, Gφ, Gψ, H, Hφ, Hψ) with H = f̃φ Gψ − f̃ψ Gφ (the gradient of f across the curve) and its two
+# derivatives: one matrix applied to thirteen products of rows of D.
+_PP = np.array([[5, 6, 7, 0, 1, 2, 0, 4, 1, 4, 0, 3, 1], [11, 11, 11, 7, 6, 7, 10, 6, 8, 7, 9, 6, 10]])
+_SH = np.zeros((6, 13))
+_SH[0, 0] = _SH[1, 1] = _SH[2, 2] = 1.0
+_SH[3, 3:5] = 1, -1  # H
+_SH[4, 5:9] = 1, 1, -1, -1  # Hφ
+_SH[5, 9:13] = 1, 1, -1, -1  # Hψ
+# Newton on (G, H): det = Gφ Hψ − Gψ Hφ and the steps Δφ = (Gψ H − G Hψ)/det,
+# Δψ = (G Hφ − Gφ H)/det: six products of rows of Z, differences of consecutive pairs.
+_QQ = np.array([[1, 2, 2, 0, 0, 1], [5, 4, 3, 5, 4, 3]])
 
 
-#: Rows of X = (Ep, Es, Eps, 1) taken to form T: (Ep, Es, Eps) for f̃, again for G, and the constant.
-_I7 = np.array([0, 1, 2, 0, 1, 2, 3])
+#: Rows of X = (Ep, Es, Eps, 1) taken to form T: (Ep, Es, Eps) for f̃, again for G, the constant, 1.
+_I8 = np.array([0, 1, 2, 0, 1, 2, 3, 3])
 
 
 @lru_cache(maxsize=16)
@@ -223,10 +221,10 @@ def _closest(fourbar: FourBar, lp: list[Loop], q: Array, metric: Metric, samples
     L0 = np.array([sm * (C0 - cq), sj * (R0 - rq)])  # (2, n)
     P = np.array([[sm * (1.0 - w) * r1, sm * w * r2, 0.0], [-sj * k0 * r1, sj * k0 * r2, 0.0],
                   [-r1, r2, B0 - A0]])
-    # coefficients (7, n): α, β = conj(L0)·P (per target), γ, α', β', γ', g0/2 (the four-bar only)
-    coef = np.empty((7, n), dtype=complex)
+    # coefficients (8, n): α, β = conj(L0)·P (per target), γ, α', β', γ', g0/2 (the four-bar only), 1
+    coef = np.empty((8, n), dtype=complex)
     coef[:2] = P[:2, :2].T @ L0.conj()
-    coef[2:] = np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h]])
+    coef[2:] = np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h], [1.0]])
 
     # each start: (e^{iφ}, e^{iψ}) (2, n, k) to fall back on, and (φ, ψ) to refine
     starts: list[tuple[Array, Array]] = []
@@ -283,8 +281,12 @@ def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: comp
         isig = np.concatenate([np.full(S + 2, 1j), np.full(S + 2, -1j)])
     else:  # φ = m − w cos 2πu: the second half of each loop mirrors the first
         phs = [lo.start + lo.half * mcos_half for lo in lp]
-        Eh = np.exp(1j * (np.concatenate(phs) if L > 1 else phs[0])).reshape(L, -1)
-        Ep = Eh.take(mirror, axis=1).ravel()
+        ph = np.concatenate(phs) if L > 1 else phs[0]
+        Eh = np.empty(ph.shape, dtype=complex)  # e^{iφ}, by cos and sin (cheaper than a complex exp)
+        Ehv = Eh.view(float).reshape(-1, 2)
+        np.cos(ph, out=Ehv[:, 0])
+        np.sin(ph, out=Ehv[:, 1])
+        Ep = Eh.reshape(L, -1).take(mirror, axis=1).ravel()
         isig = np.concatenate([isig_rock] * L) if L > 1 else isig_rock
     # the dyad: B − A = v (X + iσY), v = B0 − A, X = (h² − ρ2² + |v|²)/(2|v|²), Y = √(h²/|v|² − X²);
     # the loops assemble everywhere by construction, so Y² < 0 is rounding at a dead point
@@ -329,7 +331,7 @@ def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> tuple[Arr
 
 def _newton(ang: Array, coef: Array, iterations: int) -> Array:
     """Newton's method on ``(G, H) = 0`` in both angles at once (module doc); ``ang (2, m)`` holds
-    φ, ψ; ``coef (7, m)`` the coefficients α, β, γ, α', β', γ', g0/2 of f̃ and G. The first steps are
+    φ, ψ; ``coef (8, m)`` the coefficients α, β, γ, α', β', γ', g0/2 of f̃ and G, and 1. The first steps are
     clamped to ``MAX_STEP`` (a singular Jacobian gives a bounded step); every result is checked against
     its start by the caller."""
     m = ang.shape[1]
@@ -337,16 +339,16 @@ def _newton(ang: Array, coef: Array, iterations: int) -> Array:
     a4[:2] = ang
     X = np.empty((4, m), dtype=complex)  # e^{i a4}: Ep, Es, Eps, 1
     Xv = X.view(float).reshape(4, m, 2)
-    Z = np.empty((6, m))  # G, Gφ, Gψ, H, Hφ, Hψ
     tol2 = STEP_TOL * STEP_TOL * 2 * m
     for it in range(iterations):
         np.subtract(a4[1], a4[0], out=a4[2])
         np.cos(a4, out=Xv[..., 0])
         np.sin(a4, out=Xv[..., 1])
-        D = (_W @ (coef * X.take(_I7, axis=0))).real
-        Z[:3] = D[5:8]
-        np.matmul(_SH, D.take(_P1, axis=0) * D.take(_P2, axis=0), out=Z[3:])
-        Q = (Z.take(_Q1, axis=0) * Z.take(_Q2, axis=0)).reshape(3, 2, m)
+        D = (_W @ (coef * X.take(_I8, axis=0))).real
+        F = D.take(_PP, axis=0)
+        Z = _SH @ (F[0] * F[1])  # G, Gφ, Gψ, H, Hφ, Hψ
+        Q = Z.take(_QQ, axis=0)
+        Q = (Q[0] * Q[1]).reshape(3, 2, m)
         S = Q[:, 0] - Q[:, 1]  # det, det·Δφ, det·Δψ
         step = S[1:] / S[0]
         if it < CLAMPED_STEPS:
