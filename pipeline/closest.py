@@ -197,6 +197,7 @@ def closest_poses(
 
 def _closest(fourbar: FourBar, lp: list[Loop], q: Array, metric: Metric, samples: int, candidates: int,
              warm_start: ClosestPoses | None, global_search: bool, iterations: int) -> ClosestPoses:
+    """:func:`closest_poses` for targets ``q (n, 3)``, ``n ≥ 1``; ``lp`` the (non-empty) loops."""
     n = len(q)
     (x1, y1), (x2, y2) = fourbar.ground.tolist()
     (u1, v1), (u2, v2) = fourbar.coupler.tolist()
