@@ -42,7 +42,7 @@ CONSTRAINT_TOL = 1e-6
 
 
 def _random_cases(rng: np.random.Generator, count: int, targets: int) -> list[tuple[str, FourBar, Array]]:
-    cases = []
+    cases: list[tuple[str, FourBar, Array]] = []
     while len(cases) < count:
         g, r1, h, r2 = rng.uniform(0.3, 3.0, 4)
         A0 = rng.normal(size=2)
