@@ -32,6 +32,8 @@ import contextlib
 import multiprocessing
 import os
 import pickle
+import threading
+import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -48,6 +50,8 @@ DEFAULT_EXECUTOR = "processes"
 DEFAULT_RETRIES = 2
 #: Times the Dask scheduler of a local cluster reschedules a task whose worker died.
 DASK_ALLOWED_FAILURES = 3
+#: Seconds between a worker process's checks that the process that started it is still alive.
+PARENT_POLL_S = 1.0
 #: Seconds to wait for a Dask scheduler to answer.
 CONNECT_TIMEOUT_S = 10.0
 #: How local processes are started: a fork server is safe next to threads (a Dask client, a GUI).
@@ -167,6 +171,32 @@ def _check_picklable(fn: Callable[[Any], Any]) -> None:
                         f"use a module-level function or functools.partial of one ({e})") from None
 
 
+def _gone(pid: int) -> bool:
+    """Whether process ``pid`` has ended (a zombie, dead but not yet reaped, counts as ended)."""
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, PermissionError):  # PermissionError: the pid now is someone else's
+        return True
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] in ("Z", "X")
+    except (OSError, IndexError):  # no /proc (not Linux): kill(pid, 0) is all we have
+        return False
+
+
+def _watch_parent(pid: int) -> None:
+    """In a worker: exit when the process that made the pool is gone. A parent killed outright (SIGKILL)
+    cannot shut its pool down, and its workers would wait on the task queue for ever (they hold its
+    write end themselves), keeping the fork server alive too."""
+
+    def watch() -> None:
+        while not _gone(pid):
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="fourbar-parent-watch", daemon=True).start()
+
+
 @contextlib.contextmanager
 def _worker_environment() -> Iterator[None]:
     """:data:`WORKER_ENV` in ``os.environ`` (where the user set nothing) while worker processes start."""
@@ -198,7 +228,8 @@ class ProcessExecutor(_Base):
                 from multiprocessing import forkserver
 
                 forkserver.ensure_running()  # the server (and every worker it forks) gets the environment
-            return ProcessPoolExecutor(max_workers=n, mp_context=ctx)
+            return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_watch_parent,
+                                       initargs=(os.getpid(),))
 
     def _shared_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:

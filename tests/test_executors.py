@@ -13,6 +13,7 @@ import pytest
 from pipeline.closest import closest_poses
 from pipeline.errors import InputError
 from pipeline.executors import (
+    PARENT_POLL_S,
     DaskExecutor,
     ProcessExecutor,
     SerialExecutor,
@@ -191,3 +192,43 @@ def test_a_multi_start_gives_exactly_the_serial_four_bars(which, hsieh_serial, p
     assert multistart_key(res) == multistart_key(serial)
     other = synthesize(task, starts=4, seed=8, executor=ex)  # the seed matters: a test that can fail
     assert multistart_key(other) != multistart_key(serial)
+
+
+KILLED_PARENT = """
+import os, sys, time
+from pipeline.executors import ProcessExecutor
+
+def pid(_):
+    time.sleep(0.05)
+    return os.getpid()
+
+if __name__ == "__main__":
+    ex = ProcessExecutor(workers=2)
+    print(" ".join(map(str, sorted(set(ex.map(pid, range(6)))))), flush=True)
+    os.kill(os.getpid(), 9)  # no shutdown, no atexit
+"""
+
+
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(KILLED_PARENT)
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == -signal.SIGKILL
+    workers = [int(x) for x in p.stdout.split()]
+    assert workers
+
+    def alive(pid):
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                return fh.read().split()[2] != "Z"
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + 10 * PARENT_POLL_S + 5
+    while any(alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(alive(w) for w in workers)
