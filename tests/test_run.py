@@ -326,3 +326,14 @@ def test_publish_never_overwrites(tmp_path: Path) -> None:
     assert names == ["20261213T000000Z-t-2", "20261213T000000Z-t-3"]
     assert (out / "20261213T000000Z-t" / "report.json").read_text() == "{}"
     assert not any(n.startswith(TMP_PREFIX) for n in os.listdir(out))
+
+
+def test_summary_names_errors_with_units_type_defects_verdict_and_files(run: dict[str, Any]) -> None:
+    from pipeline.cli.run import summary
+
+    report = _strict((run["dir"] / "report.json").read_text())
+    text = "\n".join(summary(report, str(run["dir"])))
+    assert "(m)" in text and "position RMS" in text and "angle max" in text
+    assert report["grashof"] in text and "defects: none" in text
+    assert f"simulation  {report['simulation']['verdict']}" in text
+    assert str(run["dir"]) in text and "motion.mcap" in text
