@@ -42,8 +42,6 @@ Progress = Callable[[str], None]
 BAD_INPUT = "bad input"
 ERROR = "error"
 LOST = "lost"
-#: Largest run-directory file shipped back from a remote worker.
-MAX_SHIPPED_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True)
@@ -143,9 +141,9 @@ def _runner_execute() -> Callable[..., Any]:
     return execute
 
 
-def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[BatchRow, dict[str, bytes]]:
-    """Run one task of a batch (in a worker): its row and, when ``item.ship``, the files of its run
-    directory (relative path → content). Never raises for the task's own trouble."""
+def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[BatchRow, Shipped | None]:
+    """Run one task of a batch (in a worker): its row and, when ``item.ship``, its run directory
+    (:class:`Shipped`). Never raises for the task's own trouble."""
     execute = execute or _runner_execute()
     t0 = time.perf_counter()
     out = tempfile.mkdtemp(prefix="fourbar-batch-") if item.ship else item.out
@@ -155,37 +153,45 @@ def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[Ba
                               penalties=item.penalties, executor=SerialExecutor(), progress=None)
         except InputError as e:
             return BatchRow(item.index, item.task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
-                            seconds=round(time.perf_counter() - t0, 3)), {}
+                            seconds=round(time.perf_counter() - t0, 3)), None
         except Exception as e:  # noqa: BLE001 - one task's failure is its row; the batch goes on
             return BatchRow(item.index, item.task, status=ERROR, exit_code=1, reason=_one_line(e),
-                            seconds=round(time.perf_counter() - t0, 3)), {}
+                            seconds=round(time.perf_counter() - t0, 3)), None
         row = row_from_report(item.index, item.task, outcome.report, outcome.run_dir,
                               time.perf_counter() - t0)
-        return row, (_read_tree(outcome.run_dir) if item.ship else {})
+        return row, (_read_tree(outcome.run_dir) if item.ship else None)
     finally:
         if item.ship:
             shutil.rmtree(out, ignore_errors=True)
 
 
-def _read_tree(root: str) -> dict[str, bytes]:
-    files: dict[str, bytes] = {os.path.basename(root): b""}  # the first key names the run directory
+@dataclass(frozen=True)
+class Shipped:
+    """A run directory sent back from a remote worker: its name and its files (relative path →
+    content)."""
+
+    name: str
+    files: dict[str, bytes]
+
+
+def _read_tree(root: str) -> Shipped:
+    files: dict[str, bytes] = {}
     for dirpath, _, names in os.walk(root):
         for n in names:
             p = os.path.join(dirpath, n)
-            if os.path.getsize(p) <= MAX_SHIPPED_BYTES:
-                with open(p, "rb") as fh:
-                    files[os.path.relpath(p, root)] = fh.read()
-    return files
+            with open(p, "rb") as fh:
+                files[os.path.relpath(p, root)] = fh.read()
+    return Shipped(os.path.basename(root), files)
 
 
-def _write_tree(out: str, files: dict[str, bytes]) -> str:
-    """Write shipped run-directory files under ``out`` (temporary name, then renamed); returns it."""
+def _write_tree(out: str, shipped: Shipped) -> str:
+    """Write a shipped run directory under ``out`` (temporary name, then renamed); returns its path."""
     from .runner import TMP_PREFIX
 
-    base, *_ = files
+    base = shipped.name
     tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{base}-", dir=out)
     try:
-        for rel, data in list(files.items())[1:]:
+        for rel, data in shipped.files.items():
             p = os.path.join(tmp, rel)
             os.makedirs(os.path.dirname(p), exist_ok=True)
             with open(p, "wb") as fh:
@@ -275,7 +281,7 @@ def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, s
     outcomes = ex.run(fn, items, on_done=on_done if progress is not None else None) if items else []
     for item, o in zip(items, outcomes, strict=True):  # every item has its final outcome
         row = _row_of(item, o)
-        if o.ok and o.value[1]:  # files shipped back from a remote worker
+        if o.ok and o.value[1] is not None:  # a run directory sent back from a remote worker
             row = replace(row, run_dir=_write_tree(out, o.value[1]))
         rows[item.index] = row
     return [rows[k] for k in range(n)]
