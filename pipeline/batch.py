@@ -8,7 +8,8 @@ each task is run with the batch's seed.
 
 Nothing is lost: a task whose input is bad, whose run raises, or whose worker process dies more often
 than the executor retries is a row of the summary with its status (``bad input``, ``error``, ``lost``)
-and the reason, and the other tasks go on. The summary is written as CSV (``batch-<time>.csv`` in the
+and the reason, and the other tasks go on. An interrupted batch (Ctrl-C) still writes its summary: the
+tasks not finished are ``interrupted``. The summary is written as CSV (``batch-<time>.csv`` in the
 output folder) and returned as :class:`BatchRow` rows.
 
 The task files are read and validated here, before anything is dispatched, and the workers get the
@@ -42,6 +43,8 @@ Progress = Callable[[str], None]
 BAD_INPUT = "bad input"
 ERROR = "error"
 LOST = "lost"
+#: A task not finished when the batch was interrupted (Ctrl-C).
+INTERRUPTED = "interrupted"
 
 
 @dataclass(frozen=True)
@@ -49,10 +52,11 @@ class BatchRow:
     """One task of a batch: where it came from, how it ended, its errors, defects and verdict.
 
     ``status`` is a run status (``verified``, ``defect``, ``inconclusive``, ``failed``) or one of
-    :data:`BAD_INPUT`, :data:`ERROR`, :data:`LOST`; ``exit_code`` the task's own (0 verified, 1 not,
-    2 bad input); errors in the task's length units and degrees (``None`` when there was no result);
-    ``defects`` the defects found (``"none"``, or e.g. ``"circuit branch"``); ``verdict`` the
-    simulation's; ``reason`` why it is not verified; ``attempts`` how often it was started.
+    :data:`BAD_INPUT`, :data:`ERROR`, :data:`LOST`, :data:`INTERRUPTED`; ``exit_code`` the task's
+    own (0 verified, 1 not, 2 bad input); errors in the task's length units and degrees (``None``
+    when there was no result); ``defects`` the defects found (``"none"``, or e.g.
+    ``"circuit branch"``); ``verdict`` the simulation's; ``reason`` why it is not verified;
+    ``attempts`` how often it was started.
     """
 
     index: int
@@ -94,9 +98,14 @@ class BatchResult:
     def exit_code(self) -> int:
         return 0 if self.rows and all(r.verified for r in self.rows) else 1
 
+    @property
+    def interrupted(self) -> bool:
+        """Whether the batch was interrupted (Ctrl-C) before every task ended."""
+        return any(r.status == INTERRUPTED for r in self.rows)
+
     def to_json(self) -> dict[str, Any]:
-        return {"exit_code": self.exit_code, "csv": self.csv_path, "seconds": self.seconds,
-                "rows": [asdict(r) for r in self.rows]}
+        return {"exit_code": self.exit_code, "interrupted": self.interrupted, "csv": self.csv_path,
+                "seconds": self.seconds, "rows": [asdict(r) for r in self.rows]}
 
 
 @dataclass(frozen=True)
@@ -152,11 +161,11 @@ def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[Ba
             outcome = execute(item.spec, out=out, starts=item.starts, seed=item.seed,
                               penalties=item.penalties, executor=SerialExecutor(), progress=None)
         except InputError as e:
-            return BatchRow(item.index, item.task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
-                            seconds=round(time.perf_counter() - t0, 3)), None
+            return BatchRow(item.index, item.task, item.spec.name, status=BAD_INPUT, exit_code=2,
+                            reason=_one_line(e), seconds=round(time.perf_counter() - t0, 3)), None
         except Exception as e:  # noqa: BLE001 - one task's failure is its row; the batch goes on
-            return BatchRow(item.index, item.task, status=ERROR, exit_code=1, reason=_one_line(e),
-                            seconds=round(time.perf_counter() - t0, 3)), None
+            return BatchRow(item.index, item.task, item.spec.name, status=ERROR, exit_code=1,
+                            reason=_one_line(e), seconds=round(time.perf_counter() - t0, 3)), None
         row = row_from_report(item.index, item.task, outcome.report, outcome.run_dir,
                               time.perf_counter() - t0)
         return row, (_read_tree(outcome.run_dir) if item.ship else None)
@@ -269,27 +278,33 @@ def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, s
     items = [_Item(i, tasks[i], spec, out, starts, seed, penalties, ship) for i, spec in specs.items()]
     done = len(rows)
 
-    def on_done(i: int, o: Outcome) -> None:
+    def on_done(i: int, o: Outcome) -> None:  # called once per item, with its final outcome
         nonlocal done
         done += 1
         row = _row_of(items[i], o)
+        if o.ok and o.value[1] is not None:  # a run directory sent back from a remote worker
+            row = replace(row, run_dir=_write_tree(out, o.value[1]))
+        rows[items[i].index] = row
         if progress is not None:
             why = f" ({row.reason})" if row.reason and not row.verified else ""
             progress(f"[{done}/{n}] {row.name or row.task}: {row.status}{why}, {row.seconds:.1f} s")
 
     fn = partial(run_task, execute=execute) if execute is not None else run_task
-    outcomes = ex.run(fn, items, on_done=on_done if progress is not None else None) if items else []
-    for item, o in zip(items, outcomes, strict=True):  # every item has its final outcome
-        row = _row_of(item, o)
-        if o.ok and o.value[1] is not None:  # a run directory sent back from a remote worker
-            row = replace(row, run_dir=_write_tree(out, o.value[1]))
-        rows[item.index] = row
+    try:
+        if items:
+            ex.run(fn, items, on_done=on_done)
+    except KeyboardInterrupt:  # the tasks not finished yet get their row; the summary is still written
+        for item in items:
+            rows.setdefault(item.index, BatchRow(item.index, item.task, item.spec.name, status=INTERRUPTED,
+                                                 exit_code=1,
+                                                 reason="the batch was interrupted before this task ended"))
     return [rows[k] for k in range(n)]
 
 
 def _row_of(item: _Item, o: Outcome) -> BatchRow:
     if not o.ok:
-        return BatchRow(item.index, item.task, status=LOST if isinstance(o.exception, WorkerLost) else ERROR,
+        return BatchRow(item.index, item.task, item.spec.name,
+                        status=LOST if isinstance(o.exception, WorkerLost) else ERROR,
                         exit_code=1, reason=o.error, attempts=o.attempts)
     return replace(o.value[0], attempts=o.attempts)
 
@@ -302,10 +317,14 @@ def _single(index: int, task: str, spec: Task, ex: Executor, *, out: str, starts
         outcome = execute(spec, out=out, starts=starts, seed=seed, penalties=penalties, executor=ex,
                           progress=progress)
     except InputError as e:
-        return BatchRow(index, task, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
+        return BatchRow(index, task, spec.name, status=BAD_INPUT, exit_code=2, reason=_one_line(e),
                         seconds=round(time.perf_counter() - t0, 3))
     except Exception as e:  # noqa: BLE001 - recorded as the task's row
-        return BatchRow(index, task, status=ERROR, exit_code=1, reason=_one_line(e),
+        return BatchRow(index, task, spec.name, status=ERROR, exit_code=1, reason=_one_line(e),
+                        seconds=round(time.perf_counter() - t0, 3))
+    except KeyboardInterrupt:
+        return BatchRow(index, task, spec.name, status=INTERRUPTED, exit_code=1,
+                        reason="the batch was interrupted before this task ended",
                         seconds=round(time.perf_counter() - t0, 3))
     return row_from_report(index, task, outcome.report, outcome.run_dir, time.perf_counter() - t0)
 

@@ -10,7 +10,7 @@ import signal
 import numpy as np
 import pytest
 
-from pipeline.batch import BAD_INPUT, ERROR, LOST, read_csv, run_batch
+from pipeline.batch import BAD_INPUT, ERROR, INTERRUPTED, LOST, read_csv, run_batch
 from pipeline.cli import main
 from pipeline.errors import InputError
 from pipeline.executors import DaskExecutor, ProcessExecutor, SerialExecutor
@@ -27,6 +27,8 @@ def fake_execute(task, *, out, starts, seed, penalties, executor, progress, kill
     t = task if isinstance(task, Task) else load_task(task)  # as the real runner's resolve_task
     if t.name == "boom":
         raise RuntimeError("the run crashed")
+    if t.name == "stop":
+        raise KeyboardInterrupt  # as Ctrl-C would, in the middle of this task
     if t.name == "victim" and (kill_always or kill_marker and not os.path.exists(kill_marker)):
         if kill_marker:
             with open(kill_marker, "w"):
@@ -187,6 +189,14 @@ def test_a_real_batch_gives_the_same_rows_and_four_bars_on_every_executor(tmp_pa
     procs = run_batch(tasks, out=str(tmp_path / "p"), executor=procs2, **opts)
     dask = run_batch(tasks, out=str(tmp_path / "d"), executor=dask2, **opts)
     assert real_key(procs.rows) == real_key(serial.rows) == real_key(dask.rows)
+
+
+def test_an_interrupted_batch_still_writes_its_summary(tasks, tmp_path):
+    batch = [tasks[0], write_task(tmp_path, "stop", 3), tasks[2]]
+    res = run_batch(batch, out=str(tmp_path / "runs"), executor=SerialExecutor(), execute=fake_execute)
+    assert res.interrupted and res.exit_code == 1
+    assert [r.status for r in res.rows] == ["verified", INTERRUPTED, INTERRUPTED]
+    assert [c["status"] for c in read_csv(res.csv_path)] == ["verified", INTERRUPTED, INTERRUPTED]
 
 
 def test_bad_batch_arguments_are_input_errors(tmp_path):

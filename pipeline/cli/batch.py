@@ -2,13 +2,15 @@
 
 Exit status: 0 if every task was verified defect-free, 1 if some finished unverified or failed (bad
 task file, an exception, a worker that kept dying: each is a row of the table), 2 if the batch's own
-arguments are bad (nothing is run then).
+arguments are bad (nothing is run then), 130 if interrupted (the table of what finished is still
+printed and written).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from typing import Any
 
@@ -17,6 +19,9 @@ from ..errors import InputError
 from ..executors import add_executor_arguments, describe, executor_from_args
 from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS
 from .run import _int_arg, task_path
+
+#: Exit status of an interrupted batch (as for any interrupted command).
+INTERRUPTED_EXIT = 130
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -84,9 +89,22 @@ def run(args: argparse.Namespace) -> int:
                            penalties=not args.no_penalties, executor=executor,
                            progress=progress if show else None)
     if args.json:
-        print(json.dumps(result.to_json(), indent=1, allow_nan=False))
+        print(json.dumps(_finite(result.to_json()), indent=1, allow_nan=False))
     elif not args.quiet:
         print("\n".join(table(result.rows)))
         ok = sum(r.verified for r in result.rows)
         print(f"{ok}/{len(result.rows)} verified in {result.seconds:.1f} s; summary {result.csv_path}")
+    if result.interrupted:
+        print("fourbar batch: interrupted", file=sys.stderr)
+        return INTERRUPTED_EXIT
     return result.exit_code
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite(v) for v in obj]
+    return obj
