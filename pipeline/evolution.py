@@ -330,7 +330,7 @@ def evolve(
         return finish(fb, cl, Status.DIVERGED, "the start does not assemble")
     derr = derivative_error(fb, cl, q, metric, scale) if check_derivatives else None
     res = _rms(cl.distance)
-    pen = penalty_rows(fb, cl, settings, dscale)
+    pen = penalty_rows(fb, cl, settings, dscale, metric=metric)
     merit = _merit(cl, pen)
     H = initial_H * dscale
     mu = 0.0  # Levenberg–Marquardt damping of the safeguard (0: the plain Gauss–Newton flow)
@@ -372,7 +372,7 @@ def evolve(
             cl_t = closest_poses(trial, q, metric, warm_start=cl, global_search=global_search)
             if cl_t.assembled:
                 broke = False
-                pen_t = penalty_rows(trial, cl_t, settings, dscale)
+                pen_t = penalty_rows(trial, cl_t, settings, dscale, metric=metric)
                 merit_t = _merit(cl_t, pen_t)
                 accepted = bool(np.isfinite(merit_t) and (merit_t <= merit or not safeguard))
         rec = IterationRecord(iteration=it, residual=res, step=h if accepted else 0.0, H=H,

@@ -490,12 +490,15 @@ def _rows(C: Array, dC: Array, delta: Any, offset: Any, group: dict[str, Any], n
 
 
 def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySettings,
-                 scale: float) -> PenaltyRows:
+                 scale: float, *, metric: Metric | None = None) -> PenaltyRows:
     """The active penalty rows ``A (m, 10)``, ``b (m,)`` for ``fourbar`` at its closest poses.
 
     ``scale``: the weight that makes a row comparable with the pose rows (which are in
-    metric-distance units). Row names say which penalty (``folding:C1``, ``transmission:min[3]``,
-    ``transmission:max[3]``, ``crank:K1``, ``branch[2]``, ``lengths:max:coupler``).
+    metric-distance units). ``metric``: the task's metric, in which the transmission and branch rows
+    let the closest poses slide along the motion (:func:`following_quantities`; default
+    :meth:`Metric.default_for` the closest poses, right only for a task without feature points).
+    Row names say which penalty (``folding:C1``, ``transmission:min[3]``, ``transmission:max[3]``,
+    ``crank:K1``, ``branch[2]``, ``lengths:max:coupler``).
     """
     if not settings.enabled:
         return PenaltyRows.empty()
@@ -521,7 +524,7 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
     if settings.on("transmission") and len(idx):
         g = gr["transmission"]
         mu0, off = math.radians(g["min_deg"]), math.radians(g["offset_deg"])
-        mu, dmu, _, _ = following_quantities(fourbar, closest, idx)
+        mu, dmu, _, _ = following_quantities(fourbar, closest, idx, metric)
         C = np.concatenate([mu - mu0, math.pi - mu0 - mu])
         dC = np.concatenate([dmu, -dmu])
         nm = [f"transmission:min[{j}]" for j in idx] + [f"transmission:max[{j}]" for j in idx]
@@ -537,7 +540,7 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         sel = idx[circ == main]
         sig = np.asarray(closest.sigma, dtype=float)[sel]
         ref = 1.0 if np.sum(sig > 0) >= np.sum(sig < 0) else -1.0
-        _, _, sa, dsa = following_quantities(fourbar, closest, sel)
+        _, _, sa, dsa = following_quantities(fourbar, closest, sel, metric)
         add(_rows(ref * sa, ref * dsa, g["delta"], g["offset"], g, [f"branch[{j}]" for j in sel],
                   scale, size))
     if settings.on("lengths"):

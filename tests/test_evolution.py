@@ -186,3 +186,42 @@ def test_iteration_limit_and_stationary_stop() -> None:
     assert full.status == Status.CONVERGED and full.residual > 1e-6
     again = evolve(full.fourbar, q, Metric.default_for(q))
     assert again.residual == pytest.approx(full.residual, rel=1e-6)
+
+
+def test_penalty_rows_slide_the_closest_poses_in_the_task_metric(monkeypatch) -> None:
+    """A task with its own feature points (far from the coupler origin, unevenly weighted): the
+    transmission rows follow the closest poses in that metric (the gradients of
+    :func:`following_quantities` with the task metric), not in the default metric of the closest
+    poses, and the evolution hands its metric to every :func:`penalty_rows` call."""
+    import pipeline.evolution as evolution
+    from pipeline.penalties import PenaltySettings, following_quantities, penalty_rows
+
+    fb = KNOWN[Grashof.CRANK_ROCKER]
+    q = _noisy(fb, 6, 7, 0.05)
+    metric = Metric.from_points([[6.0, 1.0], [7.0, 3.0], [5.0, 2.5]], [1.0, 4.0, 0.5])
+    cl = closest_poses(fb, q, metric)
+    settings = PenaltySettings.from_json({"folding": False, "transmission": {"min_deg": 79.0,
+                                                                            "offset_deg": 10.0}})
+    own = penalty_rows(fb, cl, settings, 1.0, metric=metric)
+    default = penalty_rows(fb, cl, settings, 1.0)  # the old call still works
+    assert own.names and own.names == default.names
+    idx = np.arange(len(q))
+    _, dmu, _, _ = following_quantities(fb, cl, idx, metric)
+    _, dmu_default, _, _ = following_quantities(fb, cl, idx)
+    for rows, grad in ((own, dmu), (default, dmu_default)):
+        for i, name in enumerate(rows.names):
+            j = int(name[name.index("[") + 1:-1])
+            sign = 1.0 if name.startswith("transmission:min") else -1.0
+            n = sign * grad[j] / np.linalg.norm(grad[j])
+            assert np.allclose(rows.A[i] / np.linalg.norm(rows.A[i]), n, atol=1e-9)
+    assert not np.allclose(own.A, default.A, atol=1e-3 * np.abs(own.A).max())  # the metric matters
+
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("metric"))
+        return penalty_rows(*args, **kwargs)
+
+    monkeypatch.setattr(evolution, "penalty_rows", spy)
+    evolve(fb, q, metric, penalties=settings, max_iterations=3)
+    assert len(seen) >= 2 and all(m is metric for m in seen)
