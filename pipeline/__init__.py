@@ -6,11 +6,19 @@ Public API (stable names):
   :func:`closest_poses`, :func:`load_task`, :func:`synthesize`.
 """
 
-from .closest import ClosestPoses, closest_poses
-from .errors import InputError
-from .fourbar import FourBar, Grashof, grashof
-from .metric import Metric
-from .task import Task, load_fourbar, load_task
+import os as _os
+
+# The hot paths solve many tiny least-squares systems; a multi-threaded BLAS only adds contention
+# there (measured: 21 ms against 1.0 ms per solve on the loaded 2-core machine). Takes effect when
+# pipeline is imported before numpy (as by the `fourbar` command); an explicit setting wins.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    _os.environ.setdefault(_var, "1")
+
+from .closest import ClosestPoses, closest_poses  # noqa: E402
+from .errors import InputError  # noqa: E402
+from .fourbar import FourBar, Grashof, grashof  # noqa: E402
+from .metric import Metric  # noqa: E402
+from .task import Task, load_fourbar, load_task  # noqa: E402
 
 __version__ = "0.1.0"
 
