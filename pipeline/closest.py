@@ -15,14 +15,15 @@ on the torus ``(φ, ψ)``
     g = |B − A|² − h² = g0 + 2 Re(α' e^{iφ} + β' e^{iψ} + γ' e^{i(ψ−φ)}),
 
 with α, β depending on the target and γ, α', β', γ' on the four-bar only. The motion is the curve
-``g = 0``; every derivative of ``f`` and ``g`` is a fixed linear combination of the six products
-``α e^{iφ}, …, γ' e^{i(ψ−φ)}``, so all of them come out of one small matrix product.
+``g = 0``; every derivative of ``f`` and ``g`` is a real or imaginary part of the six terms
+``α e^{iφ}, …, γ' e^{i(ψ−φ)}``, so they are analytic and cheap.
 
 1. **Coarse search.** Every circuit is sampled uniformly in its loop parameter (see
    :mod:`pipeline.fourbar`; on a rocking crank the samples cluster at the dead points, where the two
-   σ-branches join, so each loop is one closed sequence). ``f`` at all target–sample pairs is one
-   matrix product (up to a per-target constant); the lowest discrete local minima of each target's
-   sequence become candidates.
+   σ-branches join, so each loop is one closed sequence). The samples (``e^{iφ}``, ``e^{iψ}`` by the
+   dyad, and the target-free term ``Re(γ e^{i(ψ−φ)})``) are computed once per call; ``f`` along them is
+   then four products per sample and target, and the lowest discrete local minima of each target's
+   closed sequences become candidates.
 2. **Refinement.** Newton's method on the two equations ``g = 0`` and ``∂f/∂φ ∂g/∂ψ − ∂f/∂ψ ∂g/∂φ = 0``
    (the gradient of ``f`` normal to the curve) in the two angles at once. Unlike a chart of the motion
    by the crank or the follower angle, this has no singularity at the dead points of either link: its
@@ -33,6 +34,13 @@ with α, β depending on the target and γ, α', β', γ' on the four-bar only. 
    is the answer.
 4. **Warm start.** A previous result adds its poses as extra candidates, so the evolution never loses a
    minimum it was tracking; ``global_search=False`` refines only those.
+
+**Implementation.** Steps 1–4 run in one numba kernel (:func:`_kernel`, compiled on first use and
+cached on disk next to this module), a loop over the targets with scalar arithmetic and no allocation
+inside it: vectorised numpy spent most of its time in the per-call overhead of its ~100 small array
+operations (about 55 µs a pose on the Hsieh task; the kernel takes a few µs). Floating-point semantics
+are strict IEEE (no fastmath); a degenerate (folded) configuration gives NaN, which the safeguard
+discards.
 
 The result reports, per target, the pose, crank angle φ, assembly sign σ, circuit (loop index) and the
 metric distance.
@@ -46,9 +54,10 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike
 
-from .fourbar import FourBar, Loop, loops
+from .fourbar import FourBar, loops
 from .metric import Metric
 from .se2 import Array
 
@@ -62,11 +71,13 @@ NEWTON_ITERATIONS = 5
 #: small wherever Newton converges; a diverging candidate is discarded by the final check).
 MAX_STEP = 0.3
 CLAMPED_STEPS = 2
-#: Newton stops when the steps' root mean square is below this (radians): convergence is quadratic,
-#: so the error left after such a step is of the order of its square.
+#: Newton stops when the step's root mean square over the two angles is below this (radians):
+#: convergence is quadratic, so the error left after such a step is of the order of its square.
 STEP_TOL = 1e-8
 #: A refined point is on the motion if ``| |B − A|² − h² | ≤ ON_MOTION_TOL · h²``.
 ON_MOTION_TOL = 1e-10
+#: The warm start's follower direction ``(B − B0)/|B − B0|`` divides by at least this.
+_TINY = 1e-300
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,69 +101,10 @@ class ClosestPoses:
         return bool(np.all(np.isfinite(self.distance)))
 
 
-# --- constant tables ------------------------------------------------------------------------------
-# Rows of the derivative table D = Re(W @ T), T = (αEp, βEs, γEps, α'Ep, β'Es, γ'Eps) with
-# Ep = e^{iφ}, Es = e^{iψ}, Eps = e^{i(ψ−φ)}; f̃ = (f − f0)/2 and G = g/2 − g0/2:
-# f̃φ, f̃ψ, f̃φφ, f̃ψψ, f̃φψ, G, Gφ, Gψ, Gφφ, Gψψ, Gφψ.
-# The seventh column adds the constant g0/2 to G; the eighth makes a row of ones (D[11] = 1), so that
-# G, Gφ, Gψ are "products" too.
-_W = np.array(
-    [
-        [1j, 0, -1j, 0, 0, 0, 0, 0],
-        [0, 1j, 1j, 0, 0, 0, 0, 0],
-        [-1, 0, -1, 0, 0, 0, 0, 0],
-        [0, -1, -1, 0, 0, 0, 0, 0],
-        [0, 0, 1, 0, 0, 0, 0, 0],
-        [0, 0, 0, 1, 1, 1, 1, 0],
-        [0, 0, 0, 1j, 0, -1j, 0, 0],
-        [0, 0, 0, 0, 1j, 1j, 0, 0],
-        [0, 0, 0, -1, 0, -1, 0, 0],
-        [0, 0, 0, 0, -1, -1, 0, 0],
-        [0, 0, 0, 0, 0, 1, 0, 0],
-        [0, 0, 0, 0, 0, 0, 0, 1],
-    ],
-    dtype=complex,
-)
-# Z = (G, Gφ, Gψ, H, Hφ, Hψ) with H = f̃φ Gψ − f̃ψ Gφ (the gradient of f across the curve) and its two
-# derivatives: one matrix applied to thirteen products of rows of D.
-_PP = np.array([[5, 6, 7, 0, 1, 2, 0, 4, 1, 4, 0, 3, 1], [11, 11, 11, 7, 6, 7, 10, 6, 8, 7, 9, 6, 10]])
-_SH = np.zeros((6, 13))
-_SH[0, 0] = _SH[1, 1] = _SH[2, 2] = 1.0
-_SH[3, 3:5] = 1, -1  # H
-_SH[4, 5:9] = 1, 1, -1, -1  # Hφ
-_SH[5, 9:13] = 1, 1, -1, -1  # Hψ
-# Newton on (G, H): det = Gφ Hψ − Gψ Hφ and the steps Δφ = (Gψ H − G Hψ)/det,
-# Δψ = (G Hφ − Gφ H)/det: six products of rows of Z, differences of consecutive pairs.
-_QQ = np.array([[1, 2, 2, 0, 0, 1], [5, 4, 3, 5, 4, 3]])
-
-
-#: Rows of X = (Ep, Es, Eps, 1) taken to form T: (Ep, Es, Eps) for f̃, again for G, the constant, 1.
-_I8 = np.array([0, 1, 2, 0, 1, 2, 3, 3])
-
-
-@lru_cache(maxsize=16)
-def _grid(samples: int, n_loops: int) -> tuple[Array, Array, Array, Array, Array]:
-    """Sample tables for ``u = k / samples`` on loops extended by one sample at either end (the last
-    sample before the first and the first after the last, so that every sample's neighbours on its
-    closed loop are plain slices): ``e^{2πiu}``; ``−cos 2πu`` on the half ``u ≤ ½`` and the index map
-    that mirrors it onto the extended loop (``cos`` is symmetric about ½); ``i σ`` on a rocking loop
-    (σ = +1 for ``u ≤ ½``, −1 after); and the map from interior sample to extended index over all loops."""
-    u = np.arange(samples) / samples
-    ext = (np.arange(samples + 2) - 1) % samples
-    mirror = np.minimum(ext, samples - ext)
-    interior = np.arange(n_loops * samples)
-    to_ext = interior + 2 * (interior // samples) + 1
-    return (np.exp(2j * np.pi * u[ext]), -np.cos(2.0 * np.pi * u[: samples // 2 + 1]), mirror,
-            1j * np.where(u[ext] <= 0.5, 1.0, -1.0), to_ext)
-
-
-@lru_cache(maxsize=64)
-def _row_starts(n: int, m: int) -> Array:
-    """``[0, m, 2m, …]``: flat index of the first element of each of ``n`` rows of length ``m``."""
-    return np.arange(0, n * m, m)
-
-
 _METRIC_CACHE: weakref.WeakKeyDictionary[Metric, tuple[float, float, complex]] = weakref.WeakKeyDictionary()
+#: Warm-start arrays when there is none: ``(0, 3)`` poses and ``(0,)`` crank angles.
+_NO_POSE = np.zeros((0, 3))
+_NO_ANGLE = np.zeros(0)
 
 
 def _metric_constants(metric: Metric) -> tuple[float, float, complex]:
@@ -163,6 +115,13 @@ def _metric_constants(metric: Metric) -> tuple[float, float, complex]:
         got = (metric.mass, metric.polar_moment, complex(c[0], c[1]))
         _METRIC_CACHE[metric] = got
     return got
+
+
+@lru_cache(maxsize=16)
+def _unit_circle(samples: int) -> Array:
+    """``(2, samples)``: ``cos 2πu`` and ``sin 2πu`` at ``u = k / samples``."""
+    u = 2.0 * np.pi * np.arange(samples) / samples
+    return np.array([np.cos(u), np.sin(u)])
 
 
 def _empty(n: int) -> ClosestPoses:
@@ -184,188 +143,215 @@ def closest_poses(
     """Closest poses of the motion of ``fourbar`` to target ``poses (n, 3)`` in ``metric``.
 
     Global over all circuits and branches (module doc). ``warm_start`` (a previous result for the same
-    targets) adds its poses as candidates; with ``global_search=False`` only those are refined.
+    targets) adds its poses as candidates; with ``global_search=False`` only those are refined (the
+    global search runs anyway when there is no usable warm start).
     A four-bar that does not assemble gives ``distance = inf`` and NaN poses.
     """
-    q = np.asarray(poses, dtype=float).reshape(-1, 3)
+    q = np.array(poses, dtype=float).reshape(-1, 3)  # a fresh C-ordered copy: one kernel signature
     lp = loops(fourbar)
     if not lp or len(q) == 0:
         return _empty(len(q))
-    with np.errstate(divide="ignore", invalid="ignore"):  # a degenerate (folded) configuration gives NaN
-        return _closest(fourbar, lp, q, metric, samples, candidates, warm_start, global_search, iterations)
-
-
-def _closest(fourbar: FourBar, lp: list[Loop], q: Array, metric: Metric, samples: int, candidates: int,
-             warm_start: ClosestPoses | None, global_search: bool, iterations: int) -> ClosestPoses:
-    """:func:`closest_poses` for targets ``q (n, 3)``, ``n ≥ 1``; ``lp`` the (non-empty) loops."""
-    n = len(q)
-    (x1, y1), (x2, y2) = fourbar.ground.tolist()
-    (u1, v1), (u2, v2) = fourbar.coupler.tolist()
-    A0, B0, a, b = complex(x1, y1), complex(x2, y2), complex(u1, v1), complex(u2, v2)
-    r1, r2 = fourbar.crank, fourbar.follower
-    hh = abs(b - a) ** 2
     M, J, cbar = _metric_constants(metric)
+    if warm_start is not None and len(warm_start.crank_angle) == len(q):
+        warm_pose = np.ascontiguousarray(warm_start.pose, dtype=float)
+        warm_angle = np.ascontiguousarray(warm_start.crank_angle, dtype=float)
+        coarse = global_search
+    else:
+        warm_pose, warm_angle, coarse = _NO_POSE, _NO_ANGLE, True
+    first, second = lp[0], lp[-1]
+    pose, phi, sigma, circuit, dist = _kernel(
+        fourbar.ground, fourbar.coupler, fourbar.crank, fourbar.follower, M, J, cbar,
+        first.kind == "full", len(lp), first.start, first.half, second.start, second.half,
+        q, warm_pose, warm_angle, coarse, _unit_circle(samples), candidates, iterations)
+    return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma, circuit=circuit, distance=dist)
 
+
+# --- the kernel -----------------------------------------------------------------------------------
+@njit(cache=True, error_model="numpy")
+def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: float, cbar: complex,
+            full: bool, n_loops: int, start0: float, half0: float, start1: float, half1: float,
+            q: Array, warm_pose: Array, warm_angle: Array, coarse: bool, circle: Array, candidates: int,
+            iterations: int) -> tuple[Array, Array, Array, Array, Array]:
+    """:func:`closest_poses` for targets ``q (n, 3)``, ``n ≥ 1``, on a four-bar that assembles.
+
+    The four-bar: ``ground (2, 2)`` (A0, B0), ``coupler (2, 2)`` (a, b), crank ``r1`` and follower
+    ``r2``; the metric: mass ``M``, polar moment ``J``, barycenter ``cbar``. Its loops
+    (:func:`pipeline.fourbar.loops`): all full (then ``start0`` is the crank angle at u = 0, both loops)
+    or ``n_loops`` rocking ones of midpoints ``start0``, ``start1`` and half widths ``half0``, ``half1``.
+    ``warm_pose (n or 0, 3)`` and ``warm_angle (n or 0,)``: a previous result to start from as well;
+    ``coarse``: whether to search the samples (``circle (2, S)``: ``cos, sin`` of ``2πk/S``) for the
+    ``candidates`` lowest local minima. Returns pose ``(n, 3)``, crank angle, σ, circuit and distance
+    ``(n,)``.
+    """
+    n = q.shape[0]
+    A0, B0 = complex(ground[0, 0], ground[0, 1]), complex(ground[1, 0], ground[1, 1])
+    a, b = complex(coupler[0, 0], coupler[0, 1]), complex(coupler[1, 0], coupler[1, 1])
+    hh = abs(b - a) ** 2
+    ba = abs(b - a)
     # the quadratic form: c = (1 − w) A + w B, e^{iθ} = k0 (B − A)
     k0 = 1.0 / (b - a)
-    vca = cbar - a
-    w = k0 * vca
+    w = k0 * (cbar - a)
     C0 = (1.0 - w) * A0 + w * B0
     R0 = k0 * (B0 - A0)
-    D0c = (B0 - A0).conjugate()
+    D0 = B0 - A0
     gamma = r1 * r2 * (M * (1.0 - w).conjugate() * w - J * abs(k0) ** 2)
-    g0h = 0.5 * (abs(B0 - A0) ** 2 + r1 * r1 + r2 * r2 - hh)
-    rq = np.exp(1j * q[:, 2])
-    cq = np.ascontiguousarray(q[:, :2]).view(complex)[:, 0] + rq * cbar
-    # residual of the embedding: (√M (c − c_q), √J (e^{iθ} − e^{iθq})) = L0 + P (Ep, Es); and B − A
+    ga, gb, gc = -r1 * D0.conjugate(), r2 * D0.conjugate(), -r1 * r2  # α', β', γ'
+    g0h = 0.5 * (abs(D0) ** 2 + r1 * r1 + r2 * r2 - hh)
     sm, sj = math.sqrt(M), math.sqrt(J)
-    L0 = np.array([sm * (C0 - cq), sj * (R0 - rq)])  # (2, n)
-    P = np.array([[sm * (1.0 - w) * r1, sm * w * r2, 0.0], [-sj * k0 * r1, sj * k0 * r2, 0.0],
-                  [-r1, r2, B0 - A0]])
-    # coefficients (8, n): α, β = conj(L0)·P (per target), γ, α', β', γ', g0/2 (the four-bar only), 1
-    coef = np.empty((8, n), dtype=complex)
-    coef[:2] = P[:2, :2].T @ L0.conj()
-    coef[2:] = np.array([[gamma], [-r1 * D0c], [r2 * D0c], [-r1 * r2], [g0h], [1.0]])
+    # the residual of the embedding, (√M (c − c_q), √J (e^{iθ} − e^{iθq})) = L0 + P (e^{iφ}, e^{iψ})
+    p00, p01 = sm * (1.0 - w) * r1, sm * w * r2
+    p10, p11 = -sj * k0 * r1, sj * k0 * r2
 
-    # each start: (e^{iφ}, e^{iψ}) (2, n, k) to fall back on, and (φ, ψ) to refine
-    starts: list[tuple[Array, Array]] = []
-    if global_search or warm_start is None:
-        starts.append(_coarse(lp, samples, candidates, A0, B0, r1, r2, hh, coef[:3]))
-    if warm_start is not None and len(warm_start.crank_angle) == n:
-        starts.append(_warm(warm_start, A0, B0, b))
-    if len(starts) > 1:
-        E0, ang0 = (np.concatenate([st[i] for st in starts], axis=2) for i in (0, 1))
-    else:
-        E0, ang0 = starts[0]
-    k = E0.shape[2]
-    nk = n * k
-    ang = _newton(ang0.reshape(2, nk), np.repeat(coef, k, axis=1), iterations)
+    # the samples of all loops, loop after loop: e^{iφ} = (epr, epi), e^{iψ} = (esr, esi), Re(γ e^{i(ψ−φ)})
+    S = circle.shape[1]
+    ns = n_loops * S if coarse else 0
+    epr, epi, esr, esi, gre = np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns), np.empty(ns)
+    for lo in range(n_loops if coarse else 0):
+        base = lo * S
+        if full:  # both loops: the same crank angles, opposite signs
+            c0, s0 = math.cos(start0), math.sin(start0)
+            for j in range(S):
+                epr[base + j] = c0 * circle[0, j] - s0 * circle[1, j]
+                epi[base + j] = s0 * circle[0, j] + c0 * circle[1, j]
+        else:  # φ = m − w cos 2πu: the second half of each loop mirrors the first
+            mid, half = (start0, half0) if lo == 0 else (start1, half1)
+            for j in range(S // 2 + 1):
+                ph = mid - half * circle[0, j]
+                epr[base + j], epi[base + j] = math.cos(ph), math.sin(ph)
+            for j in range(S // 2 + 1, S):
+                epr[base + j], epi[base + j] = epr[base + S - j], epi[base + S - j]
+        for j in range(S):
+            sig = (1.0 if lo == 0 else -1.0) if full else (1.0 if 2 * j <= S else -1.0)
+            # the dyad: B − A = v (X + iσY), v = B0 − A, X = (h² − ρ2² + |v|²)/(2|v|²),
+            # Y = √(h²/|v|² − X²); the loops assemble everywhere, so Y² < 0 is rounding at a dead point
+            k = base + j
+            vr, vi = D0.real - r1 * epr[k], D0.imag - r1 * epi[k]
+            inv = 1.0 / (vr * vr + vi * vi)
+            X = (0.5 * (hh - r2 * r2)) * inv + 0.5
+            Y = sig * math.sqrt(max(hh * inv - X * X, 0.0))
+            esr[k] = (vr * (X - 1.0) - vi * Y) / r2  # (B − B0)/ρ2
+            esi[k] = (vr * Y + vi * (X - 1.0)) / r2
+            gre[k] = (gamma.real * (esr[k] * epr[k] + esi[k] * epi[k])
+                      - gamma.imag * (esi[k] * epr[k] - esr[k] * epi[k]))
 
-    # the distance without cancellation, at the refined points and at their starts (on the motion)
-    E = np.empty((3, n, 2 * k), dtype=complex)  # e^{iφ}, e^{iψ}, 1: refined points, then their starts
-    Ev = E.view(float).reshape(3, n, 2 * k, 2)
-    np.cos(ang.reshape(2, n, k), out=Ev[:2, :, :k, 0])
-    np.sin(ang.reshape(2, n, k), out=Ev[:2, :, :k, 1])
-    E[:2, :, k:] = E0
-    E[2] = 1.0
-    R = (P @ E.reshape(3, 2 * nk)).reshape(3, n, 2 * k)  # residual rows, then B − A
-    R[:2] += L0[:, :, None]
-    sq = np.abs(R) ** 2
-    f = sq[0] + sq[1]
-    f[~(np.abs(sq[2] - hh) <= ON_MOTION_TOL * hh)] = np.inf  # left the motion (or NaN)
-    col = np.arange(0, 2 * nk, 2 * k) + f.argmin(axis=1)
-    Ep, d, dist2 = E[0].take(col), R[2].take(col), f.take(col)
-    A = A0 + r1 * Ep
-    rot = d * ((k0 * abs(b - a)) / np.abs(d))  # e^{iθ} = (B − A)/(b − a), unit
-    t = A - rot * a
-    pose = np.empty((n, 3))
-    pose[:, 0], pose[:, 1], pose[:, 2] = t.real, t.imag, np.angle(rot)
-    phi = np.angle(Ep)
-    sigma = np.sign(((B0 - A).conj() * d).imag)
-    found = dist2 < np.inf
-    if not found.all():  # no candidate on the motion (cannot happen for a sample; kept as a status)
-        pose[~found], phi[~found], sigma[~found] = np.nan, np.nan, np.nan
-    return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma, circuit=_circuit(lp, phi, sigma),
-                        distance=np.sqrt(dist2))
+    kc = min(candidates, ns)
+    nw = 1 if warm_pose.shape[0] == n else 0
+    fvals = np.empty(ns)
+    pick = np.empty(kc, dtype=np.int64)  # the lowest local minima found, best first
+    pval = np.empty(kc)
+    start = np.empty((kc + nw, 4))  # candidates: e^{iφ}, e^{iψ} as (cos, sin) pairs
+    pose, phi_out, sigma_out = np.empty((n, 3)), np.empty(n), np.empty(n)
+    circuit, dist = np.empty(n, dtype=np.int64), np.empty(n)
+    for t in range(n):
+        rq = complex(math.cos(q[t, 2]), math.sin(q[t, 2]))
+        cq = complex(q[t, 0], q[t, 1]) + rq * cbar
+        L00, L01 = sm * (C0 - cq), sj * (R0 - rq)
+        alpha = p00 * L00.conjugate() + p10 * L01.conjugate()
+        beta = p01 * L00.conjugate() + p11 * L01.conjugate()
+
+        # 1. the lowest discrete local minima of f − f0 along each closed loop (ties: the first sample)
+        for k in range(ns):
+            fvals[k] = (alpha.real * epr[k] - alpha.imag * epi[k] + beta.real * esr[k] - beta.imag * esi[k]
+                        + gre[k])
+        found = 0
+        for lo in range(n_loops if kc > 0 else 0):
+            base = lo * S
+            for j in range(S):
+                v = fvals[base + j]
+                if not (v <= fvals[base + (j - 1) % S] and v <= fvals[base + (j + 1) % S]):
+                    continue
+                if found == kc and not v < pval[kc - 1]:
+                    continue
+                m = found if found < kc else kc - 1
+                while m > 0 and pval[m - 1] > v:
+                    pval[m], pick[m] = pval[m - 1], pick[m - 1]
+                    m -= 1
+                pval[m], pick[m] = v, base + j
+                found = min(found + 1, kc)
+        for c in range(found):
+            k = pick[c]
+            start[c, 0], start[c, 1], start[c, 2], start[c, 3] = epr[k], epi[k], esr[k], esi[k]
+        nc = found
+        if nw:  # the previous crank angle and the follower direction of the previous pose
+            x, y, th, ph = warm_pose[t, 0], warm_pose[t, 1], warm_pose[t, 2], warm_angle[t]
+            if not (math.isfinite(x) and math.isfinite(ph)):
+                x, y, th, ph = 0.0, 0.0, 0.0, 0.0
+            B = complex(x, y) + complex(math.cos(th), math.sin(th)) * b - B0
+            B = B / max(abs(B), _TINY)
+            start[nc, 0], start[nc, 1] = math.cos(ph), math.sin(ph)
+            start[nc, 2], start[nc, 3] = B.real, B.imag
+            nc += 1
+
+        # 2.–3. refine every candidate, then keep the best refined point or start that is on the motion
+        best, best_ep, best_d = math.inf, complex(0.0, 0.0), complex(0.0, 0.0)
+        for c in range(2 * nc):
+            if c < nc:
+                ph, ps = _newton(math.atan2(start[c, 1], start[c, 0]), math.atan2(start[c, 3], start[c, 2]),
+                                 alpha, beta, gamma, ga, gb, gc, g0h, iterations)
+                ep, es = complex(math.cos(ph), math.sin(ph)), complex(math.cos(ps), math.sin(ps))
+            else:
+                s = c - nc
+                ep, es = complex(start[s, 0], start[s, 1]), complex(start[s, 2], start[s, 3])
+            d = D0 - r1 * ep + r2 * es  # B − A
+            if not abs(abs(d) ** 2 - hh) <= ON_MOTION_TOL * hh:
+                continue  # left the motion (or NaN)
+            e0, e1 = L00 + p00 * ep + p01 * es, L01 + p10 * ep + p11 * es
+            f = e0.real * e0.real + e0.imag * e0.imag + e1.real * e1.real + e1.imag * e1.imag
+            if f < best:
+                best, best_ep, best_d = f, ep, d
+
+        # 4. the pose of the best point
+        if best == math.inf:  # no candidate on the motion (cannot happen for a sample; kept as a status)
+            pose[t, 0] = pose[t, 1] = pose[t, 2] = phi_out[t] = sigma_out[t] = math.nan
+            circuit[t], dist[t] = -1, math.inf
+            continue
+        A = A0 + r1 * best_ep
+        rot = best_d * ((k0 * ba) / abs(best_d))  # e^{iθ} = (B − A)/(b − a), unit
+        tr = A - rot * a
+        pose[t, 0], pose[t, 1], pose[t, 2] = tr.real, tr.imag, math.atan2(rot.imag, rot.real)
+        ph = math.atan2(best_ep.imag, best_ep.real)
+        cr = ((B0 - A).conjugate() * best_d).imag
+        sg = 1.0 if cr > 0.0 else (-1.0 if cr < 0.0 else 0.0)
+        phi_out[t], sigma_out[t], dist[t] = ph, sg, math.sqrt(best)
+        if full:
+            circuit[t] = 0 if sg >= 0.0 else 1
+        elif n_loops == 1:
+            circuit[t] = 0
+        else:  # as pipeline.fourbar.circuit_of
+            off = abs(math.atan2(math.sin(ph - start0), math.cos(ph - start0)))
+            circuit[t] = 0 if off <= half0 + 1e-9 else 1
+    return pose, phi_out, sigma_out, circuit, dist
 
 
-def _coarse(lp: list[Loop], samples: int, candidates: int, A0: complex, B0: complex, r1: float, r2: float,
-            hh: float, abg: Array) -> tuple[Array, Array]:
-    """Candidates at the lowest discrete local minima of ``f`` along every loop, sampled uniformly in
-    its parameter (``abg (3, n)`` holds α, β, γ): ``(e^{iφ}, e^{iψ})`` of the samples and ``(φ, ψ)``,
-    each ``(2, n, k)``."""
-    L, S = len(lp), samples
-    e_u, mcos_half, mirror, isig_rock, to_ext = _grid(S, L)
-    if lp[0].kind == "full":  # both loops: the same crank angles, opposite signs
-        Ep1 = complex(math.cos(lp[0].start), math.sin(lp[0].start)) * e_u
-        Ep = np.concatenate([Ep1, Ep1])
-        isig = np.concatenate([np.full(S + 2, 1j), np.full(S + 2, -1j)])
-    else:  # φ = m − w cos 2πu: the second half of each loop mirrors the first
-        phs = [lo.start + lo.half * mcos_half for lo in lp]
-        ph = np.concatenate(phs) if L > 1 else phs[0]
-        Eh = np.empty(ph.shape, dtype=complex)  # e^{iφ}, by cos and sin (cheaper than a complex exp)
-        Ehv = Eh.view(float).reshape(-1, 2)
-        np.cos(ph, out=Ehv[:, 0])
-        np.sin(ph, out=Ehv[:, 1])
-        Ep = Eh.reshape(L, -1).take(mirror, axis=1).ravel()
-        isig = np.concatenate([isig_rock] * L) if L > 1 else isig_rock
-    # the dyad: B − A = v (X + iσY), v = B0 − A, X = (h² − ρ2² + |v|²)/(2|v|²), Y = √(h²/|v|² − X²);
-    # the loops assemble everywhere by construction, so Y² < 0 is rounding at a dead point
-    v = (B0 - A0) - r1 * Ep
-    inv = 1.0 / (v.real * v.real + v.imag * v.imag)
-    X = (0.5 * (hh - r2 * r2)) * inv + 0.5
-    Y = np.sqrt(np.maximum(hh * inv - X * X, 0.0))
-    Es = (v * (1.0 / r2)) * ((X - 1.0) + isig * Y)  # (B − B0)/ρ2
-    # f − f0 (per target) = 2 Re(α Ep + β Es + γ Eps); discrete local minima along each closed loop
-    D = (abg.T @ np.array([Ep, Es, Es * Ep.conj()])).real.reshape(-1, L, S + 2)  # (n, loops, samples + 2)
-    Dc = D[:, :, 1:-1]
-    n = D.shape[0]
-    Dm = np.where(Dc <= np.minimum(D[:, :, :-2], D[:, :, 2:]), Dc, np.inf).reshape(n, L * S)
-    # the k lowest by repeated argmin (struck out in place); spare candidates repeat the best one
-    base = _row_starts(n, L * S)
-    flat = Dm.ravel()
-    picks, values = [], []
-    for j in range(min(candidates, L * S)):
-        idx = base + Dm.argmin(axis=1)
-        picks.append(idx)
-        values.append(flat.take(idx))
-        if j + 1 < candidates:
-            flat[idx] = np.inf
-    pick = np.array(picks).T - base[:, None]  # (n, k)
-    if len(picks) > 1:
-        pick = np.where(np.array(values).T < np.inf, pick, pick[:, :1])
-    ext = to_ext.take(pick)
-    E0 = np.array([Ep.take(ext), Es.take(ext)])
-    return E0, np.angle(E0)
-
-
-def _warm(prev: ClosestPoses, A0: complex, B0: complex, b: complex) -> tuple[Array, Array]:
-    """Candidates ``(2, n, 1)`` (``e^{iφ}, e^{iψ}``) at a previous result's crank angle and the follower
-    angle of its pose."""
-    p = prev.pose
-    ok = np.isfinite(p[:, 0]) & np.isfinite(prev.crank_angle)
-    p = np.where(ok[:, None], p, 0.0)
-    B = p[:, 0] + 1j * p[:, 1] + np.exp(1j * p[:, 2]) * b - B0
-    E = np.array([np.exp(1j * np.where(ok, prev.crank_angle, 0.0)), B / np.maximum(np.abs(B), 1e-300)])
-    return E[:, :, None], np.angle(E)[:, :, None]
-
-
-def _newton(ang: Array, coef: Array, iterations: int) -> Array:
-    """Newton's method on ``(G, H) = 0`` in both angles at once (module doc); ``ang (2, m)`` holds
-    φ, ψ; ``coef (8, m)`` the coefficients α, β, γ, α', β', γ', g0/2 of f̃ and G, and 1. The first steps are
-    clamped to ``MAX_STEP`` (a singular Jacobian gives a bounded step); every result is checked against
-    its start by the caller."""
-    m = ang.shape[1]
-    a4 = np.zeros((4, m))  # φ, ψ, ψ − φ, 0: the iterate is a4[:2]
-    a4[:2] = ang
-    X = np.empty((4, m), dtype=complex)  # e^{i a4}: Ep, Es, Eps, 1
-    Xv = X.view(float).reshape(4, m, 2)
-    tol2 = STEP_TOL * STEP_TOL * 2 * m
+@njit(cache=True, error_model="numpy")
+def _newton(ph: float, ps: float, alpha: complex, beta: complex, gamma: complex, ga: complex, gb: complex,
+            gc: float, g0h: float, iterations: int) -> tuple[float, float]:
+    """Newton's method on ``(G, H) = 0`` in both angles at once (module doc) from ``(φ, ψ)``, with
+    ``f̃ = (f − f0)/2 = Re(α e^{iφ} + β e^{iψ} + γ e^{i(ψ−φ)})``, ``G = g/2 = g0h + Re(α' e^{iφ} + …)``
+    (``ga, gb, gc`` = α', β', γ') and ``H = f̃φ Gψ − f̃ψ Gφ``. The first steps are clamped to ``MAX_STEP``
+    (a singular Jacobian gives a bounded step); the caller checks the result against its start."""
+    tol2 = 2.0 * STEP_TOL * STEP_TOL
     for it in range(iterations):
-        np.subtract(a4[1], a4[0], out=a4[2])
-        np.cos(a4, out=Xv[..., 0])
-        np.sin(a4, out=Xv[..., 1])
-        D = (_W @ (coef * X.take(_I8, axis=0))).real
-        F = D.take(_PP, axis=0)
-        Z = _SH @ (F[0] * F[1])  # G, Gφ, Gψ, H, Hφ, Hψ
-        Q = Z.take(_QQ, axis=0)
-        Q = (Q[0] * Q[1]).reshape(3, 2, m)
-        S = Q[:, 0] - Q[:, 1]  # det, det·Δφ, det·Δψ
-        step = S[1:] / S[0]
-        if it < CLAMPED_STEPS:
-            step = np.fmin(np.fmax(step, -MAX_STEP), MAX_STEP)  # NaN (singular) → a bounded step
-        a4[:2] += step
-        if it >= 1:
-            s = step.ravel()
-            if s @ s <= tol2:
-                break
-    return a4[:2]
-
-def _circuit(lp: list[Loop], phi: Array, sigma: Array) -> Array:
-    """Loop index of configurations ``(phi, sigma)`` (as :func:`pipeline.fourbar.circuit_of`)."""
-    if lp[0].kind == "full":
-        return np.where(sigma >= 0, 0, 1)
-    if len(lp) == 1:
-        return np.zeros(phi.shape, dtype=int)
-    off = np.abs(np.angle(np.exp(1j * (phi - lp[0].start))))
-    return np.where(off <= lp[0].half + 1e-9, 0, 1)
+        ep, es = complex(math.cos(ph), math.sin(ph)), complex(math.cos(ps), math.sin(ps))
+        eps = es * ep.conjugate()
+        ta, tb, tc = alpha * ep, beta * es, gamma * eps
+        ua, ub, uc = ga * ep, gb * es, gc * eps
+        # derivatives: ∂φ e^{iφ} = i e^{iφ}, ∂φ e^{i(ψ−φ)} = −i e^{i(ψ−φ)}, and Re(i z) = −Im z
+        f_p, f_s = tc.imag - ta.imag, -tb.imag - tc.imag
+        f_pp, f_ss, f_ps = -ta.real - tc.real, -tb.real - tc.real, tc.real
+        G = g0h + ua.real + ub.real + uc.real
+        G_p, G_s = uc.imag - ua.imag, -ub.imag - uc.imag
+        G_pp, G_ss, G_ps = -ua.real - uc.real, -ub.real - uc.real, uc.real
+        H = f_p * G_s - f_s * G_p
+        H_p = f_pp * G_s + f_p * G_ps - f_ps * G_p - f_s * G_pp
+        H_s = f_ps * G_s + f_p * G_ss - f_ss * G_p - f_s * G_ps
+        det = G_p * H_s - G_s * H_p
+        dph, dps = (G_s * H - G * H_s) / det, (G * H_p - G_p * H) / det
+        if it < CLAMPED_STEPS:  # NaN (singular) → a bounded step
+            dph = -MAX_STEP if not dph >= -MAX_STEP else min(dph, MAX_STEP)
+            dps = -MAX_STEP if not dps >= -MAX_STEP else min(dps, MAX_STEP)
+        ph += dph
+        ps += dps
+        if it >= 1 and dph * dph + dps * dps <= tol2:
+            break
+    return ph, ps
