@@ -5,9 +5,19 @@
 ``|w|² + D·w + E = 0``, linear in ``D, E``); the circle's centre is the ground pivot and its radius the
 link length. Such a dyad passes near ``q_j(m)`` at every target, so the four-bar made of two of them
 assembles near every target. The pivots are drawn by a seeded :class:`numpy.random.Generator`,
-uniformly in a disc about the coupler origin of radius ``PIVOT_RADIUS`` times the task scale;
-``CANDIDATES`` pivots are fitted at once and the two dyads are drawn among the better-fitting half
-(relative circle-fit error), so a start is both random and close to a four-bar motion.
+uniformly in a disc about the coupler origin of radius ``PIVOT_RADIUS`` times the task scale.
+
+A multi-start must explore, so a start's two dyads are *drawn*, not picked as the best fits
+(:func:`candidate_dyads`, :func:`generated_start`). ``CANDIDATES`` pivots are fitted at once and
+refined deterministically in two ways: the geometric circle fit for the drawn pivot (the pivot kept),
+and the fit with the pivot free too (damped Gauss–Newton), which runs into the few local minima of the
+circle-fit error: without the first kind, nearly every candidate ends at the same best dyad and every
+seed gives the same start. Admissible candidates closer than ``MIN_LINK`` times the scale (pivot and
+centre) to a better one are dropped. The first dyad is drawn with probability
+``∝ (e_min / e)^SHARPNESS`` (``e`` the relative fit error, ``e_min`` the best one), the second in the
+same way among the candidates whose moving and ground pivots are both at least ``SEPARATION`` times
+the scale away from the first's. For exact targets the exact dyads have ``e ≈ 0`` and are drawn
+almost surely; for an approximate task the good dyads are drawn often, but not always.
 
 **Perturbed start.** Every shape parameter moves by ``fraction · size · u``, ``u`` uniform in
 ``[−1, 1]`` and ``size`` the four-bar's largest link (lengths kept positive).
@@ -26,8 +36,12 @@ from .se2 import Array, apply
 PIVOT_RADIUS = 1.5
 #: Pivots fitted per generated start.
 CANDIDATES = 64
-#: The dyads of a start are drawn from this best fraction of the candidates.
-BEST_FRACTION = 0.25
+#: Sampling weight of a candidate dyad ``(e_min / e)^SHARPNESS`` (``e`` its relative circle-fit
+#: error): larger favours the best fits (less exploration).
+SHARPNESS = 1.0
+#: The two dyads of a start: moving pivots and ground pivots at least this fraction of the task
+#: scale apart.
+SEPARATION = 0.1
 #: Smallest coupler length (|a − b|) and ground length, and largest radius, as fractions of the
 #: task scale.
 MIN_LINK = 0.05
@@ -68,16 +82,19 @@ def fit_dyads(poses: ArrayLike, pivots: ArrayLike) -> tuple[Array, Array, Array]
 
 
 def refine_dyads(poses: ArrayLike, pivots: ArrayLike, centres: ArrayLike, radii: ArrayLike,
-                 iterations: int = REFINE_ITERATIONS) -> tuple[Array, Array, Array, Array]:
+                 iterations: int = REFINE_ITERATIONS, move_pivot: bool = True
+                 ) -> tuple[Array, Array, Array, Array]:
     """Damped Gauss–Newton on the geometric circle error of each dyad, batched over ``k`` dyads.
 
-    Minimises ``Σ_j (|q_j(m) − P| − ρ)²`` over the moving pivot ``m``, the ground pivot ``P`` and ``ρ``
-    (``pivots, centres (k, 2)``, ``radii (k,)``), from the given values. Returns the refined
-    ``pivots, centres, radii`` and the RMS radial error ``(k,)``.
+    Minimises ``Σ_j (|q_j(m) − P| − ρ)²`` over the moving pivot ``m`` (kept as given when
+    ``move_pivot`` is false), the ground pivot ``P`` and ``ρ`` (``pivots, centres (k, 2)``,
+    ``radii (k,)``), from the given values. Returns the refined ``pivots, centres, radii`` and the RMS
+    radial error ``(k,)``.
     """
     q = np.asarray(poses, dtype=float)
     x = np.concatenate([np.asarray(pivots, float), np.asarray(centres, float),
                         np.asarray(radii, float)[:, None]], axis=1)  # (k, 5)
+    free = np.array([1.0, 1.0, 1.0, 1.0, 1.0] if move_pivot else [0.0, 0.0, 1.0, 1.0, 1.0])
     c, s_ = np.cos(q[:, 2]), np.sin(q[:, 2])
     Rm = np.stack([np.stack([c, -s_], -1), np.stack([s_, c], -1)], -2)  # (n, 2, 2)
 
@@ -94,7 +111,8 @@ def refine_dyads(poses: ArrayLike, pivots: ArrayLike, centres: ArrayLike, radii:
         for _ in range(iterations):
             u = d / dist[..., None]
             J = np.concatenate([np.einsum("kni,nij->knj", u, Rm), -u, -np.ones(r.shape + (1,))], axis=-1)
-            JtJ = np.swapaxes(J, -1, -2) @ J
+            J = J * free  # a kept pivot: its columns vanish, and its step is 0 (the unit diagonal below)
+            JtJ = np.swapaxes(J, -1, -2) @ J + np.diag(1.0 - free)
             g = np.einsum("kni,kn->ki", J, r)
             damp = lam[:, None, None] * (np.eye(5) * np.diagonal(JtJ, axis1=1, axis2=2)[:, None, :])
             step = -np.linalg.solve(JtJ + damp + 1e-300 * np.eye(5), g[..., None])[..., 0]
@@ -110,32 +128,55 @@ def refine_dyads(poses: ArrayLike, pivots: ArrayLike, centres: ArrayLike, radii:
     return x[:, :2], x[:, 2:4], np.abs(x[:, 4]), np.sqrt(cost / max(len(q), 1))
 
 
+def candidate_dyads(poses: ArrayLike, scale: float, rng: np.random.Generator,
+                    count: int = CANDIDATES) -> tuple[Array, Array, Array, Array]:
+    """Distinct admissible dyads for a start (module doc), best relative fit first.
+
+    ``count`` random moving pivots, each fitted with its pivot kept and with it free. Returns
+    ``pivots, centres (k, 2)``, ``radii (k,)`` and the relative fit errors ``(k,)`` (RMS radial error
+    over the radius); ``k`` may be 0.
+    """
+    q = np.asarray(poses, dtype=float)
+    r = PIVOT_RADIUS * scale * np.sqrt(rng.uniform(size=count))
+    t = rng.uniform(0.0, 2.0 * np.pi, size=count)
+    piv = np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
+    centres, radii, _ = fit_dyads(q, piv)
+    ok = np.isfinite(radii)
+    fits = [refine_dyads(q, piv[ok], centres[ok], radii[ok], iterations=REFINE_ITERATIONS, move_pivot=mp)
+            for mp in (False, True)]
+    P, C, R, E = (np.concatenate(parts) for parts in zip(*fits, strict=True))
+    idx = _ranked(P, C, R, E, scale)
+    keep: list[int] = []
+    for i in idx:  # best first: drop a dyad close to a better one
+        if not keep or np.all((np.linalg.norm(P[keep] - P[i], axis=1) >= MIN_LINK * scale)
+                              | (np.linalg.norm(C[keep] - C[i], axis=1) >= MIN_LINK * scale)):
+            keep.append(int(i))
+    k = np.array(keep, dtype=int)
+    return P[k], C[k], R[k], E[k] / R[k]
+
+
+def _draw(rel: Array, rng: np.random.Generator) -> int:
+    """An index drawn with probability ``∝ (min rel / rel)^SHARPNESS`` (``rel (k,)``, k ≥ 1)."""
+    w = (np.maximum(np.min(rel), np.finfo(float).tiny) / np.maximum(rel, np.finfo(float).tiny)) ** SHARPNESS
+    return int(rng.choice(len(rel), p=w / np.sum(w)))
+
+
 def generated_start(poses: ArrayLike, scale: float, rng: np.random.Generator) -> FourBar:
     """A random four-bar that assembles near every target (module doc); ``poses (n, 3)``, ``scale``
-    the task's length scale."""
+    the task's length scale. Two dyads drawn among :func:`candidate_dyads`, good fits more often."""
     q = np.asarray(poses, dtype=float)
     for _ in range(MAX_ATTEMPTS):
-        r = PIVOT_RADIUS * scale * np.sqrt(rng.uniform(size=CANDIDATES))
-        t = rng.uniform(0.0, 2.0 * np.pi, size=CANDIDATES)
-        piv = np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
-        centres, radii, err = fit_dyads(q, piv)
-        ok = np.isfinite(radii)
-        fitted = piv[ok], centres[ok], radii[ok], err[ok]
-        sets = [refine_dyads(q, *fitted[:3]), fitted] if REFINE_ITERATIONS else [fitted]
-        pools = [_ranked(*dy, scale) for dy in sets]
-        if len(pools[0]) == 0:
+        P, C, R, rel = candidate_dyads(q, scale, rng)
+        if len(P) < 2:
             continue
-        i = rng.choice(pools[0][:max(1, int(np.ceil(BEST_FRACTION * len(pools[0]))))])
-        P, C, R = sets[0][0][i], sets[0][1][i], sets[0][2][i]
-        # the second dyad: distinct from the first; refined dyads gather at the best fits, so fall
-        # back to the merely fitted ones when every refined dyad is the first one
-        for (piv_k, cen_k, rad_k, _), pool in zip(sets, pools, strict=True):
-            apart = pool[(np.linalg.norm(piv_k[pool] - P, axis=1) >= MIN_LINK * scale)
-                         & (np.linalg.norm(cen_k[pool] - C, axis=1) >= MIN_LINK * scale)]
-            if len(apart):
-                j = rng.choice(apart[:max(1, int(np.ceil(BEST_FRACTION * len(apart))))])
-                return FourBar(ground=np.array([C, cen_k[j]]), coupler=np.array([P, piv_k[j]]),
-                               crank=R, follower=rad_k[j])
+        i = _draw(rel, rng)
+        apart = np.nonzero((np.linalg.norm(P - P[i], axis=1) >= SEPARATION * scale)
+                           & (np.linalg.norm(C - C[i], axis=1) >= SEPARATION * scale))[0]
+        if len(apart) == 0:
+            continue
+        j = apart[_draw(rel[apart], rng)]
+        return FourBar(ground=np.array([C[i], C[j]]), coupler=np.array([P[i], P[j]]), crank=R[i],
+                       follower=R[j])
     # pathological targets (all images collinear): a plain square-ish four-bar about the targets
     c = q[:, :2].mean(axis=0)
     return FourBar(ground=np.array([c - [scale, 0.0], c + [scale, 0.0]]),
@@ -152,7 +193,7 @@ def perturbed_start(fourbar: FourBar, rng: np.random.Generator, fraction: float 
 
 def _ranked(piv: Array, centres: Array, radii: Array, err: Array, scale: float) -> Array:
     """Indices of the admissible dyads (finite, radius and pivot within bounds), best relative fit
-    first."""
+    first; ``piv, centres (k, 2)``, ``radii, err (k,)``."""
     ok = (np.isfinite(radii) & np.isfinite(err) & (radii > MIN_LINK * scale) & (radii < MAX_RADIUS * scale)
           & (np.linalg.norm(piv, axis=1) < MAX_RADIUS * scale))
     idx = np.nonzero(ok)[0]

@@ -10,7 +10,15 @@ from pipeline.closest import closest_poses
 from pipeline.fourbar import Grashof
 from pipeline.metric import Metric
 from pipeline.se2 import apply
-from pipeline.starts import fit_dyads, generated_start, perturbed_start, refine_dyads
+from pipeline.starts import (
+    SEPARATION,
+    candidate_dyads,
+    fit_dyads,
+    generated_start,
+    perturbed_start,
+    refine_dyads,
+)
+from pipeline.task import builtin_task_path, load_task
 
 #: Exact data: fitted circles reproduce the known dyad to this relative precision.
 FIT_TOL = 1e-9
@@ -40,7 +48,12 @@ def test_circle_fit_is_least_squares_for_noisy_images() -> None:
     sol = least_squares(lambda x: np.linalg.norm(w - x[:2], axis=1) - x[2], np.r_[c0[0], r0[0]])
     # the algebraic fit is close to the geometric one
     assert np.linalg.norm(c0[0] - sol.x[:2]) < 0.05 * fb.size
-    # refining with the pivot free can only lower the geometric error
+    # with the pivot kept, the refinement is that geometric fit
+    m_kept, c1, r1, err1 = refine_dyads(q, m, c0, r0, move_pivot=False)
+    assert np.array_equal(m_kept, m)
+    assert np.allclose(np.r_[c1[0], r1[0]], sol.x, atol=1e-8 * fb.size)
+    assert err1[0] == pytest.approx(np.sqrt(np.mean(sol.fun**2)), rel=1e-8)
+    # refining with the pivot free too can only lower the geometric error
     _, _, _, err = refine_dyads(q, m, c0, r0)
     assert err[0] <= np.sqrt(np.mean(sol.fun**2)) + 1e-12
 
@@ -78,6 +91,26 @@ def test_generated_starts_depend_only_on_the_seed() -> None:
     c = generated_start(q, 3.0, np.random.default_rng(8))
     assert np.array_equal(a.params, b.params)
     assert not np.array_equal(a.params, c.params)
+
+
+def test_generated_starts_explore_on_an_approximate_task() -> None:
+    """The Hsieh task (no exact four-bar): every seed draws its own start, the first dyads differ
+    from seed to seed (not always the best circle fit), the two dyads of a start are apart, and the
+    best fits are drawn more often than the average candidate."""
+    task = load_task(builtin_task_path("hsieh2017-9"))
+    P, C, R, rel = candidate_dyads(task.poses, task.scale, np.random.default_rng(0))
+    assert len(P) > 10 and np.all(np.diff(rel) >= 0)  # many distinct candidates, best first
+    starts = [generated_start(task.poses, task.scale, np.random.default_rng(seed)) for seed in range(12)]
+    firsts = {tuple(np.round(fb.coupler[0], 6)) for fb in starts}
+    assert len(firsts) >= 6
+    assert len({tuple(np.round(fb.params, 6)) for fb in starts}) == len(starts)
+    for fb in starts:
+        assert np.linalg.norm(fb.coupler[0] - fb.coupler[1]) >= SEPARATION * task.scale
+        assert np.linalg.norm(fb.ground[0] - fb.ground[1]) >= SEPARATION * task.scale
+    # the best candidate dyad (the thesis-like crank) is in many starts, but not in all
+    best = P[0]
+    with_best = sum(np.min(np.linalg.norm(fb.coupler - best, axis=1)) < 1e-3 * task.scale for fb in starts)
+    assert 2 <= with_best < len(starts)
 
 
 def test_a_perturbed_start_moves_each_parameter_by_at_most_the_fraction() -> None:

@@ -23,6 +23,9 @@ RECOVERY_TOL = 1e-9
 RECOVERY_STARTS = 6
 #: The issue's bar on the Hsieh task: position RMS at most this fraction of the thesis linkage's.
 HSIEH_FRACTION = 1.0 / 3.0
+#: Starts on the Hsieh task: the starts explore (random dyads, good fits drawn more often), so a few
+#: of them are needed to hit the best basin.
+HSIEH_STARTS = 8
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +47,7 @@ def test_recovery_from_generated_starts(kind: Grashof, n: int) -> None:
 
 
 def test_hsieh_best_result_beats_the_thesis_linkage_threefold(hsieh) -> None:
-    res = synthesize(hsieh, starts=3, seed=0)
+    res = synthesize(hsieh, starts=HSIEH_STARTS, seed=0)
     thesis = pose_errors(hsieh.poses, closest_poses(hsieh.published_solution, hsieh.poses, hsieh.metric))
     assert res.feasible
     assert res.errors.position_rms <= HSIEH_FRACTION * thesis.position_rms
@@ -81,6 +84,18 @@ def test_results_are_ranked_feasible_first_then_by_residual_and_distinct() -> No
             pa, pb = a.fourbar.params, b.fourbar.params
             assert min(np.max(np.abs(pa - pb)), np.max(np.abs(pa - np.r_[pb[5:], pb[:5]]))) > 1e-6
     assert len(res.all) == 8 and len(res.timings["per_start"]) == 8
+
+
+def test_a_multi_start_explores_and_returns_distinct_results(hsieh) -> None:
+    """Different starts begin from different four-bars and end at several distinct local optima."""
+    res = synthesize(hsieh, starts=HSIEH_STARTS, seed=0, keep=3)
+    starts = {tuple(np.round(c.start.params, 6)) for c in res.all}
+    assert len(starts) == HSIEH_STARTS
+    assert len(res.candidates) == 3
+    for i, a in enumerate(res.candidates):
+        for b in res.candidates[i + 1:]:
+            pa, pb = a.fourbar.params, b.fourbar.params
+            assert min(np.max(np.abs(pa - pb)), np.max(np.abs(pa - np.r_[pb[5:], pb[:5]]))) > 1e-3 * hsieh.scale
 
 
 def test_same_results_on_every_executor(hsieh) -> None:
