@@ -92,7 +92,7 @@ def branch_sets(fb: FourBar, phi: ArrayLike, sigma: ArrayLike) -> list[frozenset
     if lp[0].kind == "full":
         return [frozenset({0}) if np.isfinite(p) else frozenset() for p in phi]
     sd = dead_point_sine(fb, phi, np.where(sigma == 0, 1.0, sigma))
-    out = []
+    out: list[frozenset[int]] = []
     for p, s, d in zip(phi, sigma, sd, strict=True):
         if not np.isfinite(p):
             out.append(frozenset())

@@ -383,7 +383,8 @@ def plot_tradeoff(result: TradeoffResult, path: str | os.PathLike[str]) -> str:
 
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     pts = [p for p in result.points if p.position_rms is not None]
-    ax.plot([p.min_deg for p in pts], [p.position_rms for p in pts], "o-", color="tab:blue",
+    rms = [float(p.position_rms) for p in pts if p.position_rms is not None]  # all of pts (typed for mypy)
+    ax.plot([p.min_deg for p in pts], rms, "o-", color="tab:blue",
             label="best defect-free result (penalties on)")
     for p in pts:
         ax.annotate(f"{p.position_rms:.3g}", (p.min_deg, p.position_rms), textcoords="offset points",

@@ -95,8 +95,8 @@ def _panel(ax: Axes, fb: FourBar, task: Task, closest: ClosestPoses, at: int, ti
         _shapes(ax, closest.pose, shape, CLOSEST_STYLE, "closest poses")
         i = int(np.clip(at, 0, len(task.poses) - 1))
         draw_fourbar(ax, fb, closest.pose[i])
-        ax.annotate(f"at target {i + 1}", xy=closest.pose[i, :2], fontsize=7, xytext=(4, 4),
-                    textcoords="offset points")
+        ax.annotate(f"at target {i + 1}", xy=(float(closest.pose[i, 0]), float(closest.pose[i, 1])),
+                    fontsize=7, xytext=(4, 4), textcoords="offset points")
     ax.autoscale_view()
     _labels(ax, task)
     ax.set_title(title, fontsize=9)

@@ -175,7 +175,7 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     de, evals, t_de_total = run_de(task, mark, budget)
     t_de = de.time_to(mark)
     reached = t_de is not None
-    t_de_report = t_de if reached else t_de_total
+    t_de_report = t_de if t_de is not None else t_de_total
     say(f"differential evolution: {evals} evaluations in {t_de_total:.1f} s, best metric RMS "
         f"{de.rms_at(np.inf):.5g}" + ("" if reached else " (did not reach the mark)"))
     lines.append(BenchLine(
