@@ -32,8 +32,10 @@ from .task import Task
 DEFAULT_STARTS = 8
 DEFAULT_KEEP = 3
 #: Two results are the same four-bar when their parameters (either dyad order) differ by less than
-#: this fraction of the task scale.
-DISTINCT_TOL = 1e-4
+#: this fraction of the task scale. Not tighter: runs that stop balanced against penalty rows end
+#: up to a few thousandths of the scale apart at the same local optimum (Hsieh task, default
+#: penalties), and the multi-start returns distinct optima, not copies of one.
+DISTINCT_TOL = 1e-2
 #: Upper bound on the number of starts accepted.
 MAX_STARTS = 100_000
 

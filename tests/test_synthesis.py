@@ -15,7 +15,7 @@ from pipeline.executors import ProcessExecutor, SerialExecutor
 from pipeline.fourbar import FourBar, Grashof
 from pipeline.penalties import PenaltySettings
 from pipeline.se2 import angle_difference
-from pipeline.synthesis import Errors, pose_errors
+from pipeline.synthesis import DISTINCT_TOL, Errors, pose_errors
 from pipeline.task import builtin_task_path
 
 RECOVERY_TOL = 1e-9
@@ -82,7 +82,8 @@ def test_results_are_ranked_feasible_first_then_by_residual_and_distinct() -> No
     for i, a in enumerate(res.candidates):
         for b in res.candidates[i + 1:]:
             pa, pb = a.fourbar.params, b.fourbar.params
-            assert min(np.max(np.abs(pa - pb)), np.max(np.abs(pa - np.r_[pb[5:], pb[:5]]))) > 1e-6
+            gap = min(np.max(np.abs(pa - pb)), np.max(np.abs(pa - np.r_[pb[5:], pb[:5]])))
+            assert gap >= DISTINCT_TOL * task.scale
     assert len(res.all) == 8 and len(res.timings["per_start"]) == 8
 
 
@@ -95,7 +96,8 @@ def test_a_multi_start_explores_and_returns_distinct_results(hsieh) -> None:
     for i, a in enumerate(res.candidates):
         for b in res.candidates[i + 1:]:
             pa, pb = a.fourbar.params, b.fourbar.params
-            assert min(np.max(np.abs(pa - pb)), np.max(np.abs(pa - np.r_[pb[5:], pb[:5]]))) > 1e-3 * hsieh.scale
+            gap = min(np.max(np.abs(pa - pb)), np.max(np.abs(pa - np.r_[pb[5:], pb[:5]])))
+            assert gap >= DISTINCT_TOL * hsieh.scale
 
 
 def test_same_results_on_every_executor(hsieh) -> None:
