@@ -147,22 +147,26 @@ def closest_poses(
     global search runs anyway when there is no usable warm start).
     A four-bar that does not assemble gives ``distance = inf`` and NaN poses.
     """
-    q = np.array(poses, dtype=float).reshape(-1, 3)  # a fresh C-ordered copy: one kernel signature
+    q = np.array(poses, dtype=float, order="C").reshape(-1, 3)  # a fresh copy: one kernel signature
     lp = loops(fourbar)
     if not lp or len(q) == 0:
         return _empty(len(q))
     M, J, cbar = _metric_constants(metric)
     if warm_start is not None and len(warm_start.crank_angle) == len(q):
-        warm_pose = np.ascontiguousarray(warm_start.pose, dtype=float)
-        warm_angle = np.ascontiguousarray(warm_start.crank_angle, dtype=float)
+        warm_pose = np.array(warm_start.pose, dtype=float, order="C")
+        warm_angle = np.array(warm_start.crank_angle, dtype=float, order="C")
         coarse = global_search
     else:
         warm_pose, warm_angle, coarse = _NO_POSE, _NO_ANGLE, True
     first, second = lp[0], lp[-1]
-    pose, phi, sigma, circuit, dist = _kernel(
-        fourbar.ground, fourbar.coupler, fourbar.crank, fourbar.follower, M, J, cbar,
-        first.kind == "full", len(lp), first.start, first.half, second.start, second.half,
-        q, warm_pose, warm_angle, coarse, _unit_circle(samples), candidates, iterations)
+    # the outputs are made here: a kernel's returned arrays cost ~1 µs each to box
+    n = len(q)
+    pose, rows, circuit = np.empty((n, 3)), np.empty((3, n)), np.empty(n, dtype=np.int64)
+    _kernel(fourbar.ground, fourbar.coupler, fourbar.crank, fourbar.follower, M, J, cbar,
+            first.kind == "full", len(lp), first.start, first.half, second.start, second.half,
+            q, warm_pose, warm_angle, coarse, _unit_circle(samples), candidates, iterations,
+            pose, rows, circuit)
+    phi, sigma, dist = rows
     return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma, circuit=circuit, distance=dist)
 
 
@@ -171,7 +175,7 @@ def closest_poses(
 def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: float, cbar: complex,
             full: bool, n_loops: int, start0: float, half0: float, start1: float, half1: float,
             q: Array, warm_pose: Array, warm_angle: Array, coarse: bool, circle: Array, candidates: int,
-            iterations: int) -> tuple[Array, Array, Array, Array, Array]:
+            iterations: int, pose: Array, rows: Array, circuit: Array) -> None:
     """:func:`closest_poses` for targets ``q (n, 3)``, ``n ≥ 1``, on a four-bar that assembles.
 
     The four-bar: ``ground (2, 2)`` (A0, B0), ``coupler (2, 2)`` (a, b), crank ``r1`` and follower
@@ -180,8 +184,8 @@ def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: fl
     or ``n_loops`` rocking ones of midpoints ``start0``, ``start1`` and half widths ``half0``, ``half1``.
     ``warm_pose (n or 0, 3)`` and ``warm_angle (n or 0,)``: a previous result to start from as well;
     ``coarse``: whether to search the samples (``circle (2, S)``: ``cos, sin`` of ``2πk/S``) for the
-    ``candidates`` lowest local minima. Returns pose ``(n, 3)``, crank angle, σ, circuit and distance
-    ``(n,)``.
+    ``candidates`` lowest local minima. Fills ``pose (n, 3)``, ``rows (3, n)`` (crank angle, σ,
+    distance) and ``circuit (n,)``.
     """
     n = q.shape[0]
     A0, B0 = complex(ground[0, 0], ground[0, 1]), complex(ground[1, 0], ground[1, 1])
@@ -240,8 +244,7 @@ def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: fl
     pick = np.empty(kc, dtype=np.int64)  # the lowest local minima found, best first
     pval = np.empty(kc)
     start = np.empty((kc + nw, 4))  # candidates: e^{iφ}, e^{iψ} as (cos, sin) pairs
-    pose, phi_out, sigma_out = np.empty((n, 3)), np.empty(n), np.empty(n)
-    circuit, dist = np.empty(n, dtype=np.int64), np.empty(n)
+    phi_out, sigma_out, dist = rows[0], rows[1], rows[2]
     for t in range(n):
         rq = complex(math.cos(q[t, 2]), math.sin(q[t, 2]))
         cq = complex(q[t, 0], q[t, 1]) + rq * cbar
@@ -258,7 +261,9 @@ def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: fl
             base = lo * S
             for j in range(S):
                 v = fvals[base + j]
-                if not (v <= fvals[base + (j - 1) % S] and v <= fvals[base + (j + 1) % S]):
+                prev = fvals[base + j - 1] if j > 0 else fvals[base + S - 1]
+                nxt = fvals[base + j + 1] if j < S - 1 else fvals[base]
+                if not (v <= prev and v <= nxt):
                     continue
                 if found == kc and not v < pval[kc - 1]:
                     continue
@@ -320,7 +325,6 @@ def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: fl
         else:  # as pipeline.fourbar.circuit_of
             off = abs(math.atan2(math.sin(ph - start0), math.cos(ph - start0)))
             circuit[t] = 0 if off <= half0 + 1e-9 else 1
-    return pose, phi_out, sigma_out, circuit, dist
 
 
 @njit(cache=True, error_model="numpy")

@@ -13,15 +13,21 @@ computed without cancellation (``|e^{iθ} − e^{iθq}|²``, not ``2(1 − cos �
 from __future__ import annotations
 
 import cmath
+import json
 import math
+import os
+import subprocess
+import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
 from fourbars import TYPES, random_fourbar
 from scipy.optimize import minimize_scalar
 
-from pipeline.closest import closest_poses
+from pipeline import closest
+from pipeline.closest import ClosestPoses, closest_poses
 from pipeline.fourbar import FourBar, Grashof, configuration, dyad_solve, loops
 from pipeline.metric import Metric
 
@@ -277,3 +283,64 @@ def test_result_shapes_and_circuits(kind):
         assert getattr(r, name).shape == (7,)
     assert r.pose.shape == (7, 3)
     assert set(np.unique(r.circuit)) <= set(range(len(loops(fb))))
+
+
+def test_targets_in_any_layout_and_a_missing_warm_start_give_the_same_answer():
+    """… through the one compiled signature of the kernel (another would mean a compilation of seconds
+    hidden in some caller's first call)."""
+    compiled = len(closest._kernel.signatures)
+    rng = np.random.default_rng(3)
+    fb = random_fourbar(rng, Grashof.DOUBLE_CRANK)
+    metric = _metric(rng)
+    wide = rng.normal(size=(12, 6))
+    q = np.ascontiguousarray(wide[::2, 1:4])
+    r = closest_poses(fb, q, metric)
+    frozen = q.copy()
+    frozen.setflags(write=False)
+    for other in (wide[::2, 1:4], frozen, q.tolist(), np.asfortranarray(q)):
+        o = closest_poses(fb, other, metric)
+        assert np.array_equal(o.distance, r.distance) and np.array_equal(o.pose, r.pose)
+    # global_search=False with no usable warm start (none, or one for other targets) still searches
+    wrong = ClosestPoses(r.pose[:2], r.crank_angle[:2], r.sigma[:2], r.circuit[:2], r.distance[:2])
+    for warm in (None, wrong):
+        o = closest_poses(fb, q, metric, warm_start=warm, global_search=False)
+        assert np.array_equal(o.distance, r.distance)
+    ro = ClosestPoses(*(np.asfortranarray(getattr(r, k)) for k in ("pose", "crank_angle", "sigma", "circuit",
+                                                                   "distance")))
+    ro.pose.setflags(write=False)
+    local = closest_poses(fb, q, metric, warm_start=ro, global_search=False)
+    assert np.allclose(local.distance, r.distance, rtol=1e-9, atol=1e-12)
+    assert len(closest._kernel.signatures) <= max(compiled, 1)
+    assert r.circuit.dtype.kind == "i" and r.pose.flags.c_contiguous
+
+
+_FRESH_PROCESS = """
+import json, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from fourbars import TYPES, random_fourbar
+from pipeline.closest import closest_poses
+from pipeline.metric import Metric
+rng = np.random.default_rng(11)
+out = []
+for kind in TYPES:
+    fb = random_fourbar(rng, kind)
+    metric = Metric.from_points(rng.normal(size=(3, 2)))
+    out.append(closest_poses(fb, rng.normal(size=(5, 3)), metric).distance.tolist())
+print(json.dumps(out))
+"""
+
+
+def test_a_fresh_process_compiles_the_kernel_into_its_cache_and_agrees(tmp_path):
+    """A process with an empty numba cache compiles the kernel, writes the cache where it is told to, and
+    gives exactly the answers of this process."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    here = str(Path(__file__).parent)
+    run = subprocess.run([sys.executable, "-c", _FRESH_PROCESS, here], env=env, capture_output=True,
+                         text=True, timeout=300, check=True)
+    rng = np.random.default_rng(11)
+    for kind, theirs in zip(TYPES, json.loads(run.stdout), strict=True):
+        fb = random_fourbar(rng, kind)
+        metric = Metric.from_points(rng.normal(size=(3, 2)))
+        assert closest_poses(fb, rng.normal(size=(5, 3)), metric).distance.tolist() == theirs
+    assert list(tmp_path.rglob("closest._kernel-*.nbi")) and list(tmp_path.rglob("closest._kernel-*.nbc"))
