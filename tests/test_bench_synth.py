@@ -14,7 +14,7 @@ from pipeline.task import builtin_task_path
 def test_the_search_box_of_the_baseline_holds_the_known_answers() -> None:
     task = load_task(builtin_task_path(synth.TASK))
     lo, hi = np.array(synth.de_bounds(task)).T
-    ours = synthesize(task, starts=1).fourbar
+    ours = synthesize(task).fourbar  # the default multi-start (one random start may end anywhere)
     for fb in (task.published_solution, ours):
         p = fb.params
         assert np.all(p >= lo) and np.all(p <= hi), fb.to_json()
