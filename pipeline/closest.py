@@ -166,7 +166,7 @@ def closest_poses(
             first.kind == "full", len(lp), first.start, first.half, second.start, second.half,
             q, warm_pose, warm_angle, coarse, _unit_circle(samples), candidates, iterations,
             pose, rows, circuit)
-    phi, sigma, dist = rows
+    phi, sigma, dist = rows[0], rows[1], rows[2]  # (indexing is faster than unpacking)
     return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma, circuit=circuit, distance=dist)
 
 

@@ -4,7 +4,8 @@ The paper (§4) found each closest pose by a local constrained optimiser: here s
 ``(x, y, θ)`` with the two circle constraints ``|X(a) − A0|² = ρ1²``, ``|X(b) − B0|² = ρ2²`` as equality
 constraints, the metric distance² as the objective, analytic gradients for both, started at the target
 (plain scalar code, one target at a time). The project's :func:`pipeline.closest.closest_poses` handles
-all targets of a four-bar in one call.
+all targets of a four-bar in one call (a compiled kernel: its one-off compilation or load from the disk
+cache is outside the timing).
 
 Cases: the Hsieh (2017) 9-pose task with its published four-bar, and random four-bars of every Grashof
 type with 10 targets each (near the motion, and farther off). Reported: microseconds per pose for both
@@ -133,7 +134,7 @@ class _Slsqp:
 
 
 def _time_project(fb: FourBar, q: Array, metric: Metric, repeats: int) -> float:
-    closest_poses(fb, q, metric)  # warm caches (the metric's constants, the sample grid)
+    closest_poses(fb, q, metric)  # warm caches (the compiled kernel, the metric's constants, the sample grid)
     best = math.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
