@@ -207,7 +207,7 @@ def test_body_frames_put_the_pins_on_the_analytic_four_bar(tmp_path):
 
 
 def test_mujoco_trajectory_round_trip_and_frames(tmp_path):
-    simulate = pytest.importorskip("pipeline.simulate")
+    from pipeline import simulate
     from pipeline.mjcf import build_mjcf
 
     xml = build_mjcf(FB, 0.3, 1.0)
