@@ -10,7 +10,6 @@ from types import SimpleNamespace
 
 import mujoco
 import numpy as np
-import pytest
 
 from pipeline.closest import closest_poses
 from pipeline.fourbar import FourBar, configuration
