@@ -35,12 +35,16 @@ with α, β depending on the target and γ, α', β', γ' on the four-bar only. 
 4. **Warm start.** A previous result adds its poses as extra candidates, so the evolution never loses a
    minimum it was tracking; ``global_search=False`` refines only those.
 
-**Implementation.** Steps 1–4 run in one numba kernel (:func:`_kernel`, compiled on first use and
-cached on disk next to this module), a loop over the targets with scalar arithmetic and no allocation
-inside it: vectorised numpy spent most of its time in the per-call overhead of its ~100 small array
-operations (about 55 µs a pose on the Hsieh task; the kernel takes a few µs). Floating-point semantics
-are strict IEEE (no fastmath); a degenerate (folded) configuration gives NaN, which the safeguard
-discards.
+**Implementation.** Steps 1–4 run in one numba kernel (:func:`_kernel`), a loop over the targets with
+scalar arithmetic and no allocation inside it; the samples are made once per call. Vectorised numpy
+spent most of its time in the per-call overhead of its ~100 small array operations (about 55 µs a pose
+on the Hsieh task); the kernel with its Python call takes about 5 µs a pose. The kernel is compiled on
+the first call of a process (about 5 s) and cached on disk (``__pycache__`` next to this module, or
+``NUMBA_CACHE_DIR``; numba recompiles when this file changes), so a later process, a worker among them,
+loads it in about 0.4 s. Module constants are frozen into the compiled code. Inputs are copied to
+C-ordered float arrays, so that every call uses the one compiled signature. Floating-point semantics are
+strict IEEE (no fastmath, numpy's error model: a division by zero gives inf or NaN); a degenerate
+(folded) configuration gives NaN, which the safeguard discards.
 
 The result reports, per target, the pose, crank angle φ, assembly sign σ, circuit (loop index) and the
 metric distance.
