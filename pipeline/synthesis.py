@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike
 from .closest import ClosestPoses
 from .errors import InputError
 from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve
-from .executors import Executor, SerialExecutor
+from .executors import Executor, SerialExecutor, WorkerLost
 from .fourbar import FourBar
 from .metric import Metric
 from .penalties import PenaltySettings, feasible
@@ -243,8 +243,19 @@ def synthesize(
                  max_iterations=max_iterations, tolerance=float(tolerance),
                  check_derivatives=check_derivatives) for k, (fb, gen) in enumerate(drawn)]
     t1 = time.perf_counter()
-    results: list[Candidate] = list(executor.map(_run_start, jobs))
+    outcomes = executor.run(_run_start, jobs)
     t_evolve = time.perf_counter() - t1
+    # a start whose worker process died (even after the executor's retries) is dropped and counted;
+    # any other failure is a bug and is raised as it is
+    lost = [k for k, o in enumerate(outcomes) if not o.ok and isinstance(o.exception, WorkerLost)]
+    for o in outcomes:
+        if not o.ok and not isinstance(o.exception, WorkerLost):
+            raise o.exception if o.exception is not None else RuntimeError(o.error)
+    results: list[Candidate] = [o.value for o in outcomes if o.ok]
+    if not results:
+        raise WorkerLost(f"every one of the {len(jobs)} starts lost its worker process")
+    if lost and progress is not None:
+        progress(f"{len(lost)} start(s) lost their worker process and were dropped: {lost}")
     ranked = sorted(results, key=_rank)
     best: list[Candidate] = []
     for c in ranked:
@@ -261,7 +272,7 @@ def synthesize(
                  f"{top.errors.position_rms:.4g}")
     timings = {"starts": t_starts, "evolution": t_evolve, "total": time.perf_counter() - t0,
                "per_start": [c.seconds for c in results],
-               "iterations": [c.result.iterations for c in results]}
+               "iterations": [c.result.iterations for c in results], "lost_starts": lost}
     return SynthesisResult(fourbar=top.fourbar, closest=top.closest, errors=top.errors, status=top.status,
                            history=top.history, feasible=top.feasible, candidates=tuple(best),
                            all=tuple(results), timings=timings)

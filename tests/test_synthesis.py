@@ -147,3 +147,22 @@ def test_a_start_that_cannot_assemble_ranks_last_and_reports_diverged(hsieh) -> 
     res = synthesize(hsieh, starts=1, initial=far)
     assert res.status == Status.DIVERGED and not res.feasible
     assert not np.isfinite(res.errors.metric_rms)
+
+
+class _LosesFirstStart(SerialExecutor):
+    """Runs every start but reports the first as lost with its worker (as a killed process would)."""
+
+    def run(self, fn, items, on_done=None):  # type: ignore[no-untyped-def]
+        from pipeline.executors import Outcome, WorkerLost
+
+        out = super().run(fn, items, on_done)
+        out[0] = Outcome(error="WorkerLost: killed", exception=WorkerLost("killed"))
+        return out
+
+
+def test_a_start_whose_worker_died_is_dropped_and_counted(hsieh) -> None:
+    full = synthesize(hsieh, starts=3, seed=0)
+    res = synthesize(hsieh, starts=3, seed=0, executor=_LosesFirstStart())
+    assert res.timings["lost_starts"] == [0]
+    assert [c.index for c in res.all] == [c.index for c in full.all][1:]
+    assert res.errors.metric_rms >= full.errors.metric_rms - 1e-12
