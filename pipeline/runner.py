@@ -42,8 +42,10 @@ Progress = Callable[[str], None]
 DEFAULT_OUT = "runs"
 #: Prefix of a run directory under construction (hidden; never a complete run).
 TMP_PREFIX = ".tmp-"
-#: Default number of starts of the multi-start.
-DEFAULT_STARTS = 8
+#: Default number of starts of the multi-start of ``fourbar run``. With the default penalties 8 starts
+#: missed the best defect-free Hsieh linkage for some seeds (position RMS 0.32 against 0.225 for seed
+#: 2); 32 found it for every seed tried, and the run stays well inside its 30 s budget (about 8 s).
+DEFAULT_STARTS = 32
 #: Default seed of the multi-start.
 DEFAULT_SEED = 0
 #: Largest number of starts accepted.
