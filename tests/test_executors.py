@@ -131,8 +131,8 @@ def test_executor_options_from_the_command_line():
     add_executor_arguments(p)
     assert isinstance(executor_from_args(p.parse_args([])), ProcessExecutor)  # the default
     assert isinstance(executor_from_args(p.parse_args(["--executor", "serial"])), SerialExecutor)
-    d = executor_from_args(p.parse_args(["--scheduler", "tcp://10.0.0.1:8786"]))
-    assert isinstance(d, DaskExecutor) and d.scheduler == "tcp://10.0.0.1:8786"
+    d = executor_from_args(p.parse_args(["--scheduler", "tcp://127.0.0.1:8786"]))
+    assert isinstance(d, DaskExecutor) and d.scheduler == "tcp://127.0.0.1:8786"
     assert executor_from_args(p.parse_args(["--executor", "dask"])).scheduler == "local"
     with pytest.raises(InputError, match="scheduler"):
         executor_from_args(p.parse_args(["--executor", "serial", "--scheduler", "local"]))
