@@ -104,8 +104,9 @@ class _Objective:
 
 
 def run_de(task: Task, target_rms: float, budget: float, seed: int = 0) -> tuple[_Objective, int, float]:
-    """Differential evolution until ``target_rms`` or ``budget`` seconds; returns the objective's
-    record, the number of evaluations and the wall time."""
+    """Differential evolution (restarted with a new seed whenever it converges) until ``target_rms``
+    or ``budget`` seconds; returns the objective's record, the number of evaluations and the wall
+    time."""
     from scipy.optimize import differential_evolution
 
     obj = _Objective(task)
@@ -121,7 +122,12 @@ def run_de(task: Task, target_rms: float, budget: float, seed: int = 0) -> tuple
 
     t0 = time.perf_counter()
     obj.t0 = t0
-    differential_evolution(f, de_bounds(task), seed=seed, polish=False, callback=stop)
+    # scipy's DE stops by its own convergence test long before the budget (it stalls far above the
+    # flow's residual); restart it with the next seed so its whole budget is spent searching
+    k = 0
+    while time.perf_counter() - t0 <= budget and obj.time_to(target_rms) is None:
+        differential_evolution(f, de_bounds(task), seed=seed + k, polish=False, callback=stop)
+        k += 1
     return obj, evals[0], time.perf_counter() - t0
 
 
@@ -182,8 +188,8 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         f"time to metric RMS {mark:.5g} (penalties off)", "s", t_flow, t_de_report,
         "scipy differential_evolution",
         note=(f"DE reached it after {evals} evaluations" if reached else
-              f"DE did not reach it in its {budget:g} s budget ({evals} evaluations): its time is a "
-              "lower bound and the ratio a lower bound (≥)")
+              f"DE, restarted whenever it converged, did not reach it in its {budget:g} s budget "
+              f"({evals} evaluations): its time is a lower bound and the ratio a lower bound (≥)")
         + f"; bar ≥ {SPEED_BAR:g}× {'met' if t_de_report / t_flow >= SPEED_BAR else 'NOT met'}"))
     lines.append(BenchLine(
         f"metric RMS within the flow's time ({t_flow:.3g} s)", "metric", plain.errors.metric_rms,
