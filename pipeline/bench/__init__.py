@@ -6,6 +6,8 @@ A benchmark module exposes ``run(quick: bool = False, progress=None) -> list[Ben
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -35,3 +37,13 @@ class BenchLine:
         d = asdict(self)
         d["ratio"] = self.ratio
         return d
+
+
+def best_time(fn: Callable[[], object], repeats: int) -> float:
+    """The smallest wall time (s) of ``repeats`` calls of ``fn`` (the least disturbed run)."""
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best

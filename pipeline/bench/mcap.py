@@ -11,27 +11,17 @@ from __future__ import annotations
 
 import importlib.util
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from . import BenchLine
+from . import BenchLine, best_time
 
 #: A crank-rocker of the test suite's size.
 FOURBAR_JSON = {"ground": [[0.0, 0.0], [4.0, 0.5]], "coupler": [[-0.5, 0.3], [2.5, 1.0]], "crank": 1.0,
                 "follower": 3.5}
 START_ANGLE = 0.3
-
-
-def _best(fn: Callable[[], object], repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> list[BenchLine]:
@@ -60,7 +50,7 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         def sim() -> None:
             holder["traj"] = simulate(fb, START_ANGLE, 1.0, steps=steps, xml=xml)
 
-        sim_us = _best(sim, repeats) / (steps + 1) * 1e6
+        sim_us = best_time(sim, repeats) / (steps + 1) * 1e6
         sim_name = "pipeline.simulate (MuJoCo) per step"
         traj: Trajectory = holder["traj"]
     else:  # no simulation layer: log the analytic motion; time bare mj_step on the generated model
@@ -80,7 +70,7 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
                 for _ in range(steps):
                     mujoco.mj_step(model, data)
 
-            sim_us = _best(steps_only, repeats) / steps * 1e6
+            sim_us = best_time(steps_only, repeats) / steps * 1e6
             sim_name = "MuJoCo mj_step per step (pipeline.simulate not available)"
             note = "analytic motion logged; baseline is bare mj_step"
         else:
@@ -94,10 +84,10 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         def write() -> None:
             write_motion(path, traj, fourbar=fb, targets=targets, closest=targets, mjcf=xml)
 
-        write_s = _best(write, repeats)
+        write_s = best_time(write, repeats)
         size = path.stat().st_size
         say("read back (salvage scan)")
-        read_s = _best(lambda: scan(path), repeats)
+        read_s = best_time(lambda: scan(path), repeats)
 
     write_us = write_s / T * 1e6
     return [

@@ -19,28 +19,18 @@ Lines (times are the minimum over repetitions; the machine has 2 cores shared wi
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
 import mujoco
 import numpy as np
 
-from . import BenchLine
+from . import BenchLine, best_time
 
 #: The crank-rocker of the notes (a=.1, b=.35, c=.3, d=.3) with an offset coupler frame.
 FOURBAR_JSON = {"ground": [[0.0, 0.0], [0.3, 0.0]], "coupler": [[0.02, -0.01], [0.36, 0.05]],
                 "crank": 0.1, "follower": 0.3}
 START_ANGLE = 0.7
 STEPS = 2000
-
-
-def _best(fn: Callable[[], object], repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> list[BenchLine]:
@@ -60,8 +50,8 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         tr = simulate(fb, START_ANGLE, 1.0, steps=STEPS, xml=build_mjcf(fb, START_ANGLE, 1.0))
         gaps["RK4"] = tr.max_gap
 
-    t_project = _best(project, repeats)
-    t_build = _best(lambda: compile_model(build_mjcf(fb, START_ANGLE, 1.0)), repeats)
+    t_project = best_time(project, repeats)
+    t_build = best_time(lambda: compile_model(build_mjcf(fb, START_ANGLE, 1.0)), repeats)
 
     xml = build_mjcf(fb, START_ANGLE, 1.0)
     model = compile_model(xml)
@@ -82,14 +72,14 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
             mujoco.mj_step(model, data)
 
     say("bare mj_step loop")
-    t_bare = _best(bare, repeats)
+    t_bare = best_time(bare, repeats)
 
     say("implicitfast sweep")
     def implicit() -> None:
         tr = simulate(fb, START_ANGLE, 1.0, steps=STEPS, xml=xml, integrator="implicitfast")
         gaps["implicitfast"] = tr.max_gap
 
-    t_implicit = _best(implicit, repeats)
+    t_implicit = best_time(implicit, repeats)
 
     say("verify")
     from types import SimpleNamespace
@@ -100,10 +90,10 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     poses = configuration(fb, np.array([0.3, 1.4, 2.9, 4.4, 5.6]), 1.0).pose
     task = SimpleNamespace(poses=poses, metric=Metric.default_for(poses), ordered=False)
     verdicts: list[str] = []
-    t_verify = _best(lambda: verdicts.append(verify(fb, task, steps=STEPS).verdict), repeats)
+    t_verify = best_time(lambda: verdicts.append(verify(fb, task, steps=STEPS).verdict), repeats)
 
     phi = START_ANGLE + np.linspace(0.0, 2.0 * np.pi, STEPS + 1)
-    t_analytic = _best(lambda: configuration(fb, phi, 1.0), repeats)
+    t_analytic = best_time(lambda: configuration(fb, phi, 1.0), repeats)
 
     n = STEPS + 1
     return [

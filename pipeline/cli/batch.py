@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from typing import Any
 
 from ..batch import BatchRow, check_batch_options, run_batch
 from ..errors import InputError
 from ..executors import add_executor_arguments, describe, executor_from_args
+from ..report import finite_or_null
 from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS
 from .run import _int_arg, task_path
 
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
                            penalties=not args.no_penalties, executor=executor,
                            progress=progress if show else None)
     if args.json:
-        print(json.dumps(_finite(result.to_json()), indent=1, allow_nan=False))
+        print(json.dumps(finite_or_null(result.to_json()), indent=1, allow_nan=False))
     elif not args.quiet:
         print("\n".join(table(result.rows)))
         ok = sum(r.verified for r in result.rows)
@@ -100,11 +100,3 @@ def run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj

@@ -22,6 +22,7 @@ from typing import Any
 
 from ..bench import BENCHMARKS, BenchLine
 from ..errors import InputError
+from ..report import finite_or_null
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -43,15 +44,6 @@ def _fmt(x: float | None) -> str:
     return f"{x:.4g}"
 
 
-def _finite(obj: Any) -> Any:
-    """JSON-safe: non-finite floats become ``null``."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def machine() -> dict[str, Any]:
@@ -117,7 +109,7 @@ def run(args: argparse.Namespace) -> int:
         out["benchmarks"][n] = {"available": True, "seconds": round(seconds, 3),
                                 "lines": [x.to_json() for x in lines]}
     if args.json:
-        text = json.dumps(_finite(out), indent=1, allow_nan=False, ensure_ascii=False)
+        text = json.dumps(finite_or_null(out), indent=1, allow_nan=False, ensure_ascii=False)
         if to_stdout:
             print(text)
         else:
