@@ -42,6 +42,7 @@ from numpy.typing import ArrayLike
 
 from .errors import InputError
 from .fourbar import FourBar, configuration
+from .se2 import Array
 
 #: The static MJCF part, located relative to the package.
 TEMPLATE = Path(__file__).resolve().parent.parent / "mjcf_templates" / "fourbar.xml"
@@ -118,6 +119,18 @@ def _rot(angle: float, v: ArrayLike) -> np.ndarray:
     return np.array([c * x - s * y, s * x + c * y])
 
 
+def _ground_link(world: ET.Element, name: str, pivot: Array, angle: float, length: float, rad: float,
+                 tip: str) -> ET.Element:
+    """A link hinged to the ground at ``pivot``, drawn at ``angle`` (body quat + joint ref, so the
+    joint value is the absolute angle), with a capsule of material ``name`` and a site at its tip."""
+    body = ET.SubElement(world, "body", name=name, pos=_num(pivot[0], pivot[1], 0.0), quat=_qz(angle))
+    ET.SubElement(body, "joint", name=name, ref=_num(angle))
+    ET.SubElement(body, "geom", name=name, type="capsule", material=name,
+                  fromto=_num(0.0, 0.0, 0.0, length, 0.0, 0.0), size=_num(rad))
+    ET.SubElement(body, "site", name=tip, pos=_num(length, 0.0, 0.0))
+    return body
+
+
 def build_mjcf(
     fourbar: FourBar,
     crank_angle: float,
@@ -173,11 +186,7 @@ def build_mjcf(
     ET.SubElement(world, "site", name="B0", pos=_num(B0[0], B0[1], 0.0))
 
     world.append(ET.Comment(f" crank: the driven link A0-A, length {fourbar.crank!r} "))
-    crank = ET.SubElement(world, "body", name=CRANK, pos=_num(A0[0], A0[1], 0.0), quat=_qz(phi0))
-    ET.SubElement(crank, "joint", name=CRANK, ref=_num(phi0))
-    ET.SubElement(crank, "geom", name=CRANK, type="capsule", material="crank",
-                  fromto=_num(0.0, 0.0, 0.0, fourbar.crank, 0.0, 0.0), size=_num(rad))
-    ET.SubElement(crank, "site", name="A", pos=_num(fourbar.crank, 0.0, 0.0))
+    crank = _ground_link(world, CRANK, A0, phi0, fourbar.crank, rad, tip="A")
 
     # the coupler body frame is the task's coupler frame, placed in the crank frame
     crank.append(ET.Comment(" coupler: frame = the task's coupler frame; hinge at the moving pivot a "))
@@ -201,11 +210,7 @@ def build_mjcf(
                           rgba="0.6 0.1 0.9 1")
 
     world.append(ET.Comment(f" follower: link B0-B, length {fourbar.follower!r} "))
-    follower = ET.SubElement(world, "body", name=FOLLOWER, pos=_num(B0[0], B0[1], 0.0), quat=_qz(psi0))
-    ET.SubElement(follower, "joint", name=FOLLOWER, ref=_num(psi0))
-    ET.SubElement(follower, "geom", name=FOLLOWER, type="capsule", material="follower",
-                  fromto=_num(0.0, 0.0, 0.0, fourbar.follower, 0.0, 0.0), size=_num(rad))
-    ET.SubElement(follower, "site", name="B_follower", pos=_num(fourbar.follower, 0.0, 0.0))
+    _ground_link(world, FOLLOWER, B0, psi0, fourbar.follower, rad, tip="B_follower")
 
     eq = ET.SubElement(root, "equality")
     eq.append(ET.Comment(" loop closure: the coupler's B onto the follower's B "))
