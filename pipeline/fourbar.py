@@ -278,10 +278,6 @@ def transmission_angle(fb: FourBar, A: ArrayLike, B: ArrayLike) -> Array:
     return np.abs(np.angle((np.asarray(A) - B) / (B0 - np.asarray(B))))
 
 
-def crank_angle_of(fb: FourBar, A: ArrayLike) -> Array:
-    """Absolute crank angle of crank pin positions ``A`` (complex)."""
-    return np.angle(np.asarray(A) - _c(fb.ground[0]))
-
 
 def sigma_of(fb: FourBar, A: ArrayLike, B: ArrayLike) -> Array:
     """Assembly sign ``sign(cross(B0 − A, B − A))`` (0 exactly at a dead point)."""

@@ -129,10 +129,6 @@ class Metric:
         d = (V * r).T
         return np.array([c + d[0], c - d[0], c + d[1], c - d[1]])
 
-    def with_scale(self, factor: float) -> Metric:
-        """The same metric with every weight multiplied by ``factor``."""
-        return Metric(G=self.G * factor, points=self.points, weights=self.weights * factor)
-
     # --- distances -------------------------------------------------------------------------------
     def coords(self, X: ArrayLike) -> Array:
         """Affine displacements ``(..., 2, 3)`` → Euclidean coordinates ``(..., 6)`` (``vec(X L)``)."""
