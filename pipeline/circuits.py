@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
+from .drivable import PIVOTS, Drivability, drivability_by_pivot
 from .fourbar import FourBar, Grashof, Loop, configuration, grashof, grashof_margin, loops
 from .se2 import Array, wrap
 
@@ -223,6 +224,8 @@ class Analysis:
     folding: Array  # (3,)
     n_circuits: int
     crank_turns_fully: bool
+    mu_min: float = 0.0  # the transmission bound of the drivability judgement (radians)
+    drivability: dict[str, Drivability] | None = None  # by driven pivot ("A0": as given, "B0")
 
     @property
     def position_error(self) -> Array:
@@ -294,7 +297,22 @@ class Analysis:
                 "position": _num(np.sqrt(np.mean(pe ** 2))),
             },
             "max_angle_error_deg": _num(np.degrees(np.max(ae))) if len(ae) else None,
+            "drivable": self.drivable_json(),
         }
+
+    def drivable_json(self) -> dict[str, Any] | None:
+        """The ``drivable`` object: the judgement with the crank at A0 (:func:`pipeline.drivable.judge`:
+        ``drivable``, ``reason``, ``arc``, ``working_range_deg``, ``direction``,
+        ``transmission_over_range_deg``, ``min_transmission_deg``), ``driver`` (``"A0"``) and
+        ``other_pivot``: the same with the crank at B0 (``pivot``, ``drivable``, ``reason``,
+        ``working_range_deg``)."""
+        if self.drivability is None:
+            return None
+        here, there = (self.drivability[p] for p in PIVOTS)
+        other = there.to_json()
+        return {**here.to_json(), "driver": "A0",
+                "other_pivot": {"pivot": "B0", **{k: other[k] for k in ("drivable", "reason",
+                                                                        "working_range_deg")}}}
 
 
 def _num(x: Any) -> float | None:
@@ -302,12 +320,17 @@ def _num(x: Any) -> float | None:
     return x if np.isfinite(x) else None
 
 
-def analyse(fourbar: FourBar, task: Any, closest: ClosestPoses | None = None) -> Analysis:
+def analyse(fourbar: FourBar, task: Any, closest: ClosestPoses | None = None, mu_min: float = 0.0
+            ) -> Analysis:
     """The full analysis of ``fourbar`` against ``task`` (a :class:`pipeline.task.Task`): Grashof type,
-    closest poses (computed globally unless given), defects, transmission angles and folding margins."""
+    closest poses (computed globally unless given), defects, transmission angles, folding margins, and
+    whether the closest poses lie on one drivable arc with transmission bound ``mu_min`` (radians)
+    with either ground pivot driven (:func:`pipeline.drivable.drivability_by_pivot`)."""
     if closest is None:
         closest = closest_poses(fourbar, task.poses, task.metric)
     d = defects(fourbar, closest, bool(task.ordered))
+    drv = (drivability_by_pivot(fourbar, closest.pose, mu_min, bool(task.ordered))
+           if closest.assembled else None)
     lp = loops(fourbar)
     return Analysis(
         fourbar=fourbar,
@@ -320,4 +343,6 @@ def analyse(fourbar: FourBar, task: Any, closest: ClosestPoses | None = None) ->
         folding=folding_margins(fourbar),
         n_circuits=len(lp),
         crank_turns_fully=bool(lp) and lp[0].kind == "full",
+        mu_min=mu_min,
+        drivability=drv,
     )

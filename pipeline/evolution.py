@@ -63,6 +63,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
+from .drivable import ArcPoses, arc_closest, end_constraint
 from .fourbar import FourBar, dyad_solve
 from .metric import Metric
 from .penalties import PenaltyRows, PenaltySettings, penalty_rows
@@ -207,6 +208,32 @@ def _rows(fourbar: FourBar, X: Array, Yq: Array, L: Array, Linv_T: Array) -> tup
     return A, b, Q
 
 
+def end_rows(fourbar: FourBar, X: Array, kinds: list[str], Yq: Array, L: Array, Linv_T: Array,
+             mu_min: float) -> tuple[Array, Array]:
+    """Rows for targets matched at an end of their drivable arc (:mod:`pipeline.drivable`).
+
+    There the closest pose cannot slide along the motion: it is the configuration fixed by the five
+    constraints and the sixth equation that bounds the arc (:func:`pipeline.drivable.end_constraint`,
+    ``kinds`` per target). Differentiating all six, ``N6 ṗ = −F_s ṡ`` with ``N6 (6×6)`` their gradients
+    in the metric's coordinates, so ``J = −N6⁻¹ F_s`` is the whole motion of the pose and the rows are
+    ``J ṡ ≈ q − p`` in all six coordinates. ``X (m, 2, 3)`` closest poses, ``Yq (m, 6)`` targets.
+    Returns ``A (m, 6, 10)``, ``b (m, 6)``.
+    """
+    m = len(X)
+    dX, Fs = constraint_gradients(fourbar, X)
+    dX6 = np.empty((m, 6, 2, 3))
+    Fs6 = np.empty((m, 6, 10))
+    dX6[:, :5], Fs6[:, :5] = dX, Fs
+    for kind in set(kinds):
+        sel = np.array([k == kind for k in kinds])
+        gX, gs = end_constraint(fourbar, X[sel], kind, mu_min)
+        dX6[sel, 5], Fs6[sel, 5] = gX, gs
+    N6 = (dX6 @ Linv_T).reshape(m, 6, 6)
+    A = -np.linalg.solve(N6, Fs6)
+    b = Yq - (X @ L).reshape(m, 6)
+    return A, b
+
+
 def motion_jacobian_fd(fourbar: FourBar, closest: ClosestPoses, metric: Metric, step: float) -> Array:
     """``J_j = ∂p_j/∂s`` at a fixed curve parameter by central differences, ``(n, 6, 10)`` in the
     metric's Euclidean coordinates; an independent check of the analytic rows (``A_j = Q_jᵀ J_j``).
@@ -292,6 +319,8 @@ def evolve(
     progress: Callable[[IterationRecord], None] | None = None,
     global_search: bool = True,
     safeguard: bool = True,
+    ordered: bool = False,
+    driver: str = "either",
 ) -> EvolutionResult:
     """Evolve ``fourbar`` towards the targets ``(n, 3)`` by the Gauss–Newton flow (module doc).
 
@@ -303,6 +332,13 @@ def evolve(
     is called with every :class:`IterationRecord`. ``global_search=False`` lets the closest poses only
     follow the previous ones (faster, but a closer branch can be missed). ``safeguard=False`` accepts
     every step whose four-bar assembles (the plain flow of the paper, no merit test, no damping).
+
+    With ``penalties.drivable`` (the default of a synthesis, :data:`pipeline.penalties.DEFAULT_PENALTIES`)
+    the closest poses are assigned jointly on one drivable arc (:func:`pipeline.drivable.arc_closest`,
+    with the transmission bound of the settings and the task's ``ordered``), so every iterate is
+    drivable by construction; ``driver`` (``"either"``, ``"A0"``, ``"B0"``) says which pivot may carry
+    the crank, and the result comes back with the crank at A0 (the dyads swapped if B0 won). A target
+    held at an end of its arc moves with that end (:func:`end_rows`).
     """
     q = np.asarray(targets, dtype=float).reshape(-1, 3)
     settings = penalties if penalties is not None else PenaltySettings.off()
@@ -321,13 +357,50 @@ def evolve(
         return EvolutionResult(fourbar=fb, closest=cl, status=status, history=tuple(history),
                                residual=_rms(cl.distance), message=msg, derivative_error=derr)
 
+    arc_mode = settings.drivable
+    mu_min = settings.transmission_bound
+    no_ends = np.zeros(len(q), dtype=np.int64)
+
+    def locate(f: FourBar, warm: ClosestPoses | None, drv: str
+               ) -> tuple[FourBar, ClosestPoses, Array, ArcPoses | None] | None:
+        """The closest poses of ``f`` (on one drivable arc in arc mode, where ``f`` comes back
+        driven at the chosen pivot), their end flags and the arc; None if there are none."""
+        if arc_mode:
+            ac = arc_closest(f, q, metric, mu_min, ordered, driver=drv)
+            return None if ac is None else (ac.fourbar, ac.closest, ac.at_end, ac)
+        c = (closest_poses(f, q, metric) if warm is None
+             else closest_poses(f, q, metric, warm_start=warm, global_search=global_search))
+        return (f, c, no_ends, None) if c.assembled else None
+
+    def pose_rows(f: FourBar, c: ClosestPoses, ends: Array, ac: ArcPoses | None
+                  ) -> tuple[Array, Array, Array]:
+        """The pose rows ``A (R, 10)``, ``b (R,)`` and the target of each row ``(R,)``: eq. (3)'s
+        five normal rows per target, six full rows for a target held at an end of its arc."""
+        X = to_affine(c.pose)
+        A5, b5, _ = _rows(f, X, Yq, L, Linv_T)
+        n = len(q)
+        if ac is None or not np.any(ends):
+            return A5.reshape(-1, 10), b5.reshape(-1), np.repeat(np.arange(n), 5)
+        held = np.nonzero(ends)[0]
+        inner = np.nonzero(ends == 0)[0]
+        kinds = [ac.arc.lo_end if e < 0 else ac.arc.hi_end for e in ends[held]]
+        A6, b6 = end_rows(f, X[held], kinds, Yq[held], L, Linv_T, mu_min)
+        return (np.concatenate([A5[inner].reshape(-1, 10), A6.reshape(-1, 10)]),
+                np.concatenate([b5[inner].reshape(-1), b6.reshape(-1)]),
+                np.concatenate([np.repeat(inner, 5), np.repeat(held, 6)]))
+
+    # a pinned driver is the start's pivot; once the four-bar comes back driven at it, it is A0
+    follow = "either" if driver == "either" else "A0"
     fb = fourbar
     if not _valid(fb, limit):
         cl = closest_poses(fb, q, metric) if fb.crank > 0 and fb.follower > 0 else _nowhere(len(q))
         return finish(fb, cl, Status.DIVERGED, "the start has a non-positive or non-finite length")
-    cl = closest_poses(fb, q, metric)
-    if not cl.assembled:
-        return finish(fb, cl, Status.DIVERGED, "the start does not assemble")
+    got = locate(fb, None, driver)
+    if got is None:
+        cl = closest_poses(fb, q, metric)
+        why = "the start has no drivable arc" if arc_mode and cl.assembled else "the start does not assemble"
+        return finish(fb, cl, Status.DIVERGED, why)
+    fb, cl, ends, arc = got
     derr = derivative_error(fb, cl, q, metric, scale) if check_derivatives else None
     res = _rms(cl.distance)
     pen = penalty_rows(fb, cl, settings, dscale, metric=metric)
@@ -341,9 +414,9 @@ def evolve(
         if res <= tolerance * dscale and not pen.names:
             status, msg = Status.CONVERGED, "the residual vanished"
             break
-        A, b, _ = _rows(fb, to_affine(cl.pose), Yq, L, Linv_T)
-        A_all = np.concatenate([A.reshape(-1, 10), pen.A])
-        b_all = np.concatenate([b.reshape(-1), pen.b])
+        A, b, row_target = pose_rows(fb, cl, ends, arc)
+        A_all = np.concatenate([A, pen.A])
+        b_all = np.concatenate([b, pen.b])
         if not (np.all(np.isfinite(A_all)) and np.all(np.isfinite(b_all))):
             status, msg = Status.DIVERGED, "the rows are not finite (a folding four-bar?)"
             break
@@ -353,7 +426,7 @@ def evolve(
             A_solve = np.concatenate([A_all, np.diag(col)])
             b_solve = np.concatenate([b_all, np.zeros(10)])
         sdot = np.linalg.lstsq(A_solve, b_solve, rcond=None)[0]
-        delta = np.linalg.norm(A @ sdot, axis=1)
+        delta = np.sqrt(np.bincount(row_target, weights=(A @ sdot) ** 2, minlength=len(q)))
         max_delta = float(np.max(delta))
         if not np.isfinite(max_delta):
             status, msg = Status.DIVERGED, "the step is not finite"
@@ -369,8 +442,9 @@ def evolve(
         accepted = False
         broke = True  # the trial four-bar does not assemble or has an invalid length
         if _valid(trial, limit):
-            cl_t = closest_poses(trial, q, metric, warm_start=cl, global_search=global_search)
-            if cl_t.assembled:
+            got = locate(trial, cl, follow)
+            if got is not None:
+                trial, cl_t, ends_t, arc_t = got
                 broke = False
                 pen_t = penalty_rows(trial, cl_t, settings, dscale, metric=metric)
                 merit_t = _merit(cl_t, pen_t)
@@ -391,6 +465,7 @@ def evolve(
             elif ratio > GROW_RATIO:
                 mu = mu / DAMPING_FACTOR if mu > MIN_DAMPING else 0.0
             fb, cl, pen, merit, res = trial, cl_t, pen_t, merit_t, _rms(cl_t.distance)
+            ends, arc = ends_t, arc_t
             if h == 1.0 and mu == 0.0 and decrease < DECREASE_TOL:
                 status, msg = Status.CONVERGED, "stationary: a full step no longer lowers the residual"
                 break

@@ -74,6 +74,7 @@ import numpy as np
 
 from .circuits import defects, transmission_angles
 from .closest import ClosestPoses
+from .drivable import crank_labels, judge
 from .errors import InputError
 from .fourbar import FourBar, configuration, crank_turns_fully, dyad_solve, loops
 from .metric import Metric
@@ -89,6 +90,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "crank": {"enabled": False, "delta": 0.0, "offset": 0.02, "gain": 1.0, "weight": 1.0},
     "branch": {"enabled": False, "delta": 0.0, "offset": 0.02, "gain": 1.0, "weight": 1.0},
     "lengths": {"enabled": False, "min": None, "max": None, "offset": 0.05, "gain": 1.0, "weight": 1.0},
+    "drivable": {"enabled": False},
 }
 LINKS = ("ground", "crank", "coupler", "follower")
 
@@ -191,6 +193,23 @@ class PenaltySettings:
     def active_groups(self) -> list[str]:
         return [g for g in DEFAULTS if self.on(g)]
 
+    @property
+    def drivable(self) -> bool:
+        """Drivable mode: the closest poses are assigned on one drivable arc
+        (:func:`pipeline.drivable.arc_closest`) instead of the folding, transmission and branch rows."""
+        return self.on("drivable")
+
+    def rows_mode(self) -> PenaltySettings:
+        """The same requirements as penalty rows at the global closest poses (SPEC §5): drivable mode
+        off, folding and branch rows on, the other groups as they are."""
+        return PenaltySettings(enabled=self.enabled,
+                               options={**self.options, "drivable": False, "folding": True, "branch": True})
+
+    @property
+    def transmission_bound(self) -> float:
+        """μ_min in radians: the transmission group's ``min_deg`` when it is on, else 0."""
+        return math.radians(self.groups["transmission"]["min_deg"]) if self.on("transmission") else 0.0
+
     @staticmethod
     def off() -> PenaltySettings:
         """No penalty rows; :func:`feasible` accepts everything."""
@@ -220,6 +239,33 @@ def _resolve(options: dict[str, Any]) -> dict[str, dict[str, Any]]:
             raise InputError(f"penalties.{k}", f"is not a penalty; valid: enabled, {', '.join(DEFAULTS)}")
     return {name: _parse_group(name, options[name]) if name in options else dict(DEFAULTS[name])
             for name in DEFAULTS}
+
+
+#: The requirements of a default synthesis (``fourbar run`` and :func:`pipeline.synthesize` alike): the
+#: closest poses on one drivable arc (one circuit, one branch, the task's order, no crank dead point)
+#: with the transmission angle within [30°, 150°] everywhere on it. A task's own ``penalties`` object
+#: overrides these groups one by one (``"enabled": false`` turns everything off: the plain evolution).
+MIN_TRANSMISSION_DEG = 30.0
+DEFAULT_PENALTIES: dict[str, Any] = {
+    "drivable": True,
+    "transmission": {"enabled": True, "min_deg": MIN_TRANSMISSION_DEG},
+}
+#: Today's penalty-row mode (SPEC §5), kept for comparison (``"drivable": false`` in a task, and
+#: ``fourbar bench drivable``): folding, branch and transmission rows at the global closest poses.
+ROW_PENALTIES: dict[str, Any] = {
+    "drivable": False,
+    "folding": True,
+    "branch": True,
+    "transmission": {"enabled": True, "min_deg": MIN_TRANSMISSION_DEG},
+}
+
+
+def default_settings(task_penalties: dict[str, Any] | None, enabled: bool = True) -> PenaltySettings:
+    """The penalties of a synthesis: :data:`DEFAULT_PENALTIES` overridden group by group by a task's
+    ``penalties`` object, or none at all (``enabled=False``: the plain evolution of the seed paper)."""
+    if not enabled:
+        return PenaltySettings.off()
+    return PenaltySettings.from_json({**DEFAULT_PENALTIES, **(task_penalties or {})})
 
 
 @dataclass(frozen=True, eq=False)
@@ -516,12 +562,13 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
     phi = np.asarray(closest.crank_angle, dtype=float)
     fin = np.isfinite(phi)
     idx = np.nonzero(fin)[0]
-    if settings.on("folding"):
+    arc_mode = settings.drivable  # the arc keeps circuit, branch and transmission by construction
+    if settings.on("folding") and not arc_mode:
         C, dC = folding_quantities(fourbar)
         g = gr["folding"]
         add(_rows(C, dC, g["delta"], g["offset"], g, ["folding:C1", "folding:C2", "folding:C3"], scale,
                    size, power=2))
-    if settings.on("transmission") and len(idx):
+    if settings.on("transmission") and len(idx) and not arc_mode:
         g = gr["transmission"]
         mu0, off = math.radians(g["min_deg"]), math.radians(g["offset_deg"])
         mu, dmu, _, _ = following_quantities(fourbar, closest, idx, metric)
@@ -533,7 +580,8 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         g = gr["crank"]
         K, dK = crank_quantities(fourbar)
         add(_rows(K, dK, g["delta"], g["offset"], g, ["crank:K1", "crank:K2"], scale, size))
-    if settings.on("branch") and len(idx) and not crank_turns_fully(fourbar) and loops(fourbar):
+    if (settings.on("branch") and len(idx) and not arc_mode and not crank_turns_fully(fourbar)
+            and loops(fourbar)):
         g = gr["branch"]
         circ = np.asarray(closest.circuit)[idx]
         main = np.bincount(circ[circ >= 0]).argmax() if np.any(circ >= 0) else -1
@@ -571,15 +619,20 @@ def violations(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetting
     if not closest.assembled:
         return ["assembly"]
     out = []
-    d = defects(fourbar, closest, ordered)
-    if d.circuit_defect:
-        out.append("circuit")
-    if d.branch_defect:
-        out.append("branch")
-    if d.order_defect:
-        out.append("order")
     gr = settings.groups
-    if settings.on("transmission"):
+    if settings.drivable:
+        phi, sigma = crank_labels(fourbar, closest.pose)
+        if not judge(fourbar, phi, sigma, settings.transmission_bound, ordered).drivable:
+            out.append("drivable")
+    else:
+        d = defects(fourbar, closest, ordered)
+        if d.circuit_defect:
+            out.append("circuit")
+        if d.branch_defect:
+            out.append("branch")
+        if d.order_defect:
+            out.append("order")
+    if settings.on("transmission") and not settings.drivable:
         mu = np.degrees(transmission_angles(fourbar, closest.crank_angle, closest.sigma))
         lo = gr["transmission"]["min_deg"] - TRANSMISSION_TOL_DEG
         if not np.all((mu >= lo) & (mu <= 180.0 - lo)):

@@ -29,8 +29,8 @@ STATUSES = (STATUS_OK, STATUS_DEFECT, STATUS_INCONCLUSIVE, STATUS_FAILED)
 
 #: Top-level keys of a report, in the order they are written.
 REPORT_KEYS = ("schema", "version", "status", "exit_code", "reasons", "task", "fourbar", "lengths",
-               "grashof", "errors", "closest", "defects", "folding", "analysis", "simulation",
-               "synthesis", "published", "timings", "files")
+               "grashof", "errors", "closest", "defects", "drivable", "driver", "folding", "analysis",
+               "simulation", "synthesis", "published", "timings", "files")
 
 #: The keys of ``errors``.
 ERROR_KEYS = ("metric_rms", "position_rms", "position_max", "angle_rms_deg", "angle_max_deg")
@@ -101,11 +101,13 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
 
 
 def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
-                   simulation: Mapping[str, Any] | None, trouble: list[str]) -> tuple[str, list[str]]:
+                   simulation: Mapping[str, Any] | None, trouble: list[str],
+                   drivable: Mapping[str, Any] | None = None) -> tuple[str, list[str]]:
     """The run's status and the reasons behind it.
 
     ``verified`` needs: a four-bar that assembles, finite numbers everywhere, no circuit, branch or
-    order defect, and a simulation verdict of ``verified``. Otherwise the first failing condition
+    order defect, the closest poses on one drivable arc (when ``drivable`` is given: the report's
+    ``drivable`` object), and a simulation verdict of ``verified``. Otherwise the first failing condition
     decides: ``failed`` (numerical trouble), ``defect`` (a defect found by the analysis or confirmed by
     the simulation), or ``inconclusive`` (the simulation could not decide).
     """
@@ -117,6 +119,9 @@ def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
         return STATUS_FAILED, reasons
     found = [k for k in ("circuit", "branch", "order") if defects and defects.get(k)]
     reasons += [f"{k} defect" for k in found]
+    if drivable is not None and not drivable.get("drivable"):
+        found.append("drivable")
+        reasons.append("not drivable" + (f": {drivable['reason']}" if drivable.get("reason") else ""))
     sim_verdict = (simulation or {}).get("verdict")
     if simulation is None:
         reasons.append("not simulated")
@@ -144,7 +149,7 @@ def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     trouble = non_finite({k: body[k] for k in ("fourbar", "errors", "closest", "simulation")})
     status, reasons = overall_status(assembled=bool(parts.get("assembled", True)),
                                      defects=body.get("defects"), simulation=body.get("simulation"),
-                                     trouble=trouble)
+                                     trouble=trouble, drivable=body.get("drivable"))
     body = finite_or_null(body)
     body["status"] = status
     body["exit_code"] = 0 if status == STATUS_OK else 1

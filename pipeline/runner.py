@@ -29,10 +29,11 @@ import numpy as np
 
 from . import __version__
 from .closest import closest_poses
+from .drivable import arc_closest, pivot_fits
 from .errors import InputError
 from .executors import Executor
 from .fourbar import FourBar, grashof
-from .penalties import PenaltySettings
+from .penalties import PenaltySettings, default_settings
 from .report import assemble, finite_or_null, write_json
 from .task import Task, load_task
 
@@ -50,20 +51,6 @@ DEFAULT_STARTS = 32
 DEFAULT_SEED = 0
 #: Largest number of starts accepted.
 MAX_STARTS = 10_000
-
-#: Penalties of a default run (SPEC §5–6; the groups of :mod:`pipeline.penalties`): one circuit
-#: (``folding``: the four-bar never reaches a change point, so its circuits never merge), one branch
-#: (``branch``: no crank dead point between the targets), transmission angle within
-#: [MIN_TRANSMISSION_DEG, 180° − MIN_TRANSMISSION_DEG] at every closest pose (``transmission``). The
-#: order of an ordered task is kept by ranking: :func:`pipeline.penalties.feasible` rejects an order
-#: defect. A task's own ``penalties`` object overrides these groups one by one (``"enabled": false``
-#: turns all off).
-MIN_TRANSMISSION_DEG = 30.0
-DEFAULT_PENALTIES: dict[str, Any] = {
-    "folding": True,
-    "branch": True,
-    "transmission": {"enabled": True, "min_deg": MIN_TRANSMISSION_DEG},
-}
 
 #: The files of a complete run directory, by role.
 FILES = {
@@ -101,12 +88,10 @@ def resolve_task(task: Task | str | os.PathLike[str]) -> Task:
 
 
 def penalty_settings(task: Task, enabled: bool = True) -> PenaltySettings:
-    """The penalties of a run: :data:`DEFAULT_PENALTIES` overridden by the task's ``penalties``
-    object, or none at all (``enabled=False``: the plain evolution of the seed paper)."""
-    if not enabled:
-        return PenaltySettings.off()
-    options = {**DEFAULT_PENALTIES, **task.penalties}
-    return PenaltySettings.from_json(options)
+    """The penalties of a run (:func:`pipeline.penalties.default_settings`, shared with
+    :func:`pipeline.synthesize`): :data:`pipeline.penalties.DEFAULT_PENALTIES` overridden by the
+    task's ``penalties`` object, or none at all (``enabled=False``: the plain evolution)."""
+    return default_settings(task.penalties, enabled)
 
 
 def check_options(out: str | os.PathLike[str], starts: int | None, seed: int) -> str:
@@ -265,13 +250,20 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
 
     # 2. analysis at the closest poses of the best four-bar
     t = time.perf_counter()
+    mu_min = settings.transmission_bound
+    on_arc = None
     if fb.is_finite():
         warm = result.closest if result.closest.assembled else None
-        closest = closest_poses(fb, task.poses, task.metric, warm_start=warm)
+        # drivable mode: the closest poses are those on the four-bar's best drivable arc (its crank at
+        # A0, as the synthesis returns it); else the global ones of the paper
+        on_arc = (arc_closest(fb, task.poses, task.metric, mu_min, task.ordered, driver="A0")
+                  if settings.drivable else None)
+        closest = on_arc.closest if on_arc is not None else closest_poses(fb, task.poses, task.metric,
+                                                                          warm_start=warm)
     else:  # numerical trouble: reported as the status "failed", never raised
         closest = result.closest
     assembled = bool(closest.assembled and fb.is_finite())
-    analysis = circuits.analyse(fb, task, closest).to_json() if assembled else None
+    analysis = circuits.analyse(fb, task, closest, mu_min=mu_min).to_json() if assembled else None
     errors = synthesis.pose_errors(task.poses, closest).to_json()
     timings["analysis"] = time.perf_counter() - t
     write_json(path("fourbar"), finite_or_null(fb.to_json()))
@@ -308,9 +300,12 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         "errors": errors,
         "closest": analysis["closest"] if analysis else None,
         "defects": analysis["defects"] if analysis else None,
+        "drivable": analysis["drivable"] if analysis else {"drivable": False,
+                                                            "reason": "the four-bar does not assemble"},
+        "driver": _driver(fb, task, analysis, mu_min),
         "folding": analysis["folding"] if analysis else None,
         "analysis": {k: v for k, v in analysis.items() if k not in ("closest", "defects", "folding",
-                                                                     "grashof", "lengths")}
+                                                                     "grashof", "lengths", "drivable")}
         if analysis else None,
         "simulation": simulation,
         "synthesis": _synthesis_summary(result, n_starts, seed, settings),
@@ -322,6 +317,20 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     report = assemble(parts)
     write_json(path("report"), report)
     return report
+
+
+def _driver(fb: FourBar, task: Task, analysis: dict[str, Any] | None, mu_min: float) -> dict[str, Any]:
+    """Which ground pivot carries the crank: always A0 (``fourbar.ground[0]``) of the reported
+    four-bar (the synthesis swaps the dyads when the other pivot is the better one to drive), where it
+    is, whether the task pinned it, and whether driving the other pivot would be drivable too."""
+    fits = (pivot_fits(fb, task.poses, task.metric, mu_min, task.ordered)
+            if analysis is not None and fb.is_finite() else {})
+    other = fits.get("B0") or {}
+    if analysis is not None and analysis.get("drivable"):
+        analysis["drivable"]["other_pivot"] = other
+    return {"pivot": "A0", "position": fb.ground[0].tolist(), "other_position": fb.ground[1].tolist(),
+            "pinned": task.driver != "either", "task_driver": task.driver,
+            "other_pivot_drivable": other.get("drivable")}
 
 
 def _synthesis_summary(result: Any, n_starts: int, seed: int, settings: PenaltySettings) -> dict[str, Any]:

@@ -11,19 +11,20 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .closest import ClosestPoses
+from .closest import ClosestPoses, closest_poses
+from .drivable import arc_closest, arcs, best_pivot, drivability_by_pivot, driven, swapped
 from .errors import InputError
 from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve
 from .executors import Executor, SerialExecutor, WorkerLost
 from .fourbar import FourBar
 from .metric import Metric
-from .penalties import PenaltySettings, feasible
+from .penalties import PenaltySettings, default_settings, feasible
 from .se2 import Array, angle_difference
 from .starts import generated_start, perturbed_start
 from .task import Task
@@ -36,6 +37,15 @@ DEFAULT_KEEP = 3
 #: up to a few thousandths of the scale apart at the same local optimum (Hsieh task, default
 #: penalties), and the multi-start returns distinct optima, not copies of one.
 DISTINCT_TOL = 1e-2
+#: In drivable mode every ``ROWS_FIRST_EVERY``-th start first evolves under the penalty rows of SPEC §5
+#: (folding, branch and transmission rows at the global closest poses, :meth:`PenaltySettings.rows_mode`)
+#: and then on the drivable arc; the others evolve on the arc from the start. The two kinds find
+#: different optima: on the Hsieh task the rows-first starts reach position RMS 0.19–0.20 (the arc
+#: from a generated start mostly 0.5–1.3), on generated exact drivable tasks the arc-first ones are as
+#: good and four times cheaper. A multi-start takes the best of both.
+ROWS_FIRST_EVERY = 2
+#: Redraws of a generated start without a drivable arc (drivable mode) before it is used anyway.
+MAX_REDRAWS = 50
 #: Upper bound on the number of starts accepted.
 MAX_STARTS = 100_000
 
@@ -158,20 +168,55 @@ class _Job:
     max_iterations: int
     tolerance: float
     check_derivatives: bool
+    driver: str = "either"
 
 
 def _run_start(job: _Job) -> Candidate:
     """Evolve one start (module level, so process and Dask executors can pickle it)."""
     t = time.perf_counter()
     start = FourBar.from_params(job.start)
-    res = evolve(start, job.targets, job.metric, penalties=job.settings, scale=job.scale,
-                 max_iterations=job.max_iterations, tolerance=job.tolerance,
-                 check_derivatives=job.check_derivatives)
+    kw: dict[str, Any] = {"scale": job.scale, "max_iterations": job.max_iterations,
+                          "tolerance": job.tolerance, "check_derivatives": job.check_derivatives,
+                          "ordered": job.ordered, "driver": job.driver}
+    first: EvolutionResult | None = None
+    if job.settings.drivable and job.index % ROWS_FIRST_EVERY == ROWS_FIRST_EVERY - 1:
+        first = evolve(start, job.targets, job.metric, penalties=job.settings.rows_mode(), **kw)
+        if first.status != Status.DIVERGED and first.fourbar.is_finite():
+            start = first.fourbar
+    res = evolve(start, job.targets, job.metric, penalties=job.settings, **kw)
+    if first is not None:  # one history: the rows phase, then the arc phase
+        n = len(first.history)
+        res = replace(res, history=first.history + tuple(replace(r, iteration=r.iteration + n)
+                                                         for r in res.history))
+    res = _drive_better_pivot(res, job)
     errs = pose_errors(job.targets, res.closest)
     ok = bool(res.closest.assembled and res.status != Status.DIVERGED
               and feasible(res.fourbar, res.closest, job.settings, job.ordered))
     return Candidate(index=job.index, start=start, generated=job.generated, result=res, errors=errs,
                      feasible=ok, seconds=time.perf_counter() - t)
+
+
+def _drive_better_pivot(res: EvolutionResult, job: _Job) -> EvolutionResult:
+    """The result with its crank at the better ground pivot (:func:`pipeline.drivable.best_pivot`
+    judged at its closest poses): the dyads are swapped when B0 wins, and the closest poses relabelled
+    (in arc mode, assigned again on the swapped four-bar's arcs)."""
+    fb, cl = res.fourbar, res.closest
+    if not (cl.assembled and fb.is_finite()):
+        return res
+    mu_min = job.settings.transmission_bound
+    pick = best_pivot(drivability_by_pivot(fb, cl.pose, mu_min, job.ordered),
+                      job.driver if job.driver == "either" else "A0")
+    if pick == "A0":
+        return res
+    other = swapped(fb)
+    if job.settings.drivable:
+        ac = arc_closest(other, job.targets, job.metric, mu_min, job.ordered, driver="A0")
+        if ac is None or ac.cost > float(np.sum(cl.distance**2)) * (1.0 + 1e-9) + 1e-300:
+            return res  # the swap would cost accuracy: keep the evolution's own choice
+        new_cl = ac.closest
+    else:
+        new_cl = closest_poses(other, job.targets, job.metric)
+    return replace(res, fourbar=other, closest=new_cl, residual=float(np.sqrt(np.mean(new_cl.distance**2))))
 
 
 def _same(a: FourBar, b: FourBar, tol: float) -> bool:
@@ -180,23 +225,36 @@ def _same(a: FourBar, b: FourBar, tol: float) -> bool:
     return bool(np.max(np.abs(pa - pb)) < tol or np.max(np.abs(pa - swapped)) < tol)
 
 
-def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = None
-                ) -> list[tuple[FourBar, bool]]:
+def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = None,
+                mu_min: float | None = None, rejected: list[int] | None = None) -> list[tuple[FourBar, bool]]:
     """The starts of a multi-start: ``(four-bar, generated)`` pairs, one seed each.
 
     Without ``initial``, ``starts`` generated four-bars; with it, ``initial`` itself and
-    ``starts − 1`` perturbations of it (:func:`pipeline.starts.perturbed_start`).
+    ``starts − 1`` perturbations of it (:func:`pipeline.starts.perturbed_start`). With ``mu_min``
+    (radians; drivable mode) a generated start counts only if it has a drivable arc
+    (:func:`pipeline.drivable.arcs`, at the task's driver): one without is redrawn from the same seed's
+    generator, up to ``MAX_REDRAWS`` times; ``rejected`` (a list) receives the count of redraws.
     """
     seeds = np.random.SeedSequence(seed).spawn(starts)
     out: list[tuple[FourBar, bool]] = []
+    pivots = ("A0", "B0") if task.driver == "either" else (task.driver,)
+    n_rejected = 0
     for k, ss in enumerate(seeds):
         rng = np.random.default_rng(ss)
         if initial is None:
-            out.append((generated_start(task.poses, task.scale, rng), True))
+            fb = generated_start(task.poses, task.scale, rng)
+            for _ in range(MAX_REDRAWS if mu_min is not None else 0):
+                if any(arcs(driven(fb, p), mu_min or 0.0) for p in pivots):
+                    break
+                n_rejected += 1
+                fb = generated_start(task.poses, task.scale, rng)
+            out.append((fb, True))
         elif k == 0:
             out.append((initial, False))
         else:
             out.append((perturbed_start(initial, rng), False))
+    if rejected is not None:
+        rejected.append(n_rejected)
     return out
 
 
@@ -217,8 +275,8 @@ def synthesize(
     """Synthesize a four-bar for ``task`` by multi-start evolution (module doc).
 
     ``starts`` evolutions (seeded by ``seed``) from generated four-bars, or from ``initial`` and its
-    perturbations; ``penalties`` default to the task's settings
-    (:meth:`PenaltySettings.from_json` of ``task.penalties``; :meth:`PenaltySettings.off` for none);
+    perturbations; ``penalties`` default to :func:`pipeline.penalties.default_settings` of the task's
+    ``penalties`` (drivable mode, transmission within [30°, 150°]; :meth:`PenaltySettings.off` for none);
     ``executor`` (default serial) runs the starts; ``max_iterations`` and ``tolerance`` go to
     :func:`pipeline.evolution.evolve`; ``keep`` distinct results are returned as ``candidates``;
     ``progress(line)`` gets one line per stage. Bad options raise :class:`InputError`.
@@ -231,17 +289,20 @@ def synthesize(
         raise InputError("tolerance", "must be a number ≥ 0")
     if initial is not None and not isinstance(initial, FourBar):
         raise InputError("initial", "must be a FourBar (see pipeline.load_fourbar)")
-    settings = penalties if penalties is not None else PenaltySettings.from_json(task.penalties)
+    settings = penalties if penalties is not None else default_settings(task.penalties)
     executor = executor if executor is not None else SerialExecutor()
     t0 = time.perf_counter()
-    drawn = make_starts(task, starts, seed, initial)
+    rejected: list[int] = []
+    drawn = make_starts(task, starts, seed, initial,
+                        settings.transmission_bound if settings.drivable else None, rejected)
     t_starts = time.perf_counter() - t0
     if progress is not None:
         progress(f"{len(drawn)} starts drawn in {t_starts:.3f} s; evolving on {executor.name}")
     jobs = [_Job(index=k, start=fb.params, generated=gen, targets=task.poses, metric=task.metric,
                  settings=settings, scale=task.scale, ordered=task.ordered,
                  max_iterations=max_iterations, tolerance=float(tolerance),
-                 check_derivatives=check_derivatives) for k, (fb, gen) in enumerate(drawn)]
+                 check_derivatives=check_derivatives, driver=task.driver)
+            for k, (fb, gen) in enumerate(drawn)]
     t1 = time.perf_counter()
     outcomes = executor.run(_run_start, jobs)
     t_evolve = time.perf_counter() - t1
@@ -272,7 +333,8 @@ def synthesize(
                  f"{top.errors.position_rms:.4g}")
     timings = {"starts": t_starts, "evolution": t_evolve, "total": time.perf_counter() - t0,
                "per_start": [c.seconds for c in results],
-               "iterations": [c.result.iterations for c in results], "lost_starts": lost}
+               "iterations": [c.result.iterations for c in results], "lost_starts": lost,
+               "rejected_starts": rejected[0]}
     return SynthesisResult(fourbar=top.fourbar, closest=top.closest, errors=top.errors, status=top.status,
                            history=top.history, feasible=top.feasible, candidates=tuple(best),
                            all=tuple(results), timings=timings)

@@ -27,6 +27,9 @@ from .fourbar import MAX_MAGNITUDE, FourBar
 from .metric import Metric
 from .se2 import Array, wrap
 
+#: Accepted values of ``driver``: which ground pivot carries the crank (``"either"``: the synthesis
+#: chooses; a four-bar's ``"A0"`` is ``ground[0]``).
+DRIVER_CHOICES = ("either", "A0", "B0")
 #: Fewest target poses a task may have.
 MIN_POSES = 3
 #: Two poses closer than this (relative to the spread of the positions, and in radians) are duplicates.
@@ -45,6 +48,7 @@ TASK_KEYS = {
     "feature_weights": "one weight ≥ 0 per feature point",
     "published_solution": "a four-bar to compare with",
     "penalties": "penalty settings (see the README)",
+    "driver": '"A0", "B0" or "either": which ground pivot carries the crank (default "either": searched)',
     "notes": "free text",
     "feature_points_default": "true if the feature points are the default (written by Task.to_json)",
 }
@@ -61,6 +65,7 @@ class Task:
     units: str = ""
     feature_points_default: bool = True
     penalties: dict[str, Any] = field(default_factory=dict)
+    driver: str = "either"
     published_solution: FourBar | None = None
     source: Any = None
 
@@ -82,6 +87,7 @@ class Task:
             "feature_weights": self.metric.weights.tolist(),
             "feature_points_default": self.feature_points_default,
             "penalties": self.penalties,
+            "driver": self.driver,
         }
         if self.published_solution is not None:
             out["published_solution"] = self.published_solution.to_json()
@@ -169,6 +175,10 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
     pens = obj.get("penalties", {})
     if not isinstance(pens, dict):
         raise InputError("penalties", "must be an object of penalty settings")
+    driver = obj.get("driver", "either")
+    if driver not in DRIVER_CHOICES:
+        valid = ", ".join(f'"{c}"' for c in DRIVER_CHOICES)
+        raise InputError("driver", f"must be one of {valid}, not {driver!r}")
     pub = obj.get("published_solution")
     fb = None
     if pub is not None:
@@ -178,7 +188,7 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
                                field="published_solution")
     return Task(name=name.strip(), poses=poses, metric=metric, ordered=ordered, units=units,
                 feature_points_default=_flag(obj, "feature_points_default", not fp_given),
-                penalties=dict(pens), published_solution=fb, source=obj.get("source"))
+                penalties=dict(pens), driver=driver, published_solution=fb, source=obj.get("source"))
 
 
 def _flag(obj: dict[str, Any], fld: str, default: bool) -> bool:

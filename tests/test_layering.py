@@ -33,6 +33,7 @@ LAYERS: dict[str, int] = {
     "__init__": 4,
     # defects: circuits, branches, order; penalty rows
     "circuits": 5,
+    "drivable": 5,
     "penalties": 5,
     # synthesis: the Gauss-Newton evolution, initial four-bars, multi-start
     "evolution": 6,

@@ -120,7 +120,8 @@ def test_report_keys_and_status(run: dict[str, Any]) -> None:
     assert set(report["timings"]) >= {"synthesis", "simulation", "recording", "figures", "total"}
     assert report["synthesis"]["starts"] == STARTS and report["synthesis"]["seed"] == SEED
     assert report["synthesis"]["penalties"]["transmission"]["min_deg"] == 30.0
-    assert report["synthesis"]["penalties"]["branch"]["enabled"] is True
+    assert report["synthesis"]["penalties"]["drivable"]["enabled"] is True
+    assert report["drivable"]["drivable"] == (report["status"] != "failed")
 
 
 def test_task_json_is_the_task_as_run(run: dict[str, Any]) -> None:

@@ -9,6 +9,7 @@ from known import KNOWN, dense_motion, sampled_poses, task_of
 
 from pipeline import load_task, synthesize
 from pipeline.closest import closest_poses
+from pipeline.drivable import crank_labels, judge
 from pipeline.errors import InputError
 from pipeline.evolution import Status
 from pipeline.executors import ProcessExecutor, SerialExecutor
@@ -47,7 +48,8 @@ def test_recovery_from_generated_starts(kind: Grashof, n: int) -> None:
 
 
 def test_hsieh_best_result_beats_the_thesis_linkage_threefold(hsieh) -> None:
-    res = synthesize(hsieh, starts=HSIEH_STARTS, seed=0)
+    # the folding penalty alone (one circuit topology), as the seed paper: accuracy first
+    res = synthesize(hsieh, starts=HSIEH_STARTS, seed=0, penalties=PenaltySettings.from_json({}))
     thesis = pose_errors(hsieh.poses, closest_poses(hsieh.published_solution, hsieh.poses, hsieh.metric))
     assert res.feasible
     assert res.errors.position_rms <= HSIEH_FRACTION * thesis.position_rms
@@ -121,9 +123,14 @@ def test_a_user_start_is_used_first_then_perturbed(hsieh) -> None:
 def test_penalty_settings_default_to_the_tasks_and_can_be_turned_off(hsieh) -> None:
     on = synthesize(hsieh, starts=1, seed=0)
     off = synthesize(hsieh, starts=1, seed=0, penalties=PenaltySettings.off())
+    rows = synthesize(hsieh, starts=1, seed=0, penalties=PenaltySettings.from_json({}))
     assert not any(r.penalties for r in off.history)
-    # the thesis-like optimum is close to folding: the default folding penalty is active on the way
-    assert any(r.penalties for r in on.history)
+    # the default is drivable mode: no rows, the closest poses assigned on a drivable arc
+    assert not any(r.penalties for r in on.history) and on.feasible
+    phi, sigma = crank_labels(on.fourbar, on.closest.pose)
+    assert judge(on.fourbar, phi, sigma, np.radians(30.0), hsieh.ordered).drivable
+    # the thesis-like optimum is close to folding: the folding penalty is active on the way
+    assert any(r.penalties for r in rows.history)
 
 
 def test_progress_lines_and_derivative_check(hsieh) -> None:

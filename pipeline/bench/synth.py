@@ -204,13 +204,13 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     pub = task.published_solution
     if pub is not None:
         thesis = pose_errors(task.poses, closest_poses(pub, task.poses, task.metric))
-        ratio = thesis.position_rms / best.errors.position_rms
+        ratio = thesis.position_rms / plain.errors.position_rms
         verdict = "met" if ratio >= THESIS_BAR else "NOT met"
         lines.append(BenchLine(
-            "position RMS of the best result", "length", best.errors.position_rms, thesis.position_rms,
-            "Hsieh (2017) thesis linkage",
-            note=f"closest poses, same metric; max {best.errors.position_max:.3g} vs "
-            f"{thesis.position_max:.3g}, angle max {best.errors.angle_max_deg:.3g}° vs "
+            "position RMS of the best unpenalized result", "length", plain.errors.position_rms,
+            thesis.position_rms, "Hsieh (2017) thesis linkage",
+            note=f"closest poses, same metric; max {plain.errors.position_max:.3g} vs "
+            f"{thesis.position_max:.3g}, angle max {plain.errors.angle_max_deg:.3g}° vs "
             f"{thesis.angle_max_deg:.3g}°; bar: at most a third ({verdict})"))
     say(f"{n} poses, scale {task.scale:.3g}")
     return lines

@@ -2,10 +2,14 @@
 
 The full analysis of a given four-bar against a task (:func:`pipeline.circuits.analyse`): Grashof type,
 link lengths, the global closest pose of every target with its circuit, branch, crank and transmission
-angle, the circuit / branch / order defects (SPEC §6) and the folding margins C1–C3. ``--json`` prints
+angle, the circuit / branch / order defects (SPEC §6), the folding margins C1–C3 and whether the closest
+poses lie on one drivable arc (transmission bound from the task's penalties, default 30°) with either
+ground pivot driven: the better pivot is analysed (or the task's ``driver``), and the other's verdict is
+reported too. ``--json`` prints
 one JSON object (keys: see :meth:`pipeline.circuits.Analysis.to_json`; with ``--simulate`` also
-``simulation``, from :func:`pipeline.verify.verify`). Exit status 0 when there is no defect (and, with
-``--simulate``, the simulation verifies it), 1 otherwise, 2 for bad input.
+``simulation``, from :func:`pipeline.verify.verify`, of the four-bar driven at the chosen pivot). Exit
+status 0 when there is no defect and it is drivable (and, with ``--simulate``, the simulation verifies
+it), 1 otherwise, 2 for bad input.
 """
 
 from __future__ import annotations
@@ -15,8 +19,13 @@ import json
 import os
 from typing import Any
 
-from ..circuits import analyse
+import numpy as np
+
+from ..circuits import analyse, defects
+from ..closest import closest_poses
+from ..drivable import arc_closest, driven, pivot_fits
 from ..errors import InputError
+from ..penalties import default_settings
 from ..task import builtin_task_path, load_fourbar, load_task
 
 
@@ -59,17 +68,59 @@ def run(args: argparse.Namespace) -> int:
     if args.mjcf and not args.simulate:
         raise InputError("--mjcf", "only makes sense with --simulate")
     task = load_task(_task_path(args.task))
-    fb = load_fourbar(args.fourbar)
-    a = analyse(fb, task)
+    given = load_fourbar(args.fourbar)
+    settings = default_settings(task.penalties)
+    mu_min = settings.transmission_bound
+    # the driven pivot: the task's, or the better one (defect-free and drivable at the global closest
+    # poses first, then the better drivable arc)
+    fits = pivot_fits(given, task.poses, task.metric, mu_min, task.ordered)
+    closest = closest_poses(given, task.poses, task.metric)
+    pivot = "A0"
+    if task.driver != "either":
+        pivot = task.driver
+    elif closest.assembled:
+        def key(p: str) -> tuple[bool, bool, float]:
+            f = driven(given, p)
+            d = defects(f, closest_poses(f, task.poses, task.metric), task.ordered)
+            rms = fits[p]["metric_rms"]
+            return (d.any, not fits[p]["drivable"], rms if rms is not None else float("inf"))
+        pivot = min(("A0", "B0"), key=key)
+    fb = driven(given, pivot)
+    a = analyse(fb, task, closest if pivot == "A0" else None, mu_min=mu_min)
     out = a.to_json()
+    drv = out.get("drivable") or {}
+    other = "B0" if pivot == "A0" else "A0"
+    on_arc = arc_closest(fb, task.poses, task.metric, mu_min, task.ordered, driver="A0")
+    if drv:
+        drv["other_pivot"] = fits[other]
+        drv["on_arc"] = _on_arc(task, on_arc) if on_arc is not None else None
+    out["driver"] = {"pivot": pivot, "pinned": task.driver != "either", "other_pivot": other,
+                     "other_pivot_drivable": fits[other]["drivable"],
+                     "note": "the analysis is of the given four-bar with its crank at this pivot"
+                             + (" (dyads swapped: its B0 is A0 here)" if pivot == "B0" else "")}
     if args.simulate:
         out["simulation"] = _simulate(fb, task, a.closest, args.mjcf)
-    ok = not a.defects.any and (not args.simulate or bool(out["simulation"].get("verified")))
+    # drivable: the crank meets the targets on one drivable arc (the poses a run reports)
+    drivable = on_arc is not None
+    ok = (not a.defects.any and drivable
+          and (not args.simulate or bool(out["simulation"].get("verified"))))
     if args.json:
         print(json.dumps(out, indent=1, allow_nan=False))
     else:
         print(summary(out, task.name))
     return 0 if ok else 1
+
+
+def _on_arc(task: Any, ac: Any) -> dict[str, Any]:
+    """The best assignment of the targets on one drivable arc (:func:`pipeline.drivable.arc_closest`):
+    what the driven crank meets, as a run reports it."""
+    from ..synthesis import pose_errors
+
+    e = pose_errors(task.poses, ac.closest).to_json()
+    return {"errors": e, "working_range_deg": ac.drivability.to_json()["working_range_deg"],
+            "transmission_over_range_deg": ac.drivability.to_json()["transmission_over_range_deg"],
+            "crank_angle_deg": np.degrees(ac.closest.crank_angle).tolist(),
+            "at_end": ac.at_end.tolist()}
 
 
 def _f(x: Any, fmt: str = ".4g") -> str:
@@ -107,6 +158,33 @@ def summary(out: dict[str, Any], name: str) -> str:
         + ("" if d["ordered"] else " (unordered task)"),
         "targets by circuit: " + "; ".join(f"{k}: {v}" for k, v in d["targets_by_circuit"].items()),
     ]
+    drv = out.get("drivable") or {}
+    dr = out.get("driver") or {}
+    if drv:
+        bound = drv.get("min_transmission_deg")
+        rule = f"μ within [{_f(bound, '.3g')}°, {_f(180 - bound if bound is not None else None, '.3g')}°]"
+        arc = drv.get("on_arc")
+        lines.append(f"drive: crank at {dr.get('pivot', 'A0')} of the given four-bar; closest poses above "
+                     + ("on one drivable arc" if drv.get("drivable") else f"not on one drivable arc "
+                        f"({drv.get('reason')})") + f" ({rule})")
+        if arc:
+            wr = arc.get("working_range_deg") or [None, None]
+            mu = arc.get("transmission_over_range_deg") or {}
+            e = arc.get("errors") or {}
+            lines.append(f"       driven on its best drivable arc: position RMS {_f(e.get('position_rms'))}, "
+                         f"angle max {_f(e.get('angle_max_deg'), '.3g')}°, "
+                         f"metric RMS {_f(e.get('metric_rms'))}; "
+                         f"working range {_f(wr[0], '.1f')}° to {_f(wr[1], '.1f')}°, transmission "
+                         f"{_f(mu.get('min_deg'), '.1f')}°–{_f(mu.get('max_deg'), '.1f')}° over it")
+        else:
+            lines.append(f"       no drivable arc at all: NOT drivable ({rule})")
+        o = drv.get("other_pivot") or {}
+        if dr.get("other_pivot_drivable"):
+            lines.append(f"       driving {dr.get('other_pivot')} instead: drivable too, metric RMS "
+                         f"{_f(o.get('metric_rms'))} on its best drivable arc "
+                         f"(here {_f(out['rms']['distance'])})")
+        elif dr.get("other_pivot_drivable") is False:
+            lines.append(f"       driving {dr.get('other_pivot')} instead: not drivable ({o.get('reason')})")
     sim = out.get("simulation")
     if sim is not None:
         lines.append(f"simulation: {sim.get('verdict')} (verified {sim.get('verified')}); "

@@ -125,6 +125,24 @@ def _num(x: Any, fmt: str = ".4g") -> str:
     return "—" if x is None else format(x, fmt)
 
 
+def drive_line(drv: dict[str, Any] | None, driver: dict[str, Any] | None) -> str:
+    """One line: the driven pivot, whether the closest poses lie on one drivable arc, its working
+    range and the transmission angle over it."""
+    drv = drv or {}
+    where = (driver or {}).get("position")
+    pivot = (driver or {}).get("pivot", drv.get("driver", "A0"))
+    head = f"  drive       crank at {pivot}" + (f" ({_num(where[0])}, {_num(where[1])})" if where else "")
+    if not drv.get("drivable"):
+        return head + f"; NOT drivable: {drv.get('reason') or 'unknown'}"
+    wr = drv.get("working_range_deg") or [None, None]
+    mu = drv.get("transmission_over_range_deg") or {}
+    other = drv.get("other_pivot") or {}
+    return (head + f"; drivable, working range {_num(wr[0], '.1f')}° to {_num(wr[1], '.1f')}°, "
+            f"transmission {_num(mu.get('min_deg'), '.1f')}°–{_num(mu.get('max_deg'), '.1f')}° over it"
+            + (f"; driving B0 instead: metric RMS {_num(other.get('metric_rms'))} at best"
+               if other.get("drivable") else "; B0 not drivable"))
+
+
 def summary(report: dict[str, Any], run_dir: str) -> list[str]:
     """The few lines ``fourbar run`` prints: errors with units, Grashof type, defects, verdict, files."""
     t = report.get("task") or {}
@@ -139,6 +157,7 @@ def summary(report: dict[str, Any], run_dir: str) -> list[str]:
         f"({units}); angle max {_num(e.get('angle_max_deg'), '.3g')}°; "
         f"metric RMS {_num(e.get('metric_rms'))}",
         f"  linkage     {report.get('grashof')}; defects: {', '.join(found) if found else 'none'}",
+        drive_line(report.get("drivable"), report.get("driver")),
         f"  simulation  {sim.get('verdict', 'not run')}"
         + (f" ({sim.get('steps')} steps, max loop gap {_num(sim.get('max_gap'), '.2g')})" if sim else ""),
     ]

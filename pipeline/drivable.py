@@ -1,0 +1,609 @@
+"""Drivable arcs, the driven pivot, and closest poses assigned on one drivable arc (SPEC §6).
+
+**Driven pivot.** Either ground pivot may carry the crank. :func:`swapped` exchanges the two dyads
+(ground pivots, moving pivots, link lengths): the motion is the same, the input link and its dead
+points are the other one's. Everything here works on a four-bar whose crank is the link at A0; the
+other choice is its :func:`swapped` twin.
+
+**Drivable arc.** With a transmission bound μ_min (radians, ``0 ≤ μ_min < π/2``) the transmission
+angle μ (at B, between coupler and follower) stays within ``[μ_min, π − μ_min]`` exactly where the
+distance ``e = |A − B0|`` of the crank pin from the follower's ground pivot satisfies
+``E_lo ≤ e² ≤ E_hi``, ``E = h² + ρ2² ∓ 2 h ρ2 cos μ_min`` (law of cosines in the triangle A, B, B0).
+With ``e² = g² + ρ1² − 2 g ρ1 cos(φ − γ)`` (γ the angle of A0→B0) that is
+``c_lo ≤ cos(φ − γ) ≤ c_hi``: the whole circle, one interval or two intervals of crank angle, as for
+assembly (:func:`pipeline.fourbar.loops`, which is the case μ_min = 0). On each interval the
+assembly sign σ cannot change (it changes only where μ is 0 or π), so each interval and each σ is one
+*drivable arc* (:class:`Arc`): a connected piece of one circuit, at fixed assembly, without a crank
+dead point, with μ in bounds everywhere on it. Its ends are where ``μ = μ_min`` or ``μ = π − μ_min``
+(or the crank's dead points when μ_min = 0). An arc of the whole circle is closed.
+
+A four-bar is *drivable* for a task when its closest poses lie on one drivable arc and, for an ordered
+task, are met in order along it in one crank direction (:func:`judge`). The *working range* is the
+piece of the arc from the first to the last target (in the direction of motion for an ordered task;
+the shortest piece holding every target otherwise); the transmission angle is reported over it.
+
+**Closest poses on an arc** (:func:`arc_closest`). The closest poses are assigned jointly: for each
+drivable arc (of either driven pivot) the best poses on it (an unordered task: each target's nearest
+pose of the arc; an ordered task: the best assignment in order, by dynamic programming over
+``ARC_SAMPLES`` samples of the arc in either direction, O(n·K)); each pose is refined by Newton's method
+on the crank angle, bounded by the arc's ends; the arc of least total squared distance wins. A target
+whose best pose is an end of the arc is flagged (``at_end``): it moves with that end when the shape
+changes (:func:`end_constraint` gives the equation that bounds it, for the evolution's rows).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numba import njit
+from numpy.typing import ArrayLike
+
+from .closest import ClosestPoses
+from .fourbar import FourBar, configuration, crank_interval_cosines, pins_of_pose, sigma_of
+from .metric import Metric
+from .se2 import Array, to_affine, wrap
+
+#: Samples of an arc (crank angles, ends included) in the coarse search of :func:`arc_closest`.
+ARC_SAMPLES = 256
+#: Newton iterations of the bounded refinement of each target's crank angle.
+REFINE_ITERATIONS = 10
+#: Central-difference step (radians) of the crank-angle derivatives of a pose in the refinement.
+ANGLE_STEP = 1e-5
+#: Smallest difference step (radians): the step follows the Newton step down to this.
+MIN_ANGLE_STEP = 1e-8
+#: A refined crank angle within this (radians) of an end of its arc is at that end.
+END_TOL = 1e-12
+#: Crank-angle slack (radians) when judging whether a configuration lies on an arc (rounding only).
+ARC_TOL = 1e-9
+#: Slack (radians) on the transmission bound when judging given configurations (rounding only).
+MU_TOL = math.radians(1e-6)
+#: Cuts tried on a closed arc for an ordered assignment (the working range cannot wrap past a cut).
+CLOSED_CUTS = 16
+#: Pivot names: the crank is at A0 (``ground[0]``) or at B0 (``ground[1]``).
+PIVOTS = ("A0", "B0")
+
+
+def swapped(fb: FourBar) -> FourBar:
+    """The same linkage driven at its other ground pivot: dyads exchanged (B0 becomes A0)."""
+    return FourBar(ground=fb.ground[::-1].copy(), coupler=fb.coupler[::-1].copy(), crank=fb.follower,
+                   follower=fb.crank)
+
+
+def driven(fb: FourBar, pivot: str) -> FourBar:
+    """``fb`` with its crank at ``pivot`` (``"A0"``: as it is; ``"B0"``: :func:`swapped`)."""
+    return fb if pivot == "A0" else swapped(fb)
+
+
+def crank_labels(fb: FourBar, poses: ArrayLike) -> tuple[Array, Array]:
+    """Crank angle φ (of A0→A) and assembly sign σ of coupler poses ``(n, 3)`` of ``fb`` driven at A0
+    (σ = 0 exactly at a dead point; NaN angles for non-finite poses)."""
+    A, B = pins_of_pose(fb, poses)
+    A0 = complex(*fb.ground[0])
+    return np.angle(A - A0), sigma_of(fb, A, B)
+
+
+# --- arcs ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Arc:
+    """A drivable arc: crank angles ``φ ∈ [lo, hi]`` (unwrapped, ``lo < hi``) at assembly sign
+    ``sigma``; ``closed`` when it is the whole circle (then ``hi = lo + 2π``). ``lo_end``/``hi_end``
+    say which equation bounds each end: ``"min"`` (μ = μ_min), ``"max"`` (μ = π − μ_min), ``"dead"``
+    (a crank dead point, when μ_min = 0), ``""`` on a closed arc."""
+
+    lo: float
+    hi: float
+    sigma: float
+    closed: bool
+    lo_end: str = ""
+    hi_end: str = ""
+
+    def contains(self, phi: ArrayLike, tol: float = ARC_TOL) -> tuple[Array, Array]:
+        """Whether crank angles ``phi (...)`` lie on the arc's interval, and their unwrapped values
+        (``lo ≤ φ' < lo + 2π``)."""
+        u = self.lo + np.mod(np.asarray(phi, dtype=float) - self.lo + tol, 2.0 * np.pi) - tol
+        return (u <= self.hi + tol) if not self.closed else np.isfinite(u), u
+
+    def to_json(self) -> dict[str, Any]:
+        return {"from_deg": math.degrees(self.lo), "to_deg": math.degrees(self.hi), "sigma": self.sigma,
+                "closed": self.closed, "ends": [self.lo_end, self.hi_end]}
+
+
+def _e2_bounds(fb: FourBar, mu_min: float) -> tuple[float, float]:
+    h, r2 = fb.coupler_length, fb.follower
+    c = math.cos(mu_min)
+    return h * h + r2 * r2 - 2.0 * h * r2 * c, h * h + r2 * r2 + 2.0 * h * r2 * c
+
+
+def arcs(fb: FourBar, mu_min: float = 0.0) -> list[Arc]:
+    """The drivable arcs of ``fb`` driven at A0 with transmission bound ``mu_min`` (radians; module
+    doc): up to four (two intervals × two assembly signs); empty if μ never lies within bounds."""
+    if not fb.is_finite() or fb.ground_length <= 0 or fb.coupler_length <= 0:
+        return []
+    gamma, _, _ = crank_interval_cosines(fb)
+    g, r1 = fb.ground_length, fb.crank
+    e_lo, e_hi = _e2_bounds(fb, mu_min)
+    c_lo = (g * g + r1 * r1 - e_hi) / (2.0 * g * r1)  # cos(φ − γ) = c_lo: e² = E_hi, μ = π − μ_min
+    c_hi = (g * g + r1 * r1 - e_lo) / (2.0 * g * r1)  # cos(φ − γ) = c_hi: e² = E_lo, μ = μ_min
+    lo_kind, hi_kind = ("dead", "dead") if mu_min <= 0.0 else ("min", "max")  # at c_hi, at c_lo
+    if c_lo > 1.0 or c_hi < -1.0 or c_lo > c_hi:
+        return []
+    if c_lo <= -1.0 and c_hi >= 1.0:
+        return [Arc(gamma, gamma + 2.0 * math.pi, s, True) for s in (1.0, -1.0)]
+    a_hi = math.pi if c_lo <= -1.0 else math.acos(c_lo)  # |φ − γ| ≤ a_hi
+    a_lo = 0.0 if c_hi >= 1.0 else math.acos(c_hi)  # |φ − γ| ≥ a_lo
+    pieces: list[tuple[float, float, str, str]]
+    if a_hi >= math.pi:  # one interval about γ + π, bounded by μ = μ_min at both ends
+        pieces = [(gamma + a_lo, gamma + 2.0 * math.pi - a_lo, lo_kind, lo_kind)]
+    elif a_lo <= 0.0:  # one interval about γ, bounded by μ = π − μ_min at both ends
+        pieces = [(gamma - a_hi, gamma + a_hi, hi_kind, hi_kind)]
+    else:
+        pieces = [(gamma + a_lo, gamma + a_hi, lo_kind, hi_kind),
+                  (gamma - a_hi, gamma - a_lo, hi_kind, lo_kind)]
+    return [Arc(lo, hi, s, False, ke, kh) for lo, hi, ke, kh in pieces if hi > lo for s in (1.0, -1.0)]
+
+
+def transmission_extremes(fb: FourBar, lo: float, hi: float) -> tuple[float, float]:
+    """Smallest and largest transmission angle (radians) over crank angles ``[lo, hi]`` (unwrapped,
+    ``lo ≤ hi``); μ depends on φ through ``cos(φ − γ)`` only, so the extremes are at the ends or where
+    ``φ − γ`` is a multiple of π."""
+    gamma, _, _ = crank_interval_cosines(fb)
+    g, r1, h, r2 = fb.ground_length, fb.crank, fb.coupler_length, fb.follower
+    k0, k1 = math.ceil((lo - gamma) / math.pi), math.floor((hi - gamma) / math.pi)
+    psi = [lo - gamma, hi - gamma] + [k * math.pi for k in range(k0, min(k1, k0 + 2) + 1)]
+    e2 = g * g + r1 * r1 - 2.0 * g * r1 * np.cos(np.array(psi))
+    mu = np.arccos(np.clip((h * h + r2 * r2 - e2) / (2.0 * h * r2), -1.0, 1.0))
+    return float(np.min(mu)), float(np.max(mu))
+
+
+# --- judging given configurations ------------------------------------------------------------------
+@dataclass(frozen=True)
+class Drivability:
+    """Whether configurations (closest poses) lie on one drivable arc of a four-bar driven at A0.
+
+    ``arc`` the arc (None if not drivable), ``range`` the working range ``(from, to)`` in crank angle
+    (radians, unwrapped; in the direction of motion, ``direction`` +1 counter-clockwise, −1
+    clockwise), ``transmission`` μ's ``(min, max)`` over it (radians), ``reason`` why not (empty if
+    drivable)."""
+
+    drivable: bool
+    mu_min: float
+    arc: Arc | None = None
+    range: tuple[float, float] | None = None
+    direction: int = 0
+    transmission: tuple[float, float] | None = None
+    reason: str = ""
+
+    def to_json(self) -> dict[str, Any]:
+        rng = self.range
+        mu = self.transmission
+        return {
+            "drivable": self.drivable,
+            "min_transmission_deg": math.degrees(self.mu_min),
+            "reason": self.reason,
+            "arc": self.arc.to_json() if self.arc else None,
+            "working_range_deg": [math.degrees(rng[0]), math.degrees(rng[1])] if rng else None,
+            "direction": self.direction,
+            "transmission_over_range_deg": ({"min_deg": math.degrees(mu[0]), "max_deg": math.degrees(mu[1])}
+                                            if mu else None),
+        }
+
+
+def _order_on_open(u: Array) -> int:
+    """+1 if ``u (n,)`` is non-decreasing, −1 if non-increasing, 0 otherwise."""
+    d = np.diff(u)
+    if np.all(d >= -ARC_TOL):
+        return 1
+    if np.all(d <= ARC_TOL):
+        return -1
+    return 0
+
+
+def _working_range(arc: Arc, u: Array, ordered: bool) -> tuple[tuple[float, float], int] | None:
+    """Working range ``((from, to), direction)`` of targets at unwrapped crank angles ``u (n,)`` on
+    ``arc``, or None if an ordered task's targets are not met in order."""
+    if not arc.closed:
+        if ordered:
+            direction = _order_on_open(u) if len(u) > 1 else 1
+            if direction == 0:
+                return None
+            return (float(u[0]), float(u[-1])), direction
+        return (float(np.min(u)), float(np.max(u))), 1
+    two_pi = 2.0 * math.pi
+    if ordered:
+        for direction in (1, -1):
+            steps = np.mod(direction * np.diff(u) + ARC_TOL, two_pi) - ARC_TOL
+            if np.sum(steps) <= two_pi - ARC_TOL or len(u) < 2:
+                return (float(u[0]), float(u[0] + direction * np.sum(steps))), direction
+        return None
+    s = np.sort(np.mod(u - arc.lo, two_pi))
+    gaps = np.diff(np.concatenate([s, [s[0] + two_pi]]))
+    k = int(np.argmax(gaps))  # the working range is the rest of the circle
+    start = s[(k + 1) % len(s)]
+    return (float(arc.lo + start), float(arc.lo + start + two_pi - gaps[k])), 1
+
+
+def judge(fb: FourBar, phi: ArrayLike, sigma: ArrayLike, mu_min: float, ordered: bool) -> Drivability:
+    """Whether configurations ``(phi, sigma) (n,)`` of ``fb`` (driven at A0) lie on one drivable arc
+    with bound ``mu_min`` (radians), in order for an ordered task (module doc)."""
+    phi = np.asarray(phi, dtype=float)
+    sigma = np.asarray(sigma, dtype=float)
+    if len(phi) == 0:
+        return Drivability(False, mu_min, reason="no targets")
+    if not np.all(np.isfinite(phi)):
+        return Drivability(False, mu_min, reason="the four-bar does not assemble at every target")
+    arcs_ = arcs(fb, max(mu_min - MU_TOL, 0.0))
+    if not arcs_:
+        return Drivability(False, mu_min, reason=_no_arc_reason(mu_min))
+    best_reason = "the targets do not lie on one drivable arc (another branch, circuit, or a transmission "\
+                  "angle out of bounds between them)"
+    for arc in arcs_:
+        on_sign = np.all((sigma == arc.sigma) | (sigma == 0))
+        inside, u = arc.contains(phi)
+        if not (on_sign and np.all(inside)):
+            continue
+        wr = _working_range(arc, u, ordered)
+        if wr is None:
+            best_reason = "the targets lie on one drivable arc but not in the task's order"
+            continue
+        (a, b), direction = wr
+        mu = transmission_extremes(fb, min(a, b), max(a, b))
+        return Drivability(True, mu_min, arc, (a, b), direction, mu)
+    return Drivability(False, mu_min, reason=best_reason)
+
+
+def _no_arc_reason(mu_min: float) -> str:
+    if mu_min > 0:
+        return (f"the transmission angle is never within [{math.degrees(mu_min):.4g}°, "
+                f"{180 - math.degrees(mu_min):.4g}°]: no drivable arc")
+    return "the four-bar does not assemble: no drivable arc"
+
+
+# --- closest poses on an arc -----------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ArcPoses:
+    """Closest poses assigned on one drivable arc of ``fourbar`` (driven at A0; ``pivot`` says which
+    pivot of the four-bar given to :func:`arc_closest` that is). ``closest`` as from
+    :func:`pipeline.closest.closest_poses` (``circuit`` is the arc's index in :func:`arcs`),
+    ``at_end (n,)``: −1 at the arc's ``lo`` end, +1 at its ``hi`` end, 0 inside; ``cost`` the sum
+    of squared metric distances."""
+
+    fourbar: FourBar
+    pivot: str
+    arc: Arc
+    closest: ClosestPoses
+    at_end: Array
+    cost: float
+    drivability: Drivability
+
+
+def _poses_at(fb: FourBar, phi: Array, sigma: float, metric: Metric) -> tuple[Array, Array]:
+    cfg = configuration(fb, phi, sigma)
+    return cfg.pose, metric.coords(to_affine(cfg.pose)).reshape(*np.shape(phi), 6)
+
+
+def _working_range_of(arc: Arc, phi: Array, ordered: bool) -> tuple[tuple[float, float], int]:
+    wr = _working_range(arc, arc.contains(phi)[1] if arc.closed else phi, ordered)
+    return wr if wr is not None else ((float(np.min(phi)), float(np.max(phi))), 1)
+
+
+def arc_closest(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, ordered: bool, *,
+                driver: str = "either", samples: int = ARC_SAMPLES) -> ArcPoses | None:
+    """The closest poses of ``fb`` to ``targets (n, 3)`` on one drivable arc (module doc), with the
+    crank at ``driver`` (``"A0"``, ``"B0"`` or ``"either"``: both tried, the better wins). Returns
+    None when no driven pivot has a drivable arc with bound ``mu_min`` (radians)."""
+    q = np.array(targets, dtype=float, order="C").reshape(-1, 3)
+    n = len(q)
+    M, J = metric.mass, metric.polar_moment
+    c = metric.barycenter
+    cbar = complex(c[0], c[1])
+    best: tuple[float, FourBar, str, int, Arc, Array, Array] | None = None
+    phi, f, at_end = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
+    for pivot in (PIVOTS if driver == "either" else (driver,)):
+        fd = driven(fb, pivot)
+        (ax, ay), (bx, by) = fd.ground.tolist()
+        (cx, cy), (dx, dy) = fd.coupler.tolist()
+        for k, arc in enumerate(arcs(fd, mu_min)):
+            cost = _arc_kernel(complex(ax, ay), complex(bx, by), complex(cx, cy), complex(dx, dy), fd.crank,
+                               fd.follower, M, J, cbar, arc.lo, arc.hi, arc.sigma, arc.closed, q, ordered,
+                               samples, CLOSED_CUTS, REFINE_ITERATIONS, ANGLE_STEP, END_TOL, phi, f, at_end)
+            if np.isfinite(cost) and (best is None or cost < best[0]):
+                best = (cost, fd, pivot, k, arc, phi.copy(), at_end.copy())
+    if best is None:
+        return None
+    cost, fd, pivot, k, arc, phi, ends = best
+    pose, Y = _poses_at(fd, phi, arc.sigma, metric)
+    Yq = metric.coords(to_affine(q)).reshape(-1, 6)
+    dist = np.sqrt(np.sum((Yq - Y) ** 2, axis=1))
+    cl = ClosestPoses(pose=pose, crank_angle=wrap(phi), sigma=np.full(n, arc.sigma), circuit=np.full(n, k),
+                      distance=dist)
+    (a, b), direction = _working_range_of(arc, phi, ordered)
+    dv = Drivability(True, mu_min, arc, (a, b), direction, transmission_extremes(fd, min(a, b), max(a, b)))
+    return ArcPoses(fd, pivot, arc, cl, ends, float(np.sum(dist**2)), dv)
+
+
+# --- the kernel ------------------------------------------------------------------------------------
+@njit(cache=True, error_model="numpy")
+def _frame(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, cbar: complex,
+           sigma: float, phi: float) -> tuple[complex, complex]:
+    """The configuration at crank angle ``phi`` and sign ``sigma``: the image of the feature points'
+    barycenter and the rotation ``e^{iθ}`` (complex numbers)."""
+    A = A0 + r1 * complex(math.cos(phi), math.sin(phi))
+    v = B0 - A
+    e2 = v.real * v.real + v.imag * v.imag
+    hh = (b - a).real ** 2 + (b - a).imag ** 2
+    x = 0.5 * (hh - r2 * r2 + e2) / e2  # along v, as a fraction of |v|
+    y = math.sqrt(max(hh / e2 - x * x, 0.0))
+    B = A + v * complex(x, sigma * y)
+    rot = (B - A) * (b - a).conjugate() / hh
+    return A + rot * (cbar - a), rot
+
+
+@njit(cache=True, error_model="numpy")
+def _sq_dist(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
+             cbar: complex, sigma: float, phi: float, cq: complex, rq: complex) -> float:
+    """Squared metric distance ``M |c − c_q|² + J |e^{iθ} − e^{iθ_q}|²`` from the configuration at
+    crank angle ``phi`` and sign ``sigma`` to a target (barycenter image ``cq``, rotation ``rq``)."""
+    c, rot = _frame(A0, B0, a, b, r1, r2, cbar, sigma, phi)
+    dc = c - cq
+    dr = rot - rq
+    return M * (dc.real * dc.real + dc.imag * dc.imag) + J * (dr.real * dr.real + dr.imag * dr.imag)
+
+
+@njit(cache=True, error_model="numpy")
+def _refine_one(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
+                cbar: complex, sigma: float, cq: complex, rq: complex, phi: float, lo: float, hi: float,
+                iterations: int, step: float) -> tuple[float, float]:
+    """Newton's method (central differences) on one target's squared distance along the arc, in
+    ``[lo, hi]``; only improvements are kept. Returns the crank angle and the squared distance."""
+    f = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, phi, cq, rq)
+    h = step
+    for _ in range(iterations):
+        pl, ph = max(phi - h, lo), min(phi + h, hi)
+        if ph <= pl:
+            break
+        mid = 0.5 * (pl + ph)
+        w = ph - pl
+        fl = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, pl, cq, rq)
+        fh = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, ph, cq, rq)
+        fm = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, mid, cq, rq)
+        g = (fh - fl) / w
+        c = 4.0 * (fh - 2.0 * fm + fl) / (w * w)
+        if c > 0.0:
+            d = -g / c
+        else:  # not convex here: a short step downhill
+            d = -math.copysign(0.05, g)
+        d = min(max(d, -0.2), 0.2)
+        trial = min(max(mid + d, lo), hi)
+        ft = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
+        if not ft < f:
+            if abs(d) < 1e-14:
+                break
+            trial = min(max(mid + 0.25 * d, lo), hi)  # one shorter try
+            ft = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
+            if not ft < f:
+                break
+        converged = abs(trial - phi) < 1e-13
+        # the difference step follows the Newton step down (its truncation error, ∝ h², would
+        # otherwise stop the iteration about 1e-11 rad from the minimum)
+        h = max(min(step, abs(trial - phi)), MIN_ANGLE_STEP)
+        phi, f = trial, ft
+        if converged:
+            break
+    return phi, f
+
+
+@njit(cache=True, error_model="numpy")
+def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
+                cbar: complex, lo: float, hi: float, sigma: float, closed: bool, q: Array, ordered: bool,
+                K: int, cuts: int, iterations: int, step: float, end_tol: float, phi_out: Array, f_out: Array,
+                at_end: Array) -> float:
+    """The best poses on one arc (:func:`arc_closest`): fills the crank angles ``phi_out (n,)``
+    (unwrapped, monotone along the arc for an ordered task), squared distances ``f_out (n,)`` and end
+    flags ``at_end (n,)``; returns the total squared distance."""
+    n = q.shape[0]
+    cq = np.empty(n, dtype=np.complex128)
+    rq = np.empty(n, dtype=np.complex128)
+    for j in range(n):
+        rq[j] = complex(math.cos(q[j, 2]), math.sin(q[j, 2]))
+        cq[j] = complex(q[j, 0], q[j, 1]) + rq[j] * cbar
+    span = hi - lo
+    dphi = span / K if closed else span / (K - 1)
+    D2 = np.empty((n, K))
+    for k in range(K):
+        c, rot = _frame(A0, B0, a, b, r1, r2, cbar, sigma, lo + k * dphi)
+        for j in range(n):
+            dc, dr = c - cq[j], rot - rq[j]
+            D2[j, k] = (M * (dc.real * dc.real + dc.imag * dc.imag)
+                        + J * (dr.real * dr.real + dr.imag * dr.imag))
+    d = 1
+    blo = np.full(n, lo if not closed else -np.inf)
+    bhi = np.full(n, hi if not closed else np.inf)
+    for j in range(n):
+        kb = 0
+        for k in range(1, K):
+            if D2[j, k] < D2[j, kb]:
+                kb = k
+        phi_out[j] = lo + kb * dphi
+    in_order = True
+    if ordered and n >= 2:  # are the nearest samples already met in order (one direction)?
+        in_order = False
+        for dd in (1, -1):
+            total_step = 0.0
+            mono = True
+            for j in range(1, n):
+                stepj = dd * (phi_out[j] - phi_out[j - 1])
+                if closed:
+                    stepj = stepj % (2.0 * math.pi)
+                elif stepj < 0.0:
+                    mono = False
+                total_step += stepj
+            if mono and total_step < 2.0 * math.pi - 0.5 * dphi:
+                in_order, d = True, dd
+                if closed:  # unwrapped along the direction of motion
+                    for j in range(1, n):
+                        gap = (dd * (phi_out[j] - phi_out[j - 1])) % (2.0 * math.pi)
+                        phi_out[j] = phi_out[j - 1] + dd * gap
+                break
+    if not in_order:
+        # dynamic programming along the arc from a start sample in a direction: sample indices
+        # non-decreasing along the sequence k = 0 … K−1 of angles start + d·k·dphi
+        cost = np.empty(K)
+        back = np.empty((n, K), dtype=np.int64)
+        best_total = np.inf
+        n_cuts = cuts if closed else 1
+        for ci in range(n_cuts):
+            for d in (1, -1):
+                if closed:
+                    c0 = (ci * K) // n_cuts
+                else:
+                    c0 = 0 if d == 1 else K - 1
+                for k in range(K):
+                    cost[k] = D2[0, (c0 + d * k) % K]
+                for j in range(1, n):
+                    run, arg = np.inf, 0
+                    for k in range(K):
+                        if cost[k] < run:
+                            run, arg = cost[k], k
+                        back[j, k] = arg
+                        cost[k] = run + D2[j, (c0 + d * k) % K]
+                kb = 0
+                for k in range(1, K):
+                    if cost[k] < cost[kb]:
+                        kb = k
+                if cost[kb] < best_total:
+                    best_total = cost[kb]
+                    k = kb
+                    base = lo + c0 * dphi
+                    for j in range(n - 1, -1, -1):
+                        phi_out[j] = base + d * k * dphi
+                        if j > 0:
+                            k = back[j, k]
+        d = 1 if phi_out[n - 1] >= phi_out[0] else -1
+    # the refinement keeps the order: each target between its neighbours (Gauss–Seidel sweeps)
+    total = 0.0
+    for sweep in range(2 if (ordered and n >= 2) else 1):
+        order = range(n) if sweep == 0 else range(n - 1, -1, -1)
+        for j in order:
+            lb, ub = blo[j], bhi[j]
+            if ordered and n >= 2:
+                if j > 0:
+                    if d == 1:
+                        lb = max(lb, phi_out[j - 1])
+                    else:
+                        ub = min(ub, phi_out[j - 1])
+                if j < n - 1:
+                    if d == 1:
+                        ub = min(ub, phi_out[j + 1])
+                    else:
+                        lb = max(lb, phi_out[j + 1])
+            p, fv = _refine_one(A0, B0, a, b, r1, r2, M, J, cbar, sigma, cq[j], rq[j], phi_out[j], lb, ub,
+                                iterations, step)
+            phi_out[j], f_out[j] = p, fv
+    for j in range(n):
+        total += f_out[j]
+        at_end[j] = 0
+        if not closed:
+            if phi_out[j] <= lo + end_tol:
+                at_end[j] = -1
+            elif phi_out[j] >= hi - end_tol:
+                at_end[j] = 1
+    return total
+
+
+# --- the equation that bounds an arc's end -----------------------------------------------------------
+def end_constraint(fb: FourBar, X: ArrayLike, kind: str, mu_min: float) -> tuple[Array, Array]:
+    """The sixth constraint that fixes a configuration at an end of a drivable arc, for affine poses
+    ``X (m, 2, 3)`` of ``fb`` (driven at A0): its gradient with respect to ``X`` ``(m, 2, 3)`` and to
+    the shape parameters ``s`` ``(m, 10)``.
+
+    ``kind`` ``"min"``/``"max"``: ``F6 = |A − B0|² − (h² + ρ2² ∓ 2 h ρ2 cos μ_min)`` (μ = μ_min or
+    π − μ_min); ``"dead"``: ``F6 = (B0 − A) × (B − A)`` (A, B0 and B collinear: a crank dead point,
+    where the first form is stationary along the motion). ``A = X m1``, ``B = X m2`` with
+    ``m_i = [a_i, b_i, 1]``.
+    """
+    X = np.asarray(X, dtype=float)
+    s = fb.params
+    m1 = np.array([s[0], s[1], 1.0])
+    m2 = np.array([s[5], s[6], 1.0])
+    B0 = s[7:9]
+    R = X[:, :, :2]
+    A = X @ m1
+    B = X @ m2
+    m = len(X)
+    dX = np.zeros((m, 2, 3))
+    ds = np.zeros((m, 10))
+    if kind == "dead":
+        u, w = B0 - A, B - A
+        perp = lambda v: np.stack([v[:, 1], -v[:, 0]], axis=1)  # noqa: E731  ∂(v × b)/∂v
+        gA = perp(u - w)
+        gB = np.stack([-u[:, 1], u[:, 0]], axis=1)
+        gB0 = perp(w)
+        dX = gA[:, :, None] * m1[None, None, :] + gB[:, :, None] * m2[None, None, :]
+        ds[:, 0:2] = np.einsum("mk,mkl->ml", gA, R)
+        ds[:, 5:7] = np.einsum("mk,mkl->ml", gB, R)
+        ds[:, 7:9] = gB0
+        return dX, ds
+    sign = -1.0 if kind == "min" else 1.0
+    c = math.cos(mu_min)
+    h, r2 = fb.coupler_length, fb.follower
+    e = A - B0
+    dX = 2.0 * e[:, :, None] * m1[None, None, :]
+    ds[:, 0:2] = 2.0 * np.einsum("mk,mkl->ml", e, R)
+    ds[:, 7:9] = -2.0 * e
+    dE_dh = 2.0 * h + sign * 2.0 * r2 * c
+    dE_dr2 = 2.0 * r2 + sign * 2.0 * h * c
+    dh = np.array([s[0] - s[5], s[1] - s[6]]) / h  # ∂h/∂(a1, b1) = −∂h/∂(a2, b2)
+    ds[:, 0:2] -= dE_dh * dh
+    ds[:, 5:7] += dE_dh * dh
+    ds[:, 9] -= dE_dr2
+    return dX, ds
+
+
+# --- choosing the driven pivot ---------------------------------------------------------------------
+def _margin(dv: Drivability) -> float:
+    """How far the transmission angle stays from the dead points over the working range (radians)."""
+    if dv.transmission is None:
+        return -math.inf
+    lo, hi = dv.transmission
+    return min(lo, math.pi - hi)
+
+
+def drivability_by_pivot(fb: FourBar, poses: ArrayLike, mu_min: float, ordered: bool
+                         ) -> dict[str, Drivability]:
+    """:func:`judge` of configurations given as coupler poses ``(n, 3)`` with each ground pivot of
+    ``fb`` driven (keys ``"A0"``, ``"B0"``: ``ground[0]``, ``ground[1]``)."""
+    out = {}
+    for pivot in PIVOTS:
+        f = driven(fb, pivot)
+        phi, sigma = crank_labels(f, poses)
+        out[pivot] = judge(f, phi, sigma, mu_min, ordered)
+    return out
+
+
+def best_pivot(by_pivot: dict[str, Drivability], driver: str = "either") -> str:
+    """The pivot to drive: a drivable one first, then the larger transmission margin over the
+    working range; ``driver`` ``"A0"``/``"B0"`` pins it. Ties keep A0."""
+    if driver in PIVOTS:
+        return driver
+    return min(PIVOTS, key=lambda p: (not by_pivot[p].drivable, -_margin(by_pivot[p])))
+
+
+def pivot_fits(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, ordered: bool
+               ) -> dict[str, dict[str, Any]]:
+    """For each ground pivot of ``fb`` driven (``"A0"``, ``"B0"``): whether the targets can be met
+    on one drivable arc at all (``drivable``) and, if so, the metric RMS of the best such assignment
+    (``metric_rms``, :func:`arc_closest`) and its working range."""
+    out: dict[str, dict[str, Any]] = {}
+    for pivot in PIVOTS:
+        ac = arc_closest(fb, targets, metric, mu_min, ordered, driver=pivot)
+        if ac is None:
+            out[pivot] = {"pivot": pivot, "drivable": False, "metric_rms": None, "working_range_deg": None,
+                          "reason": _no_arc_reason(mu_min)}
+        else:
+            out[pivot] = {"pivot": pivot, "drivable": True,
+                          "metric_rms": float(np.sqrt(np.mean(ac.closest.distance ** 2))),
+                          "working_range_deg": ac.drivability.to_json()["working_range_deg"], "reason": ""}
+    return out
