@@ -104,6 +104,13 @@ SHRINK = 0.1
 MIN_H = 1e-12
 #: A four-bar larger than this multiple of the task scale has diverged (it runs off to a line).
 MAX_SIZE_FACTOR = 1e3
+#: Residual evaluations of the trust-region polish on a drivable arc (:func:`polish`), and the residual
+#: (in distance scales, per coordinate) that stands for a shape without a drivable arc there.
+POLISH_EVALUATIONS = 200
+POLISH_PENALTY = 10.0
+#: Its relative tolerances (cost, step, gradient): tight, so that an exact fit is polished to
+#: rounding (scipy's default 1e-8 stops exact tasks at about 1e-5 of the size).
+POLISH_TOL = 1e-15
 #: Relative finite-difference step of the derivative check (central differences).
 FD_STEP = 1e-6
 
@@ -503,3 +510,93 @@ def evolve(
 def _nowhere(n: int) -> ClosestPoses:
     nan = np.full(n, np.nan)
     return ClosestPoses(np.full((n, 3), np.nan), nan, nan.copy(), np.full(n, -1), np.full(n, np.inf))
+
+
+# --- the polish on a drivable arc ------------------------------------------------------------------
+def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penalties: PenaltySettings,
+           *, ordered: bool, scale: float | None = None, max_evaluations: int = POLISH_EVALUATIONS
+           ) -> EvolutionResult:
+    """A trust-region least-squares polish of an evolution's end on its drivable arc (drivable mode).
+
+    Near an end of a drivable arc that is about to vanish or merge with another (``cos(φ − γ)`` at its
+    bound close to ±1), the end moves like a square root of the shape change, and the flow's
+    displacement-based allowance ``H`` keeps halving while full steps overshoot: the evolution stops
+    short of the local optimum (figure3-5: metric RMS 0.45 where 0.28 is a few steps away). The polish
+    minimises the same objective ``Σ_j dist²(q_j, p_j)`` with the closest poses ``p_j`` on one drivable
+    arc (:func:`pipeline.drivable.arc_closest`, crank at A0) by scipy's trust-region reflective method
+    (``least_squares(method="trf")``), with the analytic Jacobian of the rows (interior targets:
+    ``−Q_j A_j``, the normal components of eq. (3); targets held at an arc end: ``−J`` of
+    :func:`end_rows`). It is kept only if it lowers the residual; the history gains one record.
+    Skipped (the result returned as it is) outside drivable mode, with other penalty groups on (their
+    rows are not residuals), or when the result is exact already.
+    """
+    from scipy.optimize import least_squares
+
+    q = np.asarray(targets, dtype=float).reshape(-1, 3)
+    fb0, cl0 = result.fourbar, result.closest
+    extra = [g for g in ("crank", "lengths") if penalties.on(g)]
+    if not penalties.drivable or extra or not (cl0.assembled and fb0.is_finite()):
+        return result
+    if scale is None:
+        spread = float(np.max(np.ptp(q[:, :2], axis=0))) if len(q) else 0.0
+        scale = spread if spread > 0 else 1.0
+    dscale = float(np.sqrt(metric.mass) * scale)
+    if result.residual <= RESIDUAL_TOL * dscale:
+        return result
+    mu_min = penalties.transmission_bound
+    L = metric.L
+    Linv_T = np.linalg.inv(L).T
+    Yq = metric.coords(to_affine(q)).reshape(-1, 6)
+    limit = MAX_SIZE_FACTOR * (scale + float(np.max(np.abs(q[:, :2]))))
+    big = np.full(Yq.size, POLISH_PENALTY * dscale)
+    cache: dict[bytes, ArcPoses | None] = {}
+
+    def locate(s: Array) -> ArcPoses | None:
+        key = s.tobytes()
+        if key not in cache:
+            fb = FourBar.from_params(s)
+            cache.clear()
+            cache[key] = (arc_closest(fb, q, metric, mu_min, ordered, driver="A0")
+                          if _valid(fb, limit) else None)
+        return cache[key]
+
+    def fun(s: Array) -> Array:
+        ac = locate(s)
+        if ac is None:
+            return big
+        return (Yq - metric.coords(to_affine(ac.closest.pose)).reshape(-1, 6)).reshape(-1)
+
+    def jac(s: Array) -> Array:
+        ac = locate(s)
+        if ac is None:
+            return np.zeros((Yq.size, 10))
+        fb = FourBar.from_params(s)
+        X = to_affine(ac.closest.pose)
+        A5, _, Q = _rows(fb, X, Yq, L, Linv_T)
+        J = -np.einsum("nik,nkl->nil", Q, A5)  # (n, 6, 10): the normal part of −∂p/∂s
+        held = np.nonzero(ac.at_end)[0]
+        if len(held):
+            kinds = [ac.arc.lo_end if e < 0 else ac.arc.hi_end for e in ac.at_end[held]]
+            A6, _ = end_rows(fb, X[held], kinds, Yq[held], L, Linv_T, mu_min)
+            J[held] = -A6
+        return J.reshape(-1, 10)
+
+    try:
+        ls = least_squares(fun, fb0.params, jac=jac, method="trf", x_scale="jac", max_nfev=max_evaluations,
+                           ftol=POLISH_TOL, xtol=POLISH_TOL, gtol=POLISH_TOL)
+    except (ValueError, np.linalg.LinAlgError):  # a non-finite Jacobian or residual: keep the result
+        return result
+    ac = locate(ls.x)
+    if ac is None or not np.all(np.isfinite(ac.closest.distance)):
+        return result
+    res = _rms(ac.closest.distance)
+    if not res < result.residual:
+        return result
+    rec = IterationRecord(iteration=len(result.history), residual=result.residual, step=1.0, H=0.0,
+                          max_delta=0.0, accepted=True, penalties=("polish",))
+    return EvolutionResult(fourbar=FourBar.from_params(ls.x), closest=ac.closest, status=result.status,
+                           history=result.history + (rec,), residual=res,
+                           message=f"{result.message}; polished on the drivable arc (trust-region "
+                                   f"least squares, {ls.nfev} evaluations): metric RMS "
+                                   f"{result.residual:.6g} → {res:.6g}",
+                           derivative_error=result.derivative_error)

@@ -39,6 +39,11 @@ CANDIDATES = 64
 #: Sampling weight of a candidate dyad ``(e_min / e)^SHARPNESS`` (``e`` its relative circle-fit
 #: error): larger favours the best fits (less exploration).
 SHARPNESS = 1.0
+#: The sharpness of an *exploring* start (:func:`generated_start` with ``explore=True``): every
+#: admissible candidate dyad equally likely. With few targets (five poses) nearly every candidate
+#: fits well and the sharp draw gives nearly the same start every time (figure3-5: 32 starts, two
+#: distinct optima); exploring starts find the drivable optimum there (metric RMS 0.28 against 0.35).
+EXPLORE_SHARPNESS = 0.0
 #: The two dyads of a start: moving pivots and ground pivots at least this fraction of the task
 #: scale apart.
 SEPARATION = 0.1
@@ -155,26 +160,29 @@ def candidate_dyads(poses: ArrayLike, scale: float, rng: np.random.Generator,
     return P[k], C[k], R[k], E[k] / R[k]
 
 
-def _draw(rel: Array, rng: np.random.Generator) -> int:
-    """An index drawn with probability ``∝ (min rel / rel)^SHARPNESS`` (``rel (k,)``, k ≥ 1)."""
-    w = (np.maximum(np.min(rel), np.finfo(float).tiny) / np.maximum(rel, np.finfo(float).tiny)) ** SHARPNESS
+def _draw(rel: Array, rng: np.random.Generator, sharpness: float = SHARPNESS) -> int:
+    """An index drawn with probability ``∝ (min rel / rel)^sharpness`` (``rel (k,)``, k ≥ 1)."""
+    w = (np.maximum(np.min(rel), np.finfo(float).tiny) / np.maximum(rel, np.finfo(float).tiny)) ** sharpness
     return int(rng.choice(len(rel), p=w / np.sum(w)))
 
 
-def generated_start(poses: ArrayLike, scale: float, rng: np.random.Generator) -> FourBar:
+def generated_start(poses: ArrayLike, scale: float, rng: np.random.Generator, explore: bool = False
+                    ) -> FourBar:
     """A random four-bar that assembles near every target (module doc); ``poses (n, 3)``, ``scale``
-    the task's length scale. Two dyads drawn among :func:`candidate_dyads`, good fits more often."""
+    the task's length scale. Two dyads drawn among :func:`candidate_dyads`, good fits more often
+    (every candidate equally often with ``explore``, :data:`EXPLORE_SHARPNESS`)."""
     q = np.asarray(poses, dtype=float)
+    sharpness = EXPLORE_SHARPNESS if explore else SHARPNESS
     for _ in range(MAX_ATTEMPTS):
         P, C, R, rel = candidate_dyads(q, scale, rng)
         if len(P) < 2:
             continue
-        i = _draw(rel, rng)
+        i = _draw(rel, rng, sharpness)
         apart = np.nonzero((np.linalg.norm(P - P[i], axis=1) >= SEPARATION * scale)
                            & (np.linalg.norm(C - C[i], axis=1) >= SEPARATION * scale))[0]
         if len(apart) == 0:
             continue
-        j = apart[_draw(rel[apart], rng)]
+        j = apart[_draw(rel[apart], rng, sharpness)]
         return FourBar(ground=np.array([C[i], C[j]]), coupler=np.array([P[i], P[j]]), crank=R[i],
                        follower=R[j])
     # pathological targets (all images collinear): a plain square-ish four-bar about the targets

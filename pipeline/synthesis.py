@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike
 from .closest import ClosestPoses, closest_poses
 from .drivable import arc_closest, arcs, best_pivot, drivability_by_pivot, driven, swapped
 from .errors import InputError
-from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve
+from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve, polish
 from .executors import Executor, SerialExecutor, WorkerLost
 from .fourbar import FourBar
 from .metric import Metric
@@ -44,6 +44,13 @@ DISTINCT_TOL = 1e-2
 #: from a generated start mostly 0.5–1.3), on generated exact drivable tasks the arc-first ones are as
 #: good and four times cheaper. A multi-start takes the best of both.
 ROWS_FIRST_EVERY = 2
+#: Start indices (mod 4) drawn as exploring starts in drivable mode (module doc of
+#: :mod:`pipeline.starts`): with ROWS_FIRST_EVERY = 2, one of each kind every four starts.
+EXPLORING = (1, 2)
+#: With at most this many targets every start explores: through five or six poses nearly every
+#: candidate dyad fits well, so the sharp draw keeps drawing the same (often defective) exact dyads
+#: (figure3-5: metric RMS 0.30–0.35 with half the starts sharp, 0.280–0.284 with none, seeds 0–2).
+EXPLORE_ALL_POSES = 6
 #: Redraws of a generated start without a drivable arc (drivable mode) before it is used anyway.
 MAX_REDRAWS = 50
 #: Upper bound on the number of starts accepted.
@@ -184,6 +191,7 @@ def _run_start(job: _Job) -> Candidate:
         if first.status != Status.DIVERGED and first.fourbar.is_finite():
             start = first.fourbar
     res = evolve(start, job.targets, job.metric, penalties=job.settings, **kw)
+    res = polish(res, job.targets, job.metric, job.settings, ordered=job.ordered, scale=job.scale)
     if first is not None:  # one history: the rows phase, then the arc phase
         n = len(first.history)
         res = replace(res, history=first.history + tuple(replace(r, iteration=r.iteration + n)
@@ -231,7 +239,10 @@ def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = No
 
     Without ``initial``, ``starts`` generated four-bars; with it, ``initial`` itself and
     ``starts − 1`` perturbations of it (:func:`pipeline.starts.perturbed_start`). With ``mu_min``
-    (radians; drivable mode) a generated start counts only if it has a drivable arc
+    (radians; drivable mode) the starts of index ``k`` with ``k % 4`` in :data:`EXPLORING` are
+    exploring ones (:func:`pipeline.starts.generated_start` with ``explore``), so that with
+    :data:`ROWS_FIRST_EVERY` the four kinds (sharp or exploring, arc or rows first) take turns; a
+    generated start counts only if it has a drivable arc
     (:func:`pipeline.drivable.arcs`, at the task's driver): one without is redrawn from the same seed's
     generator, up to ``MAX_REDRAWS`` times; ``rejected`` (a list) receives the count of redraws.
     """
@@ -242,12 +253,13 @@ def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = No
     for k, ss in enumerate(seeds):
         rng = np.random.default_rng(ss)
         if initial is None:
-            fb = generated_start(task.poses, task.scale, rng)
+            explore = mu_min is not None and (k % 4 in EXPLORING or len(task.poses) <= EXPLORE_ALL_POSES)
+            fb = generated_start(task.poses, task.scale, rng, explore)
             for _ in range(MAX_REDRAWS if mu_min is not None else 0):
                 if any(arcs(driven(fb, p), mu_min or 0.0) for p in pivots):
                     break
                 n_rejected += 1
-                fb = generated_start(task.poses, task.scale, rng)
+                fb = generated_start(task.poses, task.scale, rng, explore)
             out.append((fb, True))
         elif k == 0:
             out.append((initial, False))

@@ -126,7 +126,7 @@ def test_penalty_settings_default_to_the_tasks_and_can_be_turned_off(hsieh) -> N
     rows = synthesize(hsieh, starts=1, seed=0, penalties=PenaltySettings.from_json({}))
     assert not any(r.penalties for r in off.history)
     # the default is drivable mode: no rows, the closest poses assigned on a drivable arc
-    assert not any(r.penalties for r in on.history) and on.feasible
+    assert not any(p != "polish" for r in on.history for p in r.penalties) and on.feasible
     phi, sigma = crank_labels(on.fourbar, on.closest.pose)
     assert judge(on.fourbar, phi, sigma, np.radians(30.0), hsieh.ordered).drivable
     # the thesis-like optimum is close to folding: the folding penalty is active on the way
