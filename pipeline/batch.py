@@ -10,7 +10,8 @@ Nothing is lost: a task whose input is bad, whose run raises, or whose worker pr
 than the executor retries is a row of the summary with its status (``bad input``, ``error``, ``lost``)
 and the reason, and the other tasks go on. An interrupted batch (Ctrl-C) still writes its summary: the
 tasks not finished are ``interrupted``. The summary is written as CSV (``batch-<time>.csv`` in the
-output folder) and returned as :class:`BatchRow` rows.
+output folder) and as ``index.html`` there (each task's row linked to its ``report.html``), and
+returned as :class:`BatchRow` rows.
 
 The task files are read and validated here, before anything is dispatched, and the workers get the
 tasks themselves. On a remote Dask cluster (a scheduler address) the workers may not see this
@@ -34,6 +35,7 @@ from typing import Any
 
 from .errors import InputError
 from .executors import DaskExecutor, Executor, Outcome, SerialExecutor, WorkerLost, get_executor
+from .html import INDEX_FILE, write_index
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -87,12 +89,13 @@ COLUMNS = tuple(f.name for f in fields(BatchRow))
 
 @dataclass(frozen=True)
 class BatchResult:
-    """Every task's row (in the order given), the CSV written, and the batch's exit status: 0 if every
-    task was verified, 1 otherwise."""
+    """Every task's row (in the order given), the CSV and the ``index.html`` written, and the batch's
+    exit status: 0 if every task was verified, 1 otherwise."""
 
     rows: list[BatchRow]
     csv_path: str
     seconds: float
+    index_path: str = ""
 
     @property
     def exit_code(self) -> int:
@@ -105,7 +108,7 @@ class BatchResult:
 
     def to_json(self) -> dict[str, Any]:
         return {"exit_code": self.exit_code, "interrupted": self.interrupted, "csv": self.csv_path,
-                "seconds": self.seconds, "rows": [asdict(r) for r in self.rows]}
+                "index": self.index_path, "seconds": self.seconds, "rows": [asdict(r) for r in self.rows]}
 
 
 @dataclass(frozen=True)
@@ -254,7 +257,10 @@ def run_batch(tasks: Sequence[str], *, out: str = "runs", starts: int | None = N
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     csv_path = _unique(os.path.join(out, f"batch-{stamp}.csv"))
     write_csv(csv_path, rows)
-    return BatchResult(rows=rows, csv_path=csv_path, seconds=round(time.perf_counter() - t0, 3))
+    index_path = write_index(os.path.join(out, INDEX_FILE), [asdict(r) for r in rows],
+                             title=f"fourbar batch {stamp}")
+    return BatchResult(rows=rows, csv_path=csv_path, seconds=round(time.perf_counter() - t0, 3),
+                       index_path=index_path)
 
 
 def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, seed: int, penalties: bool,

@@ -76,6 +76,7 @@ FILES = {
     "figure_residual": "residual.png",
     "figure_coupler_curve": "coupler_curve.png",
     "animation": "motion.gif",
+    "html": "report.html",
     "log": "run.log",
 }
 
@@ -317,9 +318,16 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         "published": published,
         "timings": timings,
         "files": {role: name for role, name in FILES.items()
-                  if role in ("report", "log") or os.path.exists(path(role))},
+                  if role in ("report", "log", "html") or os.path.exists(path(role))},
     }
     report = assemble(parts)
+    # 6. the interactive page (it embeds the report; its own time is added to the report after)
+    t = time.perf_counter()
+    from .html import write_page
+
+    write_page(path("html"), report, task, fb, getattr(verification, "trajectory", None))
+    report["timings"]["html"] = time.perf_counter() - t
+    log(f"wrote {FILES['html']} in {report['timings']['html']:.2f} s")
     write_json(path("report"), report)
     return report
 

@@ -48,6 +48,7 @@ LAYERS: dict[str, int] = {
     "report": 8,
     "plots": 8,
     "animation": 8,
+    "html": 8,
     # orchestration
     "runner": 9,
     "batch": 9,

@@ -93,7 +93,8 @@ def run(args: argparse.Namespace) -> int:
     elif not args.quiet:
         print("\n".join(table(result.rows)))
         ok = sum(r.verified for r in result.rows)
-        print(f"{ok}/{len(result.rows)} verified in {result.seconds:.1f} s; summary {result.csv_path}")
+        print(f"{ok}/{len(result.rows)} verified in {result.seconds:.1f} s; summary {result.csv_path}, "
+              f"{result.index_path}")
     if result.interrupted:
         print("fourbar batch: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT

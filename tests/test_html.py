@@ -1,0 +1,502 @@
+"""``report.html``: the page's geometry against the four-bar's motion, the page itself in a real headless
+browser (Chromium driven by Playwright), ``fourbar view`` and the batch's ``index.html``.
+
+Two real runs (module fixture, few starts): the built-in ``hsieh2017-9`` (a non-Grashof linkage: one
+circuit, the crank rocks between two dead points, both assembly signs) and ``figure3-5`` (a
+crank-rocker with a circuit defect: two circuits, one per sign, targets on both). In the browser the
+page is loaded from file:// and must make no request but its own, log no console error, put the coupler
+exactly at each target's closest pose (DOM coordinates against ``report.json``, within
+:data:`POSE_TOL` of the linkage's size) both by a click on the target's row and by the crank-angle
+slider, advance its frame when played, and draw something.
+
+The browser tests skip only where no Chromium (or no Playwright) can be found, and saying so; with
+the environment variable ``CI`` set they fail instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fourbars import TYPES, random_fourbar
+
+from pipeline.batch import run_batch
+from pipeline.cli import main
+from pipeline.executors import SerialExecutor
+from pipeline.fourbar import FourBar, configuration, loops, pins_of_pose
+from pipeline.html import (
+    MAX_PAGE_BYTES,
+    PAGE_FILE,
+    crank_state,
+    driven,
+    page_data,
+    render,
+    slider_range,
+    unwrap_into,
+    working_range,
+    write_index,
+    write_page,
+)
+from pipeline.plots import outline
+from pipeline.runner import RunOutcome, execute
+from pipeline.se2 import apply, wrap
+from pipeline.task import builtin_task_path, load_fourbar, load_task
+
+#: The page must place the coupler within this fraction of the linkage's size of the closest pose.
+POSE_TOL = 1e-6
+#: Geometry computed here and by the page module agree to rounding (fraction of the size).
+ROUND_TOL = 1e-9
+#: Starts of the module's runs (a page needs a result, not the best one).
+STARTS = 4
+TASKS = ("hsieh2017-9", "figure3-5")
+#: Chromium's switches for a headless run without any network of its own.
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+#: A screenshot is not blank when it has at least this many distinct colours.
+MIN_COLOURS = 50
+
+
+# --- fixtures ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, RunOutcome]:
+    out = tmp_path_factory.mktemp("runs")
+    return {name: execute(builtin_task_path(name), out=out, starts=STARTS, seed=0, executor=SerialExecutor())
+            for name in TASKS}
+
+
+def _report(run: RunOutcome) -> dict[str, Any]:
+    return json.loads((Path(run.run_dir) / "report.json").read_text(encoding="utf-8"))
+
+
+def _embedded(text: str) -> dict[str, Any]:
+    m = re.search(r'<script type="application/json" id="fourbar-data">(.*?)</script>', text, re.S)
+    assert m, "the data block is missing"
+    return json.loads(m.group(1))
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """A headless Chromium context (fresh profile); skips (fails under CI) where there is none."""
+    exe = _chromium()
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        exe, sync_playwright = None, None
+    if exe is None or sync_playwright is None:
+        why = "no Chromium on PATH" if exe is None else "Playwright is not installed"
+        if os.environ.get("CI"):
+            pytest.fail(f"the browser tests need Chromium and Playwright under CI: {why}")
+        pytest.skip(f"no headless browser here ({why}; apt-get install chromium, pip install playwright)")
+    profile = tempfile.mkdtemp(prefix="fourbar-chromium-")
+    try:
+        with sync_playwright() as p:
+            ctx = p.chromium.launch_persistent_context(profile, executable_path=exe, headless=True,
+                                                       args=CHROMIUM_ARGS,
+                                                       viewport={"width": 1280, "height": 1000})
+            try:
+                yield ctx
+            finally:
+                ctx.close()
+    finally:
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+class Opened:
+    """A page loaded from file://, with every console error, page error and request it made."""
+
+    def __init__(self, ctx: Any, path: str | Path) -> None:
+        self.url = Path(path).resolve().as_uri()
+        self.errors: list[str] = []
+        self.requests: list[str] = []
+        self.page = ctx.new_page()
+        self.page.on("console", lambda m: self.errors.append(m.text) if m.type == "error" else None)
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        self.page.on("request", lambda r: self.requests.append(r.url))
+        self.page.goto(self.url)
+        self.page.wait_for_load_state("load")
+
+    def points(self, selector: str) -> np.ndarray:
+        text = self.page.get_attribute(selector, "points")
+        assert text, f"{selector} has no points"
+        return np.array([[float(v) for v in p.split(",")] for p in text.split()])
+
+    def set_crank(self, deg: float, sign: float) -> None:
+        self.page.click("#sign-minus" if sign < 0 else "#sign-plus")
+        self.page.evaluate("([v]) => { const s = document.getElementById('crank'); s.value = String(v); "
+                           "s.dispatchEvent(new Event('input', {bubbles: true})); }", [deg])
+
+    def close(self) -> None:
+        self.page.close()
+
+
+@pytest.fixture
+def opened(browser: Any) -> Iterator[Any]:
+    pages: list[Opened] = []
+
+    def open_(path: str | Path) -> Opened:
+        pages.append(Opened(browser, path))
+        return pages[-1]
+
+    yield open_
+    for p in pages:
+        p.close()
+
+
+def _coupler_of(fb: FourBar, pose: Any) -> np.ndarray:
+    """The coupler triangle the page draws: moving pivot a, moving pivot b, coupler origin ``(3, 2)``."""
+    a, b = pins_of_pose(fb, np.asarray(pose, dtype=float))
+    return np.array([[a.real, a.imag], [b.real, b.imag], list(np.asarray(pose)[:2])])
+
+
+# --- geometry (no browser) --------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", TYPES, ids=str)
+def test_crank_state_inverts_the_motion_at_either_pivot(kind):
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        fb = random_fourbar(rng, kind)
+        for lp in loops(fb):
+            phi, sig = lp.crank(rng.uniform(0, 1, 40))
+            cfg = configuration(fb, phi, sig)
+            poses = cfg.pose[cfg.valid]
+            ang, sign = crank_state(fb, poses)
+            np.testing.assert_allclose(np.cos(ang - phi[cfg.valid]), 1.0, atol=1e-12)
+            assert np.all(sign[np.abs(sig[cfg.valid]) > 0] == sig[cfg.valid])
+            # driven at B0: the same poses from the other dyad's angle and sign
+            dfb = driven(fb, "B0")
+            psi, s2 = crank_state(dfb, poses)
+            again = configuration(dfb, psi, s2).pose
+            scale = fb.size
+            np.testing.assert_allclose(again[:, :2], poses[:, :2], atol=1e-7 * scale)
+            np.testing.assert_allclose(wrap(again[:, 2] - poses[:, 2]), 0.0, atol=1e-7)
+            # B0's crank angle is the angle of B0 → b, measured directly
+            b = apply(poses, fb.coupler[1])
+            direct = np.arctan2(b[:, 1] - fb.ground[1, 1], b[:, 0] - fb.ground[1, 0])
+            np.testing.assert_allclose(wrap(psi - direct), 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", TYPES, ids=str)
+def test_slider_range_holds_every_assembling_angle_and_marks_them(kind):
+    rng = np.random.default_rng(5)
+    for _ in range(6):
+        fb = random_fourbar(rng, kind)
+        lo, hi, assembles = slider_range(fb, None)
+        assert 0 < hi - lo <= 2 * math.pi + 1e-12
+        phi = np.linspace(-math.pi, math.pi, 7201)
+        ok = configuration(fb, phi, 1.0).valid
+        u = unwrap_into(phi, lo)
+        assert np.all((u[ok] >= lo - 1e-9) & (u[ok] <= hi + 1e-9)), "an assembling angle is off the slider"
+        inside = np.zeros(len(u), dtype=bool)
+        for a, b in assembles:
+            assert lo - 1e-9 <= a < b <= hi + 1e-9
+            inside |= (u >= a) & (u <= b)
+        edge = np.min(np.abs(u[:, None] - np.array(assembles).reshape(1, -1)), axis=1) < 1e-6
+        assert np.array_equal(inside[~edge], ok[~edge]), "the marked intervals are not where it assembles"
+
+
+def test_working_range_is_the_drivable_key_or_the_span_of_the_closest_poses():
+    rng = np.random.default_rng(11)
+    fb = random_fourbar(rng, TYPES[0])  # a crank-rocker: the crank turns fully
+    assert loops(fb)[0].kind == "full"
+    deg = np.array([170.0, -170.0, 175.0, -178.0])
+    angles, circuits = np.radians(deg), np.zeros(4, dtype=int)
+    a, b, src = working_range({}, fb, angles, circuits)
+    assert src == "closest poses"
+    assert math.isclose(b - a, math.radians(20.0)) and math.isclose(math.degrees(wrap(a)), 170.0)
+    for key in ({"drivable": None}, {"drivable": {}}, {"drivable": {"working_range_deg": None}}):
+        assert working_range(key, fb, angles, circuits)[2] == "closest poses"
+    a, b, src = working_range({"drivable": {"working_range_deg": [250.0, 10.0]}}, fb, angles, circuits)
+    assert src == "drivable" and math.isclose(a, math.radians(250.0)) and math.isclose(b, math.radians(10.0))
+    # a rocking crank: the span inside the crank interval, whatever the wrapping of the angles
+    nf = random_fourbar(rng, TYPES[-1])
+    lp = loops(nf)[0]
+    inside = lp.start + np.array([-0.9, 0.2, 0.5]) * lp.half
+    a, b, _ = working_range({}, nf, wrap(inside), np.zeros(3, dtype=int))
+    assert math.isclose(b - a, 1.4 * lp.half, rel_tol=1e-12)
+
+
+def test_page_data_tolerates_a_run_without_a_linkage(runs):
+    task = load_task(Path(runs["hsieh2017-9"].run_dir) / "task.json")
+    report = {**_report(runs["hsieh2017-9"]), "closest": None, "simulation": None, "status": "failed"}
+    view = page_data(report, task, None)
+    assert view["fourbar"] is None and view["closest"] == [] and view["frames"] is None
+    text = render(report, view)
+    assert "failed" in text and _embedded(text)["view"]["fourbar"] is None
+
+
+# --- the page of a real run (no browser) -------------------------------------------------------------
+@pytest.mark.parametrize("name", TASKS)
+def test_every_run_has_a_small_self_contained_page(runs, name):
+    run = runs[name]
+    report = _report(run)
+    page = Path(run.run_dir) / PAGE_FILE
+    assert report["files"]["html"] == PAGE_FILE and page.is_file()
+    assert report["timings"]["html"] > 0
+    assert page.stat().st_size <= MAX_PAGE_BYTES
+    text = page.read_text(encoding="utf-8")
+    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", text), "a link to the network"
+    assert "<link" not in text and "@import" not in text and "url(" not in text
+    data = _embedded(text)
+    timings = dict(report["timings"])
+    timings.pop("html")
+    assert data["report"] == {**report, "timings": timings}, "the page embeds the run's report"
+    # the closest poses the page jumps to are the report's, exactly
+    assert [c["pose"] for c in data["view"]["closest"]] == [c["pose"] for c in report["closest"]]
+
+
+def test_the_embedded_json_cannot_end_its_script(runs, tmp_path):
+    run = runs["hsieh2017-9"]
+    task = load_task(Path(run.run_dir) / "task.json")
+    fb = load_fourbar(Path(run.run_dir) / "fourbar.json")
+    evil = "</script><script>alert(1)</script> & <!--"
+    report = {**_report(run), "task": {**_report(run)["task"], "name": evil}, "reasons": [evil]}
+    path = tmp_path / PAGE_FILE
+    write_page(path, report, task, fb)
+    text = path.read_text(encoding="utf-8")
+    assert text.count("</script>") == 2, "only the two script elements end a script"
+    assert _embedded(text)["report"]["task"]["name"] == evil
+
+
+def test_published_linkage_is_drawn_beside_ours(runs):
+    text = (Path(runs["hsieh2017-9"].run_dir) / PAGE_FILE).read_text(encoding="utf-8")
+    assert 'id="pub-scene"' in text and 'id="pub-coupler"' in text
+    view = _embedded(text)["view"]
+    task = load_task(Path(runs["hsieh2017-9"].run_dir) / "task.json")
+    assert view["published"]["fourbar"] == task.published_solution.to_json()
+    assert len(view["published"]["closest"]) == len(task.poses)
+
+
+def test_the_page_marks_the_driven_pivot_and_the_working_range(runs, tmp_path):
+    run = runs["hsieh2017-9"]
+    task = load_task(Path(run.run_dir) / "task.json")
+    fb = load_fourbar(Path(run.run_dir) / "fourbar.json")
+    report = _report(run)
+    text = (Path(run.run_dir) / PAGE_FILE).read_text(encoding="utf-8")
+    assert re.search(r'class="pivot driven" id="pivot-A0"', text) and 'id="working-range"' in text
+    report_b0 = {**report, "driver": {"pivot": "B0"}, "drivable": {"working_range_deg": [100.0, 160.0]}}
+    view = page_data(report_b0, task, fb)
+    assert view["pivot"] == "B0" and view["working"]["source"] == "drivable"
+    text = render(report_b0, view)
+    assert re.search(r'class="pivot driven" id="pivot-B0"', text)
+    d = re.search(r'id="working-range" class="working" d="M([^"]+)"', text).group(1)
+    nums = [float(v) for v in re.findall(r"-?[\d.]+(?:e-?\d+)?", d)]
+    B0 = fb.ground[1]
+    np.testing.assert_allclose(nums[:2], B0, atol=1e-8 * fb.size)  # the sector is centred on B0 ...
+    start, end = np.array(nums[2:4]), np.array(nums[-2:])  # ... from 100° to 160° of B0's link
+    for p, ang in ((start, 100.0), (end, 160.0)):
+        np.testing.assert_allclose(p, B0 + fb.follower * np.array([math.cos(math.radians(ang)),
+                                                                   math.sin(math.radians(ang))]),
+                                   atol=1e-8 * fb.size)
+
+
+# --- in the browser ---------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", TASKS)
+def test_page_loads_offline_without_errors_and_draws(runs, opened, name, tmp_path):
+    page = Path(runs[name].run_dir) / PAGE_FILE
+    o = opened(page)
+    assert o.errors == []
+    assert o.requests == [o.url], "the page must fetch nothing but itself"
+    shot = tmp_path / "shot.png"
+    o.page.screenshot(path=str(shot), full_page=True)
+    from PIL import Image
+
+    img = np.asarray(Image.open(shot).convert("RGB")).astype(np.int64)
+    colours = len(np.unique((img[..., 0] << 16) | (img[..., 1] << 8) | img[..., 2]))
+    assert colours >= MIN_COLOURS, f"the screenshot looks blank ({colours} colours)"
+    assert o.page.get_attribute("#scene .linkage", "visibility") == "visible"
+    assert o.page.inner_text("#status") == _report(runs[name])["status"]
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_clicking_a_row_puts_the_coupler_at_the_closest_pose(runs, opened, name):
+    report = _report(runs[name])
+    fb = FourBar.from_json(report["fourbar"])
+    task = load_task(Path(runs[name].run_dir) / "task.json")
+    o = opened(Path(runs[name].run_dir) / PAGE_FILE)
+    shape = outline(task)
+    for j, c in enumerate(report["closest"]):
+        o.page.click(f'#targets tbody tr[data-target="{j}"]')
+        assert "selected" in (o.page.get_attribute(f'#targets tbody tr[data-target="{j}"]', "class") or "")
+        np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb, c["pose"]), rtol=0,
+                                   atol=POSE_TOL * fb.size)
+        np.testing.assert_allclose(o.points("#body"), apply(np.asarray(c["pose"]), shape), rtol=0,
+                                   atol=POSE_TOL * fb.size)
+        crank = [float(o.page.get_attribute("#link-a", k)) for k in ("x2", "y2")]
+        np.testing.assert_allclose(crank, _coupler_of(fb, c["pose"])[0], rtol=0, atol=POSE_TOL * fb.size)
+    assert o.errors == []
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_the_slider_puts_the_coupler_at_each_closest_pose(runs, opened, name):
+    """The crank angle and assembly sign of ``report.json`` put on the slider give the closest pose
+    (the page computes it analytically; no simulated frame is used)."""
+    report = _report(runs[name])
+    fb = FourBar.from_json(report["fourbar"])
+    o = opened(Path(runs[name].run_dir) / PAGE_FILE)
+    lo = float(o.page.get_attribute("#crank", "min"))
+    worst = 0.0
+    for c in report["closest"]:
+        deg = lo + (c["crank_angle_deg"] - lo) % 360.0
+        o.set_crank(deg, c["sigma"])
+        err = np.max(np.abs(o.points("#coupler") - _coupler_of(fb, c["pose"])))
+        worst = max(worst, err)
+    assert worst <= POSE_TOL * fb.size, f"slider pose off by {worst:.3g}"
+    # the other assembly sign at the same angle is another pose (the test can fail)
+    c = report["closest"][0]
+    o.set_crank(lo + (c["crank_angle_deg"] - lo) % 360.0, -c["sigma"])
+    assert np.max(np.abs(o.points("#coupler") - _coupler_of(fb, c["pose"]))) > 100 * POSE_TOL * fb.size
+    assert o.errors == []
+
+
+def test_a_page_driven_at_b0_places_the_closest_poses_too(runs, opened, tmp_path):
+    run = runs["figure3-5"]
+    task = load_task(Path(run.run_dir) / "task.json")
+    fb = load_fourbar(Path(run.run_dir) / "fourbar.json")
+    report = {**_report(run), "driver": {"pivot": "B0"}}
+    path = tmp_path / PAGE_FILE
+    write_page(path, report, task, fb)  # no trajectory: the analytic motion plays
+    o = opened(path)
+    lo = float(o.page.get_attribute("#crank", "min"))
+    A0, B0 = (complex(*p) for p in fb.ground)
+    for j, c in enumerate(report["closest"]):
+        a, b = pins_of_pose(fb, np.asarray(c["pose"]))
+        psi = math.degrees(np.angle(b - B0))  # B0's crank angle and the sign of A about B → A0
+        sign = 1.0 if np.imag(np.conj(A0 - b) * (a - b)) >= 0 else -1.0
+        o.set_crank(lo + (psi - lo) % 360.0, sign)
+        np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb, c["pose"]), rtol=0,
+                                   atol=POSE_TOL * fb.size)
+        o.page.click(f'#targets tbody tr[data-target="{j}"]')
+        np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb, c["pose"]), rtol=0,
+                                   atol=POSE_TOL * fb.size)
+    assert "B0" in o.page.inner_text("#crank-readout")
+    assert o.errors == [] and o.requests == [o.url]
+
+
+@pytest.mark.parametrize("name", TASKS)
+def test_play_advances_the_frame_and_pause_stops_it(runs, opened, name):
+    o = opened(Path(runs[name].run_dir) / PAGE_FILE)
+    first = o.points("#coupler")
+    o.page.click("#play")
+    o.page.wait_for_function("Number(document.getElementById('scene').getAttribute('data-frame')) > 2")
+    o.page.click("#play")  # pause
+    k = int(o.page.get_attribute("#scene", "data-frame"))
+    moved = o.points("#coupler")
+    assert np.max(np.abs(moved - first)) > 0, "playing did not move the linkage"
+    o.page.wait_for_timeout(300)
+    assert int(o.page.get_attribute("#scene", "data-frame")) == k, "pause did not stop"
+    # the frame shown is the simulated pose of that frame
+    view = _embedded((Path(runs[name].run_dir) / PAGE_FILE).read_text(encoding="utf-8"))["view"]
+    fb = FourBar.from_json(view["fourbar"])
+    assert view["frames"]["source"] == "MuJoCo"
+    np.testing.assert_allclose(moved, _coupler_of(fb, view["frames"]["pose"][k]), rtol=0,
+                               atol=1e-12 * fb.size)
+    assert o.errors == []
+
+
+def test_hovering_a_target_highlights_its_row(runs, opened):
+    o = opened(Path(runs["hsieh2017-9"].run_dir) / PAGE_FILE)
+    o.page.hover('#scene polygon.target[data-target="4"]')
+    assert "hover" in (o.page.get_attribute('#targets tbody tr[data-target="4"]', "class") or "")
+    assert "hover" not in (o.page.get_attribute('#targets tbody tr[data-target="3"]', "class") or "")
+    o.page.click('#scene polygon.target[data-target="4"]')
+    assert "selected" in (o.page.get_attribute('#targets tbody tr[data-target="4"]', "class") or "")
+
+
+def test_a_page_without_a_linkage_has_no_error(runs, opened, tmp_path):
+    task = load_task(Path(runs["hsieh2017-9"].run_dir) / "task.json")
+    report = {**_report(runs["hsieh2017-9"]), "closest": None, "simulation": None, "status": "failed",
+              "reasons": ["the synthesized four-bar does not assemble"]}
+    path = tmp_path / PAGE_FILE
+    write_page(path, report, task, None)
+    o = opened(path)
+    assert o.errors == [] and o.requests == [o.url]
+    assert o.page.is_disabled("#play") and o.page.is_disabled("#crank")
+
+
+# --- fourbar view, batch index -----------------------------------------------------------------------
+def _cli(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_view_prints_or_opens_the_page(runs, monkeypatch):
+    run_dir = Path(runs["hsieh2017-9"].run_dir)
+    page = (run_dir / PAGE_FILE).resolve()
+    for arg in (run_dir, run_dir / "report.json", page):
+        assert _cli(["view", str(arg), "--no-open"]) == (0, f"{page}\n", "")
+    opened_urls: list[str] = []
+    monkeypatch.setattr("webbrowser.open", lambda url: opened_urls.append(url) or True)
+    assert _cli(["view", str(run_dir)]) == (0, "", "")
+    assert opened_urls == [page.as_uri()]
+
+
+def test_view_bad_paths_exit_2_with_one_line(tmp_path):
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "report.json").write_text("{}")
+    (tmp_path / "notes.txt").write_text("x")
+    for arg, field in ((tmp_path / "missing", "does not exist"), (tmp_path / "old", "has no report.html"),
+                       (tmp_path / "old" / "report.json", "has no report.html"),
+                       (tmp_path / "notes.txt", "neither a run directory")):
+        code, out, err = _cli(["view", str(arg), "--no-open"])
+        assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and field in err, err
+
+
+def _fake_execute(task, *, out, starts, seed, penalties, executor, progress):
+    """A fast stand-in for the runner that writes a run directory with a page."""
+    t = task if not isinstance(task, str) else load_task(task)
+    run_dir = Path(out) / f"run-{t.name}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / PAGE_FILE).write_text("<!DOCTYPE html><title>x</title>")
+    report = {"task": {"name": t.name}, "status": "defect", "exit_code": 1, "reasons": ["branch defect"],
+              "errors": {"position_rms": 0.5, "position_max": 1.0, "angle_max_deg": 2.0, "metric_rms": 0.4},
+              "defects": {"circuit": False, "branch": True, "order": False}, "grashof": "crank-rocker",
+              "simulation": {"verdict": "defect"}}
+    return RunOutcome(run_dir=str(run_dir), report=report, exit_code=1)
+
+
+def test_batch_writes_an_index_linking_every_run(tmp_path):
+    tasks = []
+    for k, name in enumerate(("one", "two")):
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps({"name": name, "poses": [[0, 0, 0], [1, k, 0.2], [2, 1, 0.4]]}))
+        tasks.append(str(p))
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    out = tmp_path / "out"
+    result = run_batch([*tasks, str(bad)], out=str(out), executor=SerialExecutor(), execute=_fake_execute)
+    index = Path(result.index_path)
+    assert index == out / "index.html" and result.to_json()["index"] == str(index)
+    text = index.read_text(encoding="utf-8")
+    links = re.findall(r'<a href="([^"]+)">([^<]+)</a>', text)
+    assert sorted(name for _, name in links) == ["one", "two"]
+    for href, _ in links:
+        assert not os.path.isabs(href) and (out / href).is_file()
+    assert text.count("<tr>") == 1 + 3, "a header and one row per task, the bad one included"
+    assert "bad input" in text and "branch defect" in text
+
+
+def test_write_index_escapes_and_skips_missing_pages(tmp_path):
+    path = write_index(tmp_path / "index.html", [{"name": "<b>x</b>", "status": "error", "run_dir": "",
+                                                  "reason": "a & b"}])
+    text = Path(path).read_text(encoding="utf-8")
+    assert "&lt;b&gt;x&lt;/b&gt;" in text and "a &amp; b" in text and "<a href" not in text
