@@ -271,7 +271,8 @@ def test_the_embedded_json_cannot_end_its_script(runs, tmp_path):
     path = tmp_path / PAGE_FILE
     write_page(path, report, task, fb)
     text = path.read_text(encoding="utf-8")
-    assert text.count("</script>") == 2, "only the two script elements end a script"
+    assert text.lower().count("</script") == 2, "only the two script elements end a script"
+    assert "<!--" not in text
     assert _embedded(text)["report"]["task"]["name"] == evil
 
 
@@ -305,6 +306,13 @@ def test_the_page_marks_the_driven_pivot_and_the_working_range(runs, tmp_path):
         np.testing.assert_allclose(p, B0 + fb.follower * np.array([math.cos(math.radians(ang)),
                                                                    math.sin(math.radians(ang))]),
                                    atol=1e-8 * fb.size)
+    # the arc runs the way of the motion: 60° counter-clockwise (small arc, positive sweep); from 250°
+    # back to 10° it is 240° clockwise (large arc, negative sweep)
+    for rng_deg, flags in (([100.0, 160.0], "0 1"), ([250.0, 10.0], "1 0")):
+        rep = {**report_b0, "drivable": {"working_range_deg": rng_deg}}
+        page = render(rep, page_data(rep, task, fb))
+        d = re.search(r'id="working-range" class="working" d="([^"]+)"', page)
+        assert re.search(rf"A[^ ]+ 0 {flags} ", d.group(1)), d.group(1)
 
 
 # --- in the browser ---------------------------------------------------------------------------------
