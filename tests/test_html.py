@@ -32,6 +32,7 @@ import pytest
 from fourbars import TYPES, random_fourbar
 
 from pipeline.batch import run_batch
+from pipeline.circuits import analyse
 from pipeline.cli import main
 from pipeline.executors import SerialExecutor
 from pipeline.fourbar import FourBar, configuration, loops, pins_of_pose
@@ -51,7 +52,7 @@ from pipeline.html import (
 from pipeline.plots import outline
 from pipeline.runner import RunOutcome, execute
 from pipeline.se2 import apply, wrap
-from pipeline.task import builtin_task_path, load_fourbar, load_task
+from pipeline.task import builtin_task_path, load_fourbar, load_task, task_from_json
 
 #: The page must place the coupler within this fraction of the linkage's size of the closest pose.
 POSE_TOL = 1e-6
@@ -395,6 +396,43 @@ def test_a_page_driven_at_b0_places_the_closest_poses_too(runs, opened, tmp_path
         np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb, c["pose"]), rtol=0,
                                    atol=POSE_TOL * fb.size)
     assert "B0" in o.page.inner_text("#crank-readout")
+    assert o.errors == [] and o.requests == [o.url]
+
+
+@pytest.mark.parametrize("kind", TYPES, ids=str)
+def test_the_slider_and_rows_are_exact_for_every_grashof_type(opened, tmp_path, kind):
+    """A four-bar of each Grashof type (one or two circuits; a crank that turns fully or rocks on one
+    or two intervals), targets near its motion on every circuit, the report's ``closest`` from
+    :func:`pipeline.circuits.analyse`: the slider at each closest pose's crank angle and sign, and a
+    click on its row, both give that pose."""
+    rng = np.random.default_rng(17)
+    fb = random_fourbar(rng, kind)
+    poses = []
+    for lp in loops(fb):
+        phi, sig = lp.crank(np.array([0.1, 0.35, 0.6, 0.85]))
+        cfg = configuration(fb, phi, sig)
+        poses += cfg.pose[cfg.valid].tolist()
+    targets = np.asarray(poses) + rng.normal(scale=0.01 * fb.size, size=(len(poses), 3))
+    task = task_from_json({"name": f"random {kind}", "poses": targets.tolist()})
+    a = analyse(fb, task).to_json()
+    report = {"task": {"name": task.name}, "status": "inconclusive", "reasons": ["not simulated"],
+              "fourbar": fb.to_json(), "closest": a["closest"], "defects": a["defects"],
+              "grashof": a["grashof"], "lengths": a["lengths"], "folding": a["folding"]}
+    path = tmp_path / PAGE_FILE
+    write_page(path, report, task, fb)
+    o = opened(path)
+    lo = float(o.page.get_attribute("#crank", "min"))
+    hi = float(o.page.get_attribute("#crank", "max"))
+    assert hi - lo <= 360.0 + 1e-9
+    for j, c in enumerate(a["closest"]):
+        deg = lo + (c["crank_angle_deg"] - lo) % 360.0
+        assert deg <= hi + 1e-6, "a closest pose is off the slider"
+        o.set_crank(deg, c["sigma"])
+        np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb, c["pose"]), rtol=0,
+                                   atol=POSE_TOL * fb.size)
+        o.page.click(f'#targets tbody tr[data-target="{j}"]')
+        np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb, c["pose"]), rtol=0,
+                                   atol=POSE_TOL * fb.size)
     assert o.errors == [] and o.requests == [o.url]
 
 
