@@ -200,8 +200,9 @@ def page_data(report: Mapping[str, Any], task: Task, fourbar: FourBar | None,
     ``fourbar`` (``pivot``, ``size``, the four-bar), ``outline (k, 2)``, ``targets (n, 3)``,
     ``closest`` (per target: ``pose``, the crank angle ``angle`` of the driven link in the slider's
     range, radians, and the assembly sign ``sign``), ``slider`` (``lo``, ``hi``, ``assembles``),
-    ``working`` (``from``, ``to``, ``source``), ``frames`` (``pose``, ``time``, ``angle``, ``sign``,
-    ``step``, ``source``: the simulated motion, or the analytic one without a simulation) and
+    ``working`` (``from``, ``to``, ``source``), ``frames`` (``pose``, ``angle``, ``sign``, ``step``,
+    ``time`` in seconds, ``source``: the simulated motion, or the analytic one without a simulation,
+    whose ``time`` is empty) and
     ``published`` (``fourbar``, ``closest``: poses) — the last four ``None`` when there is nothing.
     """
     fb = _usable(fourbar)
@@ -256,7 +257,7 @@ def _frames(dfb: FourBar, traj: Trajectory | None, lo: float, circuit: int | Non
         phi, sig = lp[circuit].crank(np.arange(MAX_FRAMES) / MAX_FRAMES)
         cfg = configuration(dfb, phi, sig)
         poses, idx = cfg.pose[cfg.valid], np.flatnonzero(cfg.valid)
-        time, source = idx / max(len(phi), 1) * PLAY_SECONDS, "analytic (not simulated)"
+        time, source = np.zeros(0), "analytic (not simulated)"
     if not len(poses):
         return None
     angle, sign = crank_state(dfb, poses)

@@ -94,19 +94,36 @@ def _chromium() -> str | None:
     return None
 
 
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Any]:
-    """A headless Chromium context (fresh profile); skips (fails under CI) where there is none."""
+def need_browser() -> tuple[str, Any]:
+    """Chromium's path and Playwright's ``sync_playwright``; skips the test where either is missing,
+    saying which, and fails instead when the environment variable ``CI`` is set."""
     exe = _chromium()
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        exe, sync_playwright = None, None
+        sync_playwright = None
     if exe is None or sync_playwright is None:
         why = "no Chromium on PATH" if exe is None else "Playwright is not installed"
         if os.environ.get("CI"):
             pytest.fail(f"the browser tests need Chromium and Playwright under CI: {why}")
         pytest.skip(f"no headless browser here ({why}; apt-get install chromium, pip install playwright)")
+    return exe, sync_playwright
+
+
+def test_no_browser_skips_but_fails_under_ci(monkeypatch):
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    monkeypatch.delenv("CI", raising=False)
+    with pytest.raises(pytest.skip.Exception, match="no Chromium"):
+        need_browser()
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="under CI"):
+        need_browser()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """A headless Chromium context (fresh profile); skips (fails under CI) where there is none."""
+    exe, sync_playwright = need_browser()
     profile = tempfile.mkdtemp(prefix="fourbar-chromium-")
     try:
         with sync_playwright() as p:

@@ -89,7 +89,7 @@
     scene.setAttribute("data-frame", String(k));
     showPose(frames.pose[k], frames.angle[k], frames.sign[k]);
     $("frame-readout").textContent = frames.source + " frame " + (k + 1) + "/" + frames.pose.length +
-      " (step " + frames.step[k] + ", t = " + fmt(frames.time[k], 3) + " s)";
+      (frames.time.length ? " (step " + frames.step[k] + ", t = " + fmt(frames.time[k], 3) + " s)" : "");
   }
 
   // Targets: hover highlights the row and the outlines; a click on a row or a target selects it.
