@@ -537,6 +537,14 @@ def _fake_execute(task, *, out, starts, seed, penalties, executor, progress):
     return RunOutcome(run_dir=str(run_dir), report=report, exit_code=1)
 
 
+def test_view_opens_a_batch_index_and_points_at_run_directories(runs, tmp_path):
+    out = Path(runs["hsieh2017-9"].run_dir).parent  # the folder that holds the module's runs
+    code, _, err = _cli(["view", str(out), "--no-open"])
+    assert code == 2 and "it holds run directories" in err and len(err.strip().splitlines()) == 1
+    write_index(out / "index.html", [])
+    assert _cli(["view", str(out), "--no-open"]) == (0, f"{(out / 'index.html').resolve()}\n", "")
+
+
 def test_batch_writes_an_index_linking_every_run(tmp_path):
     tasks = []
     for k, name in enumerate(("one", "two")):

@@ -10,13 +10,13 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..html import PAGE_FILE
+from ..html import INDEX_FILE, PAGE_FILE
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "view",
-        help="open a run's interactive report.html in the web browser",
+        help="open a run's interactive report.html (or a batch's index.html) in the web browser",
         description="Open the report.html of a run directory (given as the folder, its report.json or "
         "the page itself) with the system's web browser. The page is self-contained: it needs no "
         "network and works from the file.",
@@ -27,13 +27,15 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def page_path(arg: str) -> Path:
-    """The ``report.html`` of a run given as its folder, its ``report.json`` or the page itself
-    (raises :class:`InputError` naming what is wrong)."""
+    """The ``report.html`` of a run given as its folder, its ``report.json`` or the page itself, or
+    the ``index.html`` of a batch's output folder (raises :class:`InputError` naming what is wrong)."""
     p = Path(arg)
     if not arg or not p.exists():
         raise InputError("RUN_DIR", f"{arg!r} does not exist; give a run directory or its report.json")
     if p.is_dir():
         page = p / PAGE_FILE
+        if not page.is_file() and (p / INDEX_FILE).is_file():  # a batch's output folder
+            page = p / INDEX_FILE
     elif p.name == PAGE_FILE:
         page = p
     elif p.suffix == ".json":
@@ -41,8 +43,10 @@ def page_path(arg: str) -> Path:
     else:
         raise InputError("RUN_DIR", f"{arg} is neither a run directory nor its report.json")
     if not page.is_file():
-        raise InputError("RUN_DIR", f"{page.parent} has no {PAGE_FILE} (a run directory of `fourbar run`, "
-                         "made by this version, has one)")
+        runs = sorted(d for d in page.parent.glob(f"*/{PAGE_FILE}"))
+        hint = (f"; it holds run directories, e.g. {runs[-1].parent}" if runs
+                else " (a run directory of `fourbar run`, made by this version, has one)")
+        raise InputError("RUN_DIR", f"{page.parent} has no {PAGE_FILE}{hint}")
     if not os.access(page, os.R_OK):
         raise InputError("RUN_DIR", f"cannot read {page}")
     return page.resolve()
