@@ -66,6 +66,8 @@ MARGIN = 0.06
 #: Size of the ground-pivot triangles and of the joint circles, as fractions of the drawing's extent.
 PIVOT_FRACTION = 0.022
 JOINT_FRACTION = 0.009
+#: Font size of the labels (target numbers, pivot names), as a fraction of the drawing's extent.
+LABEL_FRACTION = 0.03
 #: Slack (radians) when mapping an angle into the slider's range, so an end maps onto itself.
 ANGLE_SLACK = 1e-9
 #: Significant digits of the numbers of the static SVG (the moving parts are written at full
@@ -331,9 +333,10 @@ def _scene(prefix: str, view: Mapping[str, Any], fbj: Mapping[str, Any] | None, 
         for j, p in enumerate(closest):
             out.append(f'<polygon class="closest" data-target="{j}" points="{_pts(apply(p, shape))}">'
                        f'<title>closest pose {j + 1}</title></polygon>')
+    font = _n(LABEL_FRACTION * extent)
     for j, q in enumerate(np.asarray(view["targets"], dtype=float)):
         out.append(f'<text class="label" data-target="{j}" transform="translate({_n(q[0])},{_n(q[1])}) '
-                   f'scale(1,-1)" font-size="{_n(0.03 * extent)}" dx="{_n(0.012 * extent)}">{j + 1}</text>')
+                   f'scale(1,-1)" font-size="{font}" dx="0.4em">{j + 1}</text>')
     if fbj:
         ground = np.asarray(fbj["ground"], dtype=float)
         r = JOINT_FRACTION * extent
@@ -356,7 +359,7 @@ def _scene(prefix: str, view: Mapping[str, Any], fbj: Mapping[str, Any] | None, 
             if is_driven:
                 out.append(f'<circle class="motor" cx="{_n(x)}" cy="{_n(y)}" r="{_n(2.2 * s)}"/>')
             out.append(f'<text class="pivot-label" transform="translate({_n(x)},{_n(y - 2.6 * s)}) '
-                       f'scale(1,-1)" font-size="{_n(0.03 * extent)}" text-anchor="middle" dy="0.8em">'
+                       f'scale(1,-1)" font-size="{font}" text-anchor="middle" dy="0.8em">'
                        f'{name}{" driven" if is_driven else ""}</text>')
     out += ["</g>", "</svg>"]
     return "\n".join(out)
@@ -372,7 +375,7 @@ def _sector(fbj: Mapping[str, Any], pivot: str, work: Mapping[str, Any]) -> str:
     sweep = b - a
     title = (f"<title>working range: crank {math.degrees(a):.1f}° to {math.degrees(b):.1f}° "
              f"({escape(str(work['source']))})</title>")
-    if abs(sweep) >= 2.0 * math.pi - 1e-12:
+    if abs(sweep) >= 2.0 * math.pi - ANGLE_SLACK:
         return (f'<circle id="working-range" class="working" cx="{_n(c[0])}" cy="{_n(c[1])}" r="{_n(r)}">'
                 f"{title}</circle>")
     p0 = c + r * np.array([math.cos(a), math.sin(a)])
