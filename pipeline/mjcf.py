@@ -23,6 +23,10 @@ Model (``shared/notes/mujoco.md`` §2):
   ``ee`` and ``feature_k`` (coupler), ``B_follower`` (follower tip).
 * Drive: the joint equality ``drive`` on the crank, ``crank − qpos0 = polycoef[0]``; the simulation
   rewrites ``polycoef[0]`` (``model.equality("drive").data[0]``) every step.
+* Mass (optional, for :mod:`pipeline.dynamics`): with ``inertials`` each body gets an ``<inertial>``
+  (mass, centre, full inertia tensor in the body frame), which replaces the geoms' mass, and
+  ``gravity`` sets the option's gravity in the x–y plane. Without them the text is what it always was
+  (capsule masses from a size-scaled density, no gravity: a kinematic check).
 
 Compile errors name the element (``Element name 'coupler', line …``), and an XML comment before each
 body says which link it is.
@@ -55,10 +59,30 @@ SITE_RADIUS = 0.02
 TEMPLATE_SIZE = 0.35
 #: Link density scaled so that masses do not depend on the length unit: ``DENSITY · (TEMPLATE_SIZE/size)³``.
 DENSITY = 1000.0
+#: With an explicit ``timestep``, the equalities' time constant in timesteps (MuJoCo's ``refsafe``
+#: floor: a constraint cannot be stiffer than 2 steps).
+SOLREF_TIMESTEPS = 3.0
 #: Names of the bodies and joints (the same in :mod:`pipeline.trajectory`).
 CRANK, COUPLER, FOLLOWER = "crank", "coupler", "follower"
+#: Name of the optional motor flywheel body and joint (dynamics models only).
+MOTOR = "motor"
 #: Names of the loop closure and drive equalities, and of the start keyframe.
 LOOP, DRIVE, START = "loop", "drive", "start"
+
+
+@dataclass(frozen=True)
+class Inertial:
+    """Mass properties of one body in its own body frame: ``mass`` (> 0), ``center (2,)`` (in the
+    drawing plane), ``tensor (3, 3)`` the inertia about the centre (symmetric, positive definite)."""
+
+    mass: float
+    center: tuple[float, float]
+    tensor: tuple[tuple[float, float, float], ...]
+
+    @property
+    def izz(self) -> float:
+        """The moment of inertia about the hinge axis z through the centre."""
+        return float(self.tensor[2][2])
 
 
 @dataclass(frozen=True)
@@ -138,10 +162,22 @@ def build_mjcf(
     *,
     feature_points: ArrayLike | None = None,
     template: str | os.PathLike[str] | None = None,
+    inertials: dict[str, Inertial] | None = None,
+    gravity: ArrayLike | None = None,
+    motor_inertia: float | None = None,
+    timestep: float | None = None,
 ) -> str:
     """MJCF text of ``fourbar`` drawn assembled at crank angle φ0 = ``crank_angle`` on sign σ0.
 
-    ``feature_points (K, 2)`` (coupler frame) add sites ``feature_0 …``. The text loads with
+    ``feature_points (K, 2)`` (coupler frame) add sites ``feature_0 …``. ``inertials`` (by body name:
+    ``crank``, ``coupler``, ``follower``; body frames as in the module doc) and ``gravity (2,)`` (world
+    x–y) give the bodies their masses and the model its gravity (module doc). ``motor_inertia``
+    (kg·m², > 0) adds the motor: a flywheel body ``motor`` hinged at A0 (joint ``motor``, drawn at φ0)
+    that the drive then couples to the crank (``crank − φ0 = motor − φ0``), so a flywheel much heavier
+    than the linkage turns the crank at its own, constant speed; the solver then starts cold at every
+    step (its warm start is accepted at once when the flywheel dominates the mean inertia, which scales
+    the convergence test). ``timestep`` (s) replaces the template's, and the equalities' time constant
+    becomes ``SOLREF_TIMESTEPS`` of it (the stiffest MuJoCo allows). The text loads with
     ``mujoco.MjModel.from_xml_path`` and opens in ``python -m mujoco.viewer --mjcf=FILE``.
     Raises :class:`InputError` for a four-bar that is not finite or does not assemble at φ0.
     """
@@ -172,6 +208,21 @@ def build_mjcf(
     extent = float(np.max(np.ptp(pts, axis=0))) + 2.0 * max(fourbar.crank, fourbar.follower) + size
     ET.SubElement(root, "statistic", center=_num(center[0], center[1], 0.0), extent=_num(extent),
                   meansize=_num(rad * 4))
+
+    option = root.find("option")
+    assert option is not None, "template has no <option>"
+    if gravity is not None:
+        g = np.asarray(gravity, dtype=float).reshape(2)
+        option.set("gravity", _num(g[0], g[1], 0.0))
+    if timestep is not None:
+        option.set("timestep", _num(timestep))
+        sr = eqd.get("solref", "0.004 1").split()
+        eqd.set("solref", _num(SOLREF_TIMESTEPS * float(timestep), float(sr[1])))
+    if motor_inertia is not None:
+        flag = option.find("flag")
+        if flag is None:
+            flag = ET.SubElement(option, "flag")
+        flag.set("warmstart", "disable")
 
     world = root.find("worldbody")
     assert world is not None, "template has no <worldbody>"
@@ -212,16 +263,46 @@ def build_mjcf(
     world.append(ET.Comment(f" follower: link B0-B, length {fourbar.follower!r} "))
     _ground_link(world, FOLLOWER, B0, psi0, fourbar.follower, rad, tip="B_follower")
 
+    if motor_inertia is not None:
+        world.append(ET.Comment(" motor: a flywheel at A0 that the drive couples to the crank "))
+        motor = ET.SubElement(world, "body", name=MOTOR, pos=_num(A0[0], A0[1], 0.0), quat=_qz(phi0))
+        ET.SubElement(motor, "joint", name=MOTOR, ref=_num(phi0))
+        m_i = float(motor_inertia)
+        _set_inertial(motor, Inertial(mass=1.0, center=(0.0, 0.0),
+                                      tensor=((m_i, 0.0, 0.0), (0.0, m_i, 0.0), (0.0, 0.0, m_i))))
+
     eq = ET.SubElement(root, "equality")
     eq.append(ET.Comment(" loop closure: the coupler's B onto the follower's B "))
     ET.SubElement(eq, "connect", name=LOOP, site1="B_coupler", site2="B_follower")
     eq.append(ET.Comment(" crank drive: crank - qpos0 = polycoef[0], rewritten every step "))
-    ET.SubElement(eq, "joint", name=DRIVE, joint1=CRANK, polycoef=_num(0, 0, 0, 0, 0))
+    if motor_inertia is None:
+        ET.SubElement(eq, "joint", name=DRIVE, joint1=CRANK, polycoef=_num(0, 0, 0, 0, 0))
+    else:
+        eq.append(ET.Comment(" crank - qpos0 = motor - qpos0 (the motor's flywheel sets the speed) "))
+        ET.SubElement(eq, "joint", name=DRIVE, joint1=CRANK, joint2=MOTOR, polycoef=_num(0, 1, 0, 0, 0))
+
+    bodies = {b.get("name"): b for b in root.iter("body")}
+    for name, inertial in (inertials or {}).items():
+        if name not in (CRANK, COUPLER, FOLLOWER):
+            raise InputError("inertials", f"{name!r} is not a link; give crank, coupler or follower")
+        _set_inertial(bodies[name], inertial)
 
     key = ET.SubElement(root, "keyframe")
-    ET.SubElement(key, "key", name=START, qpos=_num(*asm.qpos))
+    qpos = asm.qpos if motor_inertia is None else np.append(asm.qpos, phi0)
+    ET.SubElement(key, "key", name=START, qpos=_num(*qpos))
     ET.indent(root, "  ")
     return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _set_inertial(body: ET.Element, inertial: Inertial) -> None:
+    """Insert ``<inertial pos mass fullinertia>`` as the body's first child (MJCF order: it replaces
+    the geoms' mass and inertia)."""
+    t = np.asarray(inertial.tensor, dtype=float)
+    el = ET.Element("inertial", pos=_num(inertial.center[0], inertial.center[1], 0.0),
+                    mass=_num(inertial.mass),
+                    fullinertia=_num(t[0, 0], t[1, 1], t[2, 2], t[0, 1], t[0, 2], t[1, 2]))
+    el.tail = body.text
+    body.insert(0, el)
 
 
 def compile_model(xml: str) -> mujoco.MjModel:

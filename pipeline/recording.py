@@ -16,6 +16,9 @@ topic                     schema                     content
 ``/fourbar/scene``        ``foxglove.SceneUpdate``   once: the links as frame-locked lines
 ``/fourbar/targets``      ``foxglove.PosesInFrame``  once: the target poses (world)
 ``/fourbar/closest``      ``foxglove.PosesInFrame``  once: the closest poses of the four-bar's motion
+``/fourbar/dynamics``     ``fourbar.Dynamics``       only with dynamics, per step of the dynamics sweep
+                                                     (its own simulation, time from 0): crank angle and
+                                                     speed, torque, power, pin forces (SI units)
 ========================  =========================  ==================================================
 
 Metadata records (string values; numbers as ``repr``, structures as JSON): ``fourbar.linkage``,
@@ -73,6 +76,13 @@ TOPIC_SCHEMAS = {
     TOPIC_TARGETS: "foxglove.PosesInFrame",
     TOPIC_CLOSEST: "foxglove.PosesInFrame",
 }
+
+#: Channels registered only when they are written (a file without dynamics has no such channel).
+TOPIC_DYNAMICS = "/fourbar/dynamics"
+OPTIONAL_TOPIC_SCHEMAS = {TOPIC_DYNAMICS: "fourbar.Dynamics"}
+#: Units of the dynamics channel's fields (its channel metadata).
+DYNAMICS_UNITS = {"time": "s", "crank_angle": "rad", "crank_speed": "rad/s", "torque": "N·m",
+                  "power": "W", "pins": "N"}
 
 WORLD_FRAME = "world"
 LIBRARY = f"fourbar {__version__}"
@@ -407,6 +417,34 @@ class Recorder:
         if self.steps % self.flush_every == 0:
             self.writer.flush()
 
+    def log_dynamics(self, step: int, ns: int, time: float, crank_angle: float, crank_speed: float,
+                     torque: float, power: float, pin_forces: Sequence[Sequence[float]]) -> None:
+        """One step of the dynamics sweep on ``/fourbar/dynamics`` at ``ns`` (registered on first use,
+        with :data:`DYNAMICS_UNITS` as channel metadata): ``pin_forces (4, 2)`` N for the pins A0, A, B,
+        B0. Non-finite values raise :class:`InputError` (JSON has no NaN)."""
+        topic = TOPIC_DYNAMICS
+        if topic not in self._channels:
+            schema = OPTIONAL_TOPIC_SCHEMAS[topic]
+            if schema not in self._schemas:
+                self._schemas[schema] = self.writer.register_schema(schema, "jsonschema",
+                                                                    schema_bytes(schema))
+            self._channels[topic] = self.writer.register_channel(topic, "json", self._schemas[schema],
+                                                                 metadata=dict(DYNAMICS_UNITS))
+        pins = {}
+        for name, f in zip(("A0", "A", "B", "B0"), pin_forces, strict=True):
+            x, y = float(f[0]), float(f[1])
+            pins[name] = {"x": x, "y": y, "norm": math.hypot(x, y)}
+        payload = {"timestamp": stamp(ns), "step": int(step), "time": float(time),
+                   "crank_angle": float(crank_angle), "crank_speed": float(crank_speed),
+                   "torque": float(torque), "power": float(power), "pins": pins}
+        try:
+            data = dumps(payload)
+        except ValueError:
+            raise InputError("log_dynamics", f"step {step} has a non-finite value (JSON has no NaN)"
+                             ) from None
+        self.writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
+                                sequence=(step + 1) & 0xFFFFFFFF, data=data)
+
     def checkpoint(self) -> None:
         """Close the open chunk and flush the file (what is written survives a crash)."""
         self.writer.flush()
@@ -469,6 +507,7 @@ def write_motion(
     metric: Any = None,
     chunk_size: int = CHUNK_SIZE,
     flush_every: int = FLUSH_EVERY,
+    dynamics: Any = None,
 ) -> RecordingSummary:
     """Write a simulated motion to the MCAP file ``path`` (layout in the module doc).
 
@@ -477,7 +516,11 @@ def write_motion(
     recorded too); ``reached (n,)`` per-target flags from the verifier, if any; ``metric`` a
     :class:`~pipeline.metric.Metric` (its ``G`` is recorded, so ``fourbar inspect`` measures the nearest
     logged pose in it); ``metadata`` the run's parameters (record ``fourbar.run``); ``results`` its
-    results (``fourbar.results``); ``mjcf`` the model (attachment ``fourbar.xml``).
+    results (``fourbar.results``); ``mjcf`` the model (attachment ``fourbar.xml``); ``dynamics`` a
+    :class:`pipeline.dynamics.DynamicsResult` (``time``, ``crank_angle``, ``crank_speed``, ``torque``,
+    ``power``, ``pin_forces (T, 4, 2)``, ``timestep``, ``to_json()``): its steps go to
+    ``/fourbar/dynamics`` (up to the first non-finite one) and its summary to the metadata record
+    ``fourbar.dynamics``.
 
     Steps are logged up to the first one with a non-finite value (JSON has no NaN); the summary's
     ``stopped`` says so. The file is finished in every case.
@@ -545,9 +588,29 @@ def write_motion(
             if k >= n_ok:
                 break
             log_step(step, t_ns, time, phi, q, pose, gap, pos, quat)
+        if dynamics is not None:
+            _log_dynamics(rec, dynamics)
         rec.stopped = stopped
     return RecordingSummary(path=Path(path), steps=rec.steps, steps_given=trajectory.steps, stopped=stopped,
                             bytes=Path(path).stat().st_size)
+
+
+def _log_dynamics(rec: Recorder, dyn: Any) -> None:
+    """The dynamics sweep's steps on ``/fourbar/dynamics`` (its own clock: step k at ``k · dt_ns``) and
+    its summary as the metadata record ``fourbar.dynamics``."""
+    dt_ns = timestep_ns(float(dyn.timestep))
+    cols = [np.asarray(getattr(dyn, k), dtype=float) for k in ("time", "crank_angle", "crank_speed",
+                                                                "torque", "power")]
+    forces = np.asarray(dyn.pin_forces, dtype=float)
+    ok = np.all(np.isfinite(np.column_stack(cols)), axis=1) & np.all(np.isfinite(forces), axis=(1, 2))
+    n = int(np.argmin(ok)) if not np.all(ok) else len(ok)
+    rec.add_metadata("fourbar.dynamics", {"summary": dyn.to_json(), "steps": n,
+                                          "timestep_ns": dt_ns, "units": DYNAMICS_UNITS})
+    rows = zip(*(c.tolist() for c in cols), forces.tolist(), strict=True)
+    for k, (t, phi, w, tau, p, f) in enumerate(rows):
+        if k >= n:
+            break
+        rec.log_dynamics(k, k * dt_ns, t, phi, w, tau, p, f)
 
 
 def analytic_trajectory(fb: FourBar, crank_angles: ArrayLike, sigma: float = 1.0, timestep: float = 1e-3,

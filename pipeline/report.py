@@ -32,6 +32,10 @@ REPORT_KEYS = ("schema", "version", "status", "exit_code", "reasons", "task", "f
                "grashof", "errors", "closest", "defects", "folding", "analysis", "simulation",
                "synthesis", "published", "timings", "files")
 
+#: Top-level keys written only when the run has them (after ``simulation``): ``dynamics`` for a task
+#: with a ``dynamics`` block.
+OPTIONAL_KEYS = ("dynamics",)
+
 #: The keys of ``errors``.
 ERROR_KEYS = ("metric_rms", "position_rms", "position_max", "angle_rms_deg", "angle_max_deg")
 
@@ -149,4 +153,9 @@ def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     body["status"] = status
     body["exit_code"] = 0 if status == STATUS_OK else 1
     body["reasons"] = reasons
-    return {k: body.get(k) for k in REPORT_KEYS}
+    keys = list(REPORT_KEYS)
+    for k in OPTIONAL_KEYS:
+        if parts.get(k) is not None:
+            keys.insert(keys.index("simulation") + 1, k)
+            body[k] = finite_or_null(to_jsonable(parts[k]))
+    return {k: body.get(k) for k in keys}

@@ -77,6 +77,10 @@ FILES = {
     "figure_coupler_curve": "coupler_curve.png",
     "animation": "motion.gif",
     "log": "run.log",
+    # only for a task with a dynamics block
+    "dynamics_csv": "dynamics.csv",
+    "figure_torque": "torque.png",
+    "mjcf_dynamics": "dynamics.xml",
 }
 
 
@@ -279,14 +283,19 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     # 3. MJCF + MuJoCo sweep + verification, 4. MCAP log
     verification = None
     simulation = None
+    dyn = None
     if assembled:
         t = time.perf_counter()
         verification = _simulate(fb, task, closest, path("mjcf"), log)
         simulation = verification.to_json()
         timings["simulation"] = time.perf_counter() - t
+        if task.dynamics is not None:
+            t = time.perf_counter()
+            dyn = _dynamics(fb, task, closest, tmp, log)
+            timings["dynamics"] = time.perf_counter() - t
         t = time.perf_counter()
         _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
-                settings)
+                settings, dyn)
         timings["recording"] = time.perf_counter() - t
         log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
@@ -313,6 +322,10 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
                                                                      "grashof", "lengths")}
         if analysis else None,
         "simulation": simulation,
+        "dynamics": None if task.dynamics is None else (
+            dyn.to_json() if dyn is not None else {"status": "failed", "reason": "no working range: the "
+                                                   "four-bar does not assemble or its closest poses "
+                                                   "span no crank angle"}),
         "synthesis": _synthesis_summary(result, n_starts, seed, settings),
         "published": published,
         "timings": timings,
@@ -365,9 +378,30 @@ def _simulate(fb: FourBar, task: Task, closest: Any, mjcf_path: str, log: _Log) 
     return v
 
 
+def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log) -> Any:
+    """The dynamics sweep (:mod:`pipeline.dynamics`) and its files: ``dynamics.csv``, ``torque.png``,
+    ``dynamics.xml``. ``None`` when there is no working range."""
+    from . import dynamics, mjcf, plots
+
+    assert task.dynamics is not None
+
+    log("dynamics: driving the crank at constant speed in MuJoCo …")
+    dyn = dynamics.simulate_dynamics(fb, task.dynamics, closest, ordered=task.ordered, progress=log)
+    if dyn is None:
+        log("dynamics: no working range")
+        return None
+    dyn.write_csv(os.path.join(tmp, FILES["dynamics_csv"]))
+    mjcf.write_mjcf(os.path.join(tmp, FILES["mjcf_dynamics"]), dyn.mjcf)
+    plots.plot_torque(os.path.join(tmp, FILES["figure_torque"]), dyn,
+                      title=f"{task.name}: crank torque and power at {task.dynamics.rpm:g} rpm")
+    s = dyn.to_json()
+    log(f"dynamics: {s['status']}; peak torque {s['torque_peak_Nm']} N·m, peak power {s['power_peak_W']} W")
+    return dyn
+
+
 def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification: Any,
             analysis: dict[str, Any] | None, errors: dict[str, float], seed: int, n_starts: int,
-            settings: PenaltySettings) -> None:
+            settings: PenaltySettings, dynamics: Any = None) -> None:
     from . import recording
 
     sim = verification.to_json()
@@ -379,7 +413,8 @@ def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification:
         metadata={"task": task.name, "starts": n_starts, "seed": seed,
                   "penalties": settings.to_json(), "version": __version__},
         results={"errors": errors, "defects": (analysis or {}).get("defects"),
-                 "verdict": sim.get("verdict"), "max_gap": sim.get("max_gap")})
+                 "verdict": sim.get("verdict"), "max_gap": sim.get("max_gap")},
+        dynamics=dynamics)
 
 
 def _figures(tmp: str, task: Task, fb: FourBar, closest: Any, result: Any, verification: Any,

@@ -47,7 +47,53 @@ TASK_KEYS = {
     "penalties": "penalty settings (see the README)",
     "notes": "free text",
     "feature_points_default": "true if the feature points are the default (written by Task.to_json)",
+    "dynamics": "masses, speed and gravity for the crank torque and pin loads (see the README)",
 }
+
+#: Length units a task may give when it has a ``dynamics`` block, in metres (``units`` is free display
+#: text otherwise).
+LENGTH_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
+
+#: Keys of the ``dynamics`` block and of its ``payload`` object, with their defaults (SI units except
+#: ``payload.center``, a point of the coupler frame in the task's length unit).
+DYNAMICS_DEFAULTS: dict[str, Any] = {
+    "rpm": 60.0,
+    "density": 2700.0,
+    "section": [0.02, 0.005],
+    "payload": {"mass": 1.0, "center": [0.0, 0.0], "inertia": 0.001},
+    "gravity": [0.0, -9.81],
+}
+
+
+@dataclass(frozen=True)
+class DynamicsSpec:
+    """A validated ``dynamics`` block (README "Dynamics"): crank speed ``rpm`` (> 0, rev/min; the
+    direction comes from the task), link ``density`` (kg/m³, > 0) and rectangular ``section``
+    (width, thickness) in m; the payload on the coupler: ``payload_mass`` kg (≥ 0), ``payload_center``
+    ``(2,)`` in the coupler frame in the task's length unit, ``payload_inertia`` kg·m² (≥ 0) about its
+    centre; ``gravity`` ``(2,)`` m/s² in the world frame, or ``None`` (a horizontal machine);
+    ``unit`` the task's length unit and ``metres`` its length in metres."""
+
+    rpm: float
+    density: float
+    section: tuple[float, float]
+    payload_mass: float
+    payload_center: tuple[float, float]
+    payload_inertia: float
+    gravity: tuple[float, float] | None
+    unit: str
+    metres: float
+
+    def to_json(self) -> dict[str, Any]:
+        """The block as a task file gives it (every default resolved)."""
+        return {
+            "rpm": self.rpm,
+            "density": self.density,
+            "section": list(self.section),
+            "payload": {"mass": self.payload_mass, "center": list(self.payload_center),
+                        "inertia": self.payload_inertia},
+            "gravity": None if self.gravity is None else list(self.gravity),
+        }
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,6 +109,7 @@ class Task:
     penalties: dict[str, Any] = field(default_factory=dict)
     published_solution: FourBar | None = None
     source: Any = None
+    dynamics: DynamicsSpec | None = None
 
     @property
     def scale(self) -> float:
@@ -87,6 +134,8 @@ class Task:
             out["published_solution"] = self.published_solution.to_json()
         if self.source is not None:
             out["source"] = self.source
+        if self.dynamics is not None:
+            out["dynamics"] = self.dynamics.to_json()
         return out
 
 
@@ -176,9 +225,76 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
             raise InputError("published_solution", "must be a four-bar object")
         fb = FourBar.from_json({k: pub[k] for k in ("ground", "coupler", "crank", "follower") if k in pub},
                                field="published_solution")
+    dyn = dynamics_from_json(obj["dynamics"], units) if "dynamics" in obj else None
     return Task(name=name.strip(), poses=poses, metric=metric, ordered=ordered, units=units,
                 feature_points_default=_flag(obj, "feature_points_default", not fp_given),
-                penalties=dict(pens), published_solution=fb, source=obj.get("source"))
+                penalties=dict(pens), published_solution=fb, source=obj.get("source"), dynamics=dyn)
+
+
+def dynamics_from_json(obj: Any, units: Any) -> DynamicsSpec:
+    """Validate a ``dynamics`` block (defaults in :data:`DYNAMICS_DEFAULTS`) for a task whose length
+    unit is ``units`` (one of :data:`LENGTH_UNITS`, required here); :class:`InputError` names the
+    field."""
+    if not isinstance(obj, dict):
+        raise InputError("dynamics", "must be an object such as " + json.dumps(DYNAMICS_DEFAULTS))
+    _known(obj, DYNAMICS_DEFAULTS, "dynamics")
+    if units not in LENGTH_UNITS:
+        what = "is missing" if units in ("", None) else f"is {units!r}"
+        raise InputError("units", f"{what}; a task with a dynamics block needs its length unit, one of "
+                         f"{', '.join(LENGTH_UNITS)}"[:200])
+    d = {**DYNAMICS_DEFAULTS, **obj}
+    pay = d["payload"]
+    if not isinstance(pay, dict):
+        raise InputError("dynamics.payload", "must be an object with mass (kg), center ([x, y] in the "
+                         "coupler frame) and inertia (kg·m²)")
+    _known(pay, DYNAMICS_DEFAULTS["payload"], "dynamics.payload")
+    pay = {**DYNAMICS_DEFAULTS["payload"], **pay}
+    gravity = d["gravity"]
+    return DynamicsSpec(
+        rpm=_scalar(d["rpm"], "dynamics.rpm", "rev/min", positive=True),
+        density=_scalar(d["density"], "dynamics.density", "kg/m³", positive=True),
+        section=_vector(d["section"], "dynamics.section", "[width, thickness] in m", positive=True),
+        payload_mass=_scalar(pay["mass"], "dynamics.payload.mass", "kg"),
+        payload_center=_vector(pay["center"], "dynamics.payload.center",
+                               f"[x, y] in the coupler frame, {units}"),
+        payload_inertia=_scalar(pay["inertia"], "dynamics.payload.inertia", "kg·m²"),
+        gravity=None if gravity is None else _vector(gravity, "dynamics.gravity",
+                                                     "[gx, gy] in m/s², or null"),
+        unit=units, metres=LENGTH_UNITS[units])
+
+
+def _known(obj: dict[str, Any], keys: dict[str, Any], fld: str) -> None:
+    unknown = sorted(set(obj) - set(keys))
+    if unknown:
+        raise InputError(f"{fld}.{unknown[0]}", f"is not a field of {fld}; valid fields are "
+                         f"{', '.join(keys)}")
+
+
+def _scalar(v: Any, fld: str, unit: str, positive: bool = False) -> float:
+    want = f"a {'positive' if positive else 'non-negative'} finite number ({unit})"
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise InputError(fld, f"must be {want}, not {v!r}"[:160])
+    x = float(v)
+    if not math.isfinite(x) or abs(x) > MAX_MAGNITUDE:
+        raise InputError(fld, f"must be {want} of at most {MAX_MAGNITUDE:g}")
+    if x < 0 or (positive and x == 0):
+        raise InputError(fld, f"must be {want}, not {x!r}")
+    return x
+
+
+def _vector(v: Any, fld: str, what: str, positive: bool = False) -> tuple[float, float]:
+    if not isinstance(v, list) or len(v) != 2:
+        raise InputError(fld, f"must be a list of 2 numbers: {what}")
+    unit = what.split(" in ")[-1]
+    if positive:
+        x, y = (_scalar(c, fld, unit, positive=True) for c in v)
+        return x, y
+    for c in v:
+        if isinstance(c, bool) or not isinstance(c, (int, float)):
+            raise InputError(fld, f"must be a list of 2 numbers: {what}")
+        if not math.isfinite(float(c)) or abs(float(c)) > MAX_MAGNITUDE:
+            raise InputError(fld, f"must be finite numbers of at most {MAX_MAGNITUDE:g}: {what}")
+    return float(v[0]), float(v[1])
 
 
 def _flag(obj: dict[str, Any], fld: str, default: bool) -> bool:

@@ -42,6 +42,7 @@ LAYERS: dict[str, int] = {
     "mjcf": 7,
     "simulate": 7,
     "verify": 7,
+    "dynamics": 7,
     # output
     "recording": 8,
     "inspection": 8,

@@ -1,10 +1,11 @@
-"""``fourbar check TASK --fourbar FOURBAR.json [--json] [--simulate] [--mjcf FILE]``.
+"""``fourbar check TASK --fourbar FOURBAR.json [--json] [--simulate] [--mjcf FILE] [--dynamics]``.
 
 The full analysis of a given four-bar against a task (:func:`pipeline.circuits.analyse`): Grashof type,
 link lengths, the global closest pose of every target with its circuit, branch, crank and transmission
 angle, the circuit / branch / order defects (SPEC §6) and the folding margins C1–C3. ``--json`` prints
 one JSON object (keys: see :meth:`pipeline.circuits.Analysis.to_json`; with ``--simulate`` also
-``simulation``, from :func:`pipeline.verify.verify`). Exit status 0 when there is no defect (and, with
+``simulation``, from :func:`pipeline.verify.verify`; with ``--dynamics`` also ``dynamics``, from
+:func:`pipeline.dynamics.simulate_dynamics`). Exit status 0 when there is no defect (and, with
 ``--simulate``, the simulation verifies it), 1 otherwise, 2 for bad input.
 """
 
@@ -35,6 +36,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--simulate", action="store_true",
                    help="also simulate the driven four-bar in MuJoCo and verify the closest poses")
     p.add_argument("--mjcf", metavar="FILE", help="with --simulate: write the generated MJCF model here")
+    p.add_argument("--dynamics", action="store_true",
+                   help="also drive the crank at the task's speed in MuJoCo and report the torque and pin "
+                   "loads (the task's dynamics block; its defaults if it has none)")
     return p
 
 
@@ -55,6 +59,23 @@ def _simulate(fourbar: Any, task: Any, closest: Any, mjcf: str | None) -> dict[s
     return dict(verify(fourbar, task, closest=closest, mjcf_path=mjcf).to_json())
 
 
+def _dynamics(fourbar: Any, task: Any, closest: Any) -> dict[str, Any]:
+    from ..dynamics import simulate_dynamics
+    from ..task import dynamics_from_json
+
+    spec = task.dynamics
+    if spec is None:  # the defaults, for a task that says its length unit
+        try:
+            spec = dynamics_from_json({}, task.units)
+        except InputError as e:
+            raise InputError("--dynamics", f"the task has no dynamics block, and {e}") from None
+    dyn = simulate_dynamics(fourbar, spec, closest, ordered=task.ordered)
+    if dyn is None:
+        return {"status": "failed", "reason": "no working range: the four-bar does not assemble or its "
+                "closest poses span no crank angle"}
+    return dyn.to_json()
+
+
 def run(args: argparse.Namespace) -> int:
     if args.mjcf and not args.simulate:
         raise InputError("--mjcf", "only makes sense with --simulate")
@@ -64,7 +85,10 @@ def run(args: argparse.Namespace) -> int:
     out = a.to_json()
     if args.simulate:
         out["simulation"] = _simulate(fb, task, a.closest, args.mjcf)
+    if args.dynamics:
+        out["dynamics"] = _dynamics(fb, task, a.closest)
     ok = not a.defects.any and (not args.simulate or bool(out["simulation"].get("verified")))
+    ok = ok and (not args.dynamics or out["dynamics"].get("status") == "ok")
     if args.json:
         print(json.dumps(out, indent=1, allow_nan=False))
     else:
@@ -111,4 +135,17 @@ def summary(out: dict[str, Any], name: str) -> str:
     if sim is not None:
         lines.append(f"simulation: {sim.get('verdict')} (verified {sim.get('verified')}); "
                      f"{sim.get('reason', '')}")
+    dyn = out.get("dynamics")
+    if dyn is not None:
+        lines.append(f"dynamics: {dyn.get('status')}; {dyn.get('reason', '')}")
+        if dyn.get("status") == "ok":
+            pins = dyn["pin_peak_N"]
+            lines += [
+                f"  torque: peak {_f(dyn['torque_peak_Nm'])} N·m at crank "
+                f"{_f(dyn['torque_peak_crank_angle_deg'], '.1f')}°, RMS {_f(dyn['torque_rms_Nm'])} N·m; "
+                f"peak power {_f(dyn['power_peak_W'])} W ({dyn['direction']}, {_f(dyn['rpm'], '.4g')} rpm)",
+                "  pin loads (peak, N): " + ", ".join(f"{k} {_f(v)}" for k, v in pins.items()),
+                "  virtual work: max |τ − τ_vw| / peak "
+                f"{_f(dyn['virtual_work']['max_error_over_peak'], '.2e')}",
+            ]
     return "\n".join(lines)

@@ -1,0 +1,348 @@
+"""Crank torque and pin loads from MuJoCo (pipeline.dynamics), checked against independent models.
+
+The truth here is computed in this file, not by the package: the closed-form position solution
+(:func:`pipeline.fourbar.configuration`) differentiated numerically (5-point central differences) gives
+the velocities and accelerations; the masses come from the bar formula written out again. Then
+
+* virtual work: ``τ ω = dT/dt − P_gravity``, ``dT/dt`` by differentiating the kinetic energy ``T(φ)``;
+* hand statics of the massless linkage (the follower a two-force member) for a slow crank;
+* Newton–Euler for the three moving links: a 9 × 9 linear system per instant for the four pin forces
+  and the torque.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.closest import closest_poses
+from pipeline.dynamics import CSV_COLUMNS, PINS, mass_model, simulate_dynamics, virtual_work_torque
+from pipeline.errors import InputError
+from pipeline.fourbar import FourBar, configuration
+from pipeline.mjcf import build_mjcf, compile_model
+from pipeline.task import task_from_json
+
+TASKS = Path(__file__).resolve().parent.parent / "pipeline" / "tasks"
+
+#: MuJoCo's torque and the virtual-work torque agree at every step within this fraction of the peak.
+TORQUE_TOL = 0.01
+#: Pin forces against Newton–Euler, as a fraction of the largest pin load of the sweep.
+PIN_TOL = 0.01
+#: The slow crank against hand statics of the massless linkage, as a fraction of the peak torque.
+STATIC_TOL = 0.01
+#: Finite-difference steps (rad) for velocities and for dT/dφ.
+H_VEL, H_ENERGY = 1e-4, 1e-3
+
+#: A crank-rocker in metres (the notes' a=.1, b=.35, c=.3, d=.3 with an offset coupler frame).
+CRANK_ROCKER = FourBar.from_json({"ground": [[0.0, 0.0], [0.3, 0.0]],
+                                  "coupler": [[0.02, -0.01], [0.36, 0.05]], "crank": 0.1, "follower": 0.3})
+
+
+# --- the independent model ----------------------------------------------------------------------------
+def d1(f, x, h):
+    return (8.0 * (f(x + h) - f(x - h)) - (f(x + 2 * h) - f(x - 2 * h))) / (12.0 * h)
+
+
+def d2(f, x, h):
+    return (-f(x + 2 * h) + 16.0 * f(x + h) - 30.0 * f(x) + 16.0 * f(x - h) - f(x - 2 * h)) / (12.0 * h * h)
+
+
+class Truth:
+    """Rigid-body model of the four-bar from the closed-form positions (SI units)."""
+
+    def __init__(self, fb: FourBar, spec, sigma: float):
+        s = spec.metres
+        self.fb = FourBar(np.asarray(fb.ground) * s, np.asarray(fb.coupler) * s, fb.crank * s,
+                          fb.follower * s)
+        self.sigma = sigma
+        w, t = spec.section
+        mass = lambda L: spec.density * w * t * L  # noqa: E731
+        bar_i = lambda m, L: m * (L * L + w * w) / 12.0  # noqa: E731
+        f = self.fb
+        a, b = (complex(*p) for p in f.coupler)
+        h = abs(b - a)
+        mc, mp = mass(h), spec.payload_mass
+        cp = complex(*spec.payload_center) * s
+        cc = (mc * 0.5 * (a + b) + mp * cp) / (mc + mp)
+        self.m = np.array([mass(f.crank), mc + mp, mass(f.follower)])
+        self.i = np.array([bar_i(self.m[0], f.crank),
+                           bar_i(mc, h) + mc * abs(0.5 * (a + b) - cc) ** 2 + spec.payload_inertia
+                           + mp * abs(cp - cc) ** 2,
+                           bar_i(self.m[2], f.follower)])
+        self.c_coupler = cc  # in the coupler frame
+        self.g = complex(*(spec.gravity or (0.0, 0.0)))
+
+    def state(self, phi):
+        """World positions: pins A, B and the three centres of mass; link angles (crank, coupler,
+        follower)."""
+        f = self.fb
+        cfg = configuration(f, np.asarray(phi, dtype=float), self.sigma)
+        A0, B0 = complex(*f.ground[0]), complex(*f.ground[1])
+        th = cfg.pose[..., 2]
+        t = cfg.pose[..., 0] + 1j * cfg.pose[..., 1]
+        psi = np.unwrap(np.atleast_1d(np.angle(cfg.B - B0))).reshape(np.shape(phi))
+        com = np.stack([A0 + 0.5 * (cfg.A - A0), t + np.exp(1j * th) * self.c_coupler,
+                        B0 + 0.5 * (cfg.B - B0)], axis=-1)
+        ang = np.stack([np.asarray(phi, dtype=float), np.unwrap(np.atleast_1d(th)).reshape(np.shape(phi)),
+                        psi], axis=-1)
+        return cfg.A, cfg.B, com, ang
+
+    def _pos(self, phi):
+        A, B, com, ang = self.state(phi)
+        return np.concatenate([com, ang.astype(complex)], axis=-1)
+
+    def rates(self, phi, omega):
+        """Per link: centre velocity (complex) and angular rate, by d/dt = ω d/dφ."""
+        v = d1(self._pos, phi, H_VEL) * omega
+        return v[..., :3], v[..., 3:].real
+
+    def accels(self, phi, omega):
+        a = d2(self._pos, phi, H_ENERGY) * omega**2
+        return a[..., :3], a[..., 3:].real
+
+    def kinetic(self, phi, omega):
+        v, w = self.rates(phi, omega)
+        return 0.5 * np.sum(self.m * np.abs(v) ** 2 + self.i * w**2, axis=-1)
+
+    def virtual_work(self, phi, omega):
+        """τ (counter-clockwise) from τ ω = dT/dt − P_gravity."""
+        dT = d1(lambda x: self.kinetic(x, omega), phi, H_ENERGY) * omega
+        v, _ = self.rates(phi, omega)
+        pg = np.sum(self.m * np.real(np.conj(self.g) * v), axis=-1)
+        return (dT - pg) / omega
+
+    def newton_euler(self, phi, omega):
+        """Pin forces (on the outer link: ground→crank at A0, crank→coupler at A, follower→coupler at
+        B, ground→follower at B0) ``(4, 2)`` and the torque, from the 9 × 9 system at one instant."""
+        A, B, com, _ = self.state(phi)
+        acc, alpha = self.accels(phi, omega)
+        A0, B0 = complex(*self.fb.ground[0]), complex(*self.fb.ground[1])
+        c1, c2, c3 = com
+
+        def r(p, c):  # torque of a unit force (x, y) at p about c: cross(p − c, F)
+            d = p - c
+            return [-d.imag, d.real]
+
+        M = np.zeros((9, 9))
+        rhs = np.zeros(9)
+        # unknowns: F_A0 (0, 1), F_A (2, 3), F_B (4, 5), F_B0 (6, 7), τ (8)
+        M[0:2, 0:2], M[0:2, 2:4] = np.eye(2), -np.eye(2)
+        M[2, 0:2], M[2, 2:4], M[2, 8] = r(A0, c1), [-x for x in r(A, c1)], 1.0
+        M[3:5, 2:4], M[3:5, 4:6] = np.eye(2), np.eye(2)
+        M[5, 2:4], M[5, 4:6] = r(A, c2), r(B, c2)
+        M[6:8, 6:8], M[6:8, 4:6] = np.eye(2), -np.eye(2)
+        M[8, 6:8], M[8, 4:6] = r(B0, c3), [-x for x in r(B, c3)]
+        for k, (rows, rot) in enumerate(((slice(0, 2), 2), (slice(3, 5), 5), (slice(6, 8), 8))):
+            lin = self.m[k] * (acc[k] - self.g)
+            rhs[rows] = [lin.real, lin.imag]
+            rhs[rot] = self.i[k] * alpha[k]
+        x = np.linalg.solve(M, rhs)
+        return x[:8].reshape(4, 2), x[8]
+
+
+def _task(fb: FourBar, phis, *, units="m", ordered=True, sigma=1.0, **dynamics):
+    poses = configuration(fb, np.asarray(phis, dtype=float), sigma).pose
+    return task_from_json({"poses": poses.tolist(), "units": units, "ordered": ordered,
+                           "dynamics": dynamics})
+
+
+def _hsieh(**dynamics):
+    obj = json.loads((TASKS / "hsieh2017-9.json").read_text())
+    obj["units"] = "mm"
+    obj["dynamics"] = dynamics
+    task = task_from_json(obj)
+    return task, task.published_solution
+
+
+def _run(fb, task):
+    cp = closest_poses(fb, task.poses, task.metric)
+    dyn = simulate_dynamics(fb, task.dynamics, cp, ordered=task.ordered)
+    assert dyn is not None and dyn.status == "ok", dyn and dyn.reason
+    return dyn
+
+
+# --- MuJoCo against virtual work ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def crank_rocker_cw():
+    """An ordered task met clockwise: payload off the coupler origin, gravity on, 90 rpm."""
+    task = _task(CRANK_ROCKER, [5.6, 4.4, 2.9, 1.4, 0.3], rpm=90,
+                 payload={"mass": 1.5, "center": [0.12, 0.06], "inertia": 0.002}, section=[0.03, 0.01])
+    return task, _run(CRANK_ROCKER, task)
+
+
+@pytest.fixture(scope="module")
+def hsieh():
+    task, fb = _hsieh(rpm=45)
+    return task, fb, _run(fb, task)
+
+
+def test_torque_matches_virtual_work_at_every_step_full_turn(crank_rocker_cw):
+    task, dyn = crank_rocker_cw
+    assert dyn.range.full and dyn.range.direction == -1
+    assert np.all(dyn.crank_speed < 0)  # clockwise, signed counter-clockwise positive
+    assert dyn.crank_speed == pytest.approx(-90 * 2 * math.pi / 60, rel=1e-4)
+    # a whole turn, to the rounding of the timestep to whole nanoseconds
+    assert abs(dyn.crank_angle[-1] - dyn.crank_angle[0]) == pytest.approx(2 * math.pi, rel=1e-5)
+    truth = Truth(CRANK_ROCKER, task.dynamics, dyn.range.sigma)
+    tau_vw = truth.virtual_work(dyn.crank_angle, dyn.omega) * dyn.range.direction
+    peak = np.max(np.abs(dyn.torque))
+    assert np.max(np.abs(dyn.torque - tau_vw)) <= TORQUE_TOL * peak
+    # power = torque × |speed| with the reported sign: the mean power over a turn is zero (conservative)
+    assert dyn.power == pytest.approx(dyn.torque * np.abs(dyn.crank_speed), rel=1e-12, abs=1e-12)
+    assert abs(np.trapezoid(dyn.power, dyn.time)) <= 0.01 * np.max(np.abs(dyn.power)) * dyn.time[-1]
+
+
+def test_torque_matches_virtual_work_rocking_crank_in_millimetres(hsieh):
+    task, fb, dyn = hsieh
+    assert not dyn.range.full
+    truth = Truth(fb, task.dynamics, dyn.range.sigma)
+    tau_vw = truth.virtual_work(dyn.crank_angle, dyn.omega) * dyn.range.direction
+    assert np.max(np.abs(dyn.torque - tau_vw)) <= TORQUE_TOL * np.max(np.abs(dyn.torque))
+    # the package's own analytic check agrees with this one to rounding
+    own = virtual_work_torque(mass_model(fb, task.dynamics), dyn.crank_angle, dyn.range.sigma, dyn.omega)
+    assert own * dyn.range.direction == pytest.approx(tau_vw, abs=1e-6 * np.max(np.abs(tau_vw)))
+
+
+def test_ordered_rocking_range_runs_from_first_to_last_target_on_their_branch(hsieh):
+    task, fb, dyn = hsieh
+    cp = closest_poses(fb, task.poses, task.metric)
+    on = dyn.range.targets
+    assert on == [1, 2, 3, 4, 5, 6, 7]  # the thesis' linkage has targets 0 and 8 on the other branch
+    first, last = (math.remainder(dyn.crank_angle[i] - cp.crank_angle[j], 2 * math.pi)
+                   for i, j in ((0, on[0]), (-1, on[-1])))
+    assert abs(first) < 1e-6 and abs(last) < 1e-3
+    # the crank meets targets 1…7 in order: the crank angles of the closest poses are monotone along it
+    u = np.unwrap(cp.crank_angle[on]) * dyn.range.direction
+    assert np.all(np.diff(u) > 0)
+
+
+def test_pin_forces_match_newton_euler(crank_rocker_cw, hsieh):
+    for task, fb, dyn in ((*crank_rocker_cw[:1], CRANK_ROCKER, crank_rocker_cw[1]), hsieh):
+        truth = Truth(fb, task.dynamics, dyn.range.sigma)
+        scale = np.max(dyn.pin_loads)
+        for k in range(0, dyn.steps, 97):
+            forces, tau = truth.newton_euler(dyn.crank_angle[k], dyn.omega)
+            assert np.max(np.abs(dyn.pin_forces[k] - forces)) <= PIN_TOL * scale, (k, forces)
+            tol = TORQUE_TOL * np.max(np.abs(dyn.torque))
+            assert tau * dyn.range.direction == pytest.approx(dyn.torque[k], abs=tol)
+
+
+def test_slow_crank_with_massless_links_matches_hand_statics():
+    """Payload weight only: the follower is a two-force member, the coupler balances three forces.
+    (Links of 1 kg/m³ weigh 1e-5 of the payload; much lighter ones tear MuJoCo's soft loop, which the
+    result reports as a failed status: see the next test.)"""
+    task = _task(CRANK_ROCKER, [0.3, 1.4, 2.9, 4.4, 5.6], rpm=2, density=1.0,
+                 payload={"mass": 2.0, "center": [0.15, 0.08], "inertia": 0.0}, gravity=[0.0, -9.81])
+    dyn = _run(CRANK_ROCKER, task)
+    fb = mass_model(CRANK_ROCKER, task.dynamics).fourbar  # metres
+    cfg = configuration(fb, dyn.crank_angle, dyn.range.sigma)
+    A0, B0 = complex(*fb.ground[0]), complex(*fb.ground[1])
+    P = cfg.pose[:, 0] + 1j * cfg.pose[:, 1] + np.exp(1j * cfg.pose[:, 2]) * complex(0.15, 0.08)
+    W = 2.0 * complex(0.0, -9.81)
+    u = (cfg.B - B0) / np.abs(cfg.B - B0)
+    cross = lambda p, q: np.imag(np.conj(p) * q)  # noqa: E731
+    f = -cross(P - cfg.A, W) / cross(cfg.B - cfg.A, u)  # follower force on the coupler, along u
+    F_A = -W - f * u  # crank on coupler
+    tau = cross(cfg.A - A0, F_A) * dyn.range.direction
+    peak = np.max(np.abs(tau))
+    assert np.max(np.abs(dyn.torque - tau)) <= STATIC_TOL * peak
+    loads = dyn.pin_loads
+    assert np.max(np.abs(loads[:, PINS.index("A")] - np.abs(F_A))) <= STATIC_TOL * np.max(np.abs(F_A))
+    assert np.max(np.abs(loads[:, PINS.index("B")] - np.abs(f))) <= STATIC_TOL * np.max(np.abs(F_A))
+
+
+def test_links_too_light_for_the_soft_loop_are_a_failed_status_not_a_result():
+    task = _task(CRANK_ROCKER, [0.3, 1.4, 2.9, 4.4, 5.6], rpm=2, density=1e-3,
+                 payload={"mass": 2.0, "center": [0.15, 0.08], "inertia": 0.0})
+    cp = closest_poses(CRANK_ROCKER, task.poses, task.metric)
+    dyn = simulate_dynamics(CRANK_ROCKER, task.dynamics, cp, ordered=True)
+    assert dyn is not None and dyn.status == "failed" and "loop gap" in dyn.reason
+    assert dyn.to_json()["status"] == "failed"
+
+
+# --- masses, model, outputs -------------------------------------------------------------------------------
+def test_compiled_model_carries_the_masses_and_gravity(crank_rocker_cw):
+    task, dyn = crank_rocker_cw
+    m = compile_model(dyn.mjcf)
+    truth = Truth(CRANK_ROCKER, task.dynamics, 1.0)
+    for k, name in enumerate(("crank", "coupler", "follower")):
+        assert m.body(name).mass[0] == pytest.approx(truth.m[k], rel=1e-12)
+        # the largest principal moment of a flat body is the one about z
+        assert max(m.body(name).inertia) == pytest.approx(truth.i[k], rel=1e-9)
+    assert m.opt.gravity.tolist() == [0.0, -9.81, 0.0]
+    # the coupler's centre of mass, in its body frame (the task's coupler frame)
+    assert m.body("coupler").ipos[:2] == pytest.approx([truth.c_coupler.real, truth.c_coupler.imag])
+
+
+def test_without_dynamics_the_model_is_unchanged():
+    xml = build_mjcf(CRANK_ROCKER, 0.7, 1.0)
+    assert "inertial" not in xml and "motor" not in xml and 'gravity="0 0 0"' in xml
+    assert xml == build_mjcf(CRANK_ROCKER, 0.7, 1.0, inertials=None, gravity=None)
+
+
+def test_report_object_and_csv(crank_rocker_cw, tmp_path):
+    _task_, dyn = crank_rocker_cw
+    j = dyn.to_json()
+    json.dumps(j, allow_nan=False)
+    assert j["status"] == "ok" and j["direction"] == "clockwise"
+    k = int(np.argmax(np.abs(dyn.torque)))
+    assert j["torque_peak_Nm"] == dyn.torque[k]
+    assert j["torque_rms_Nm"] == pytest.approx(np.sqrt(np.mean(dyn.torque**2)))
+    assert j["virtual_work"]["max_error_over_peak"] <= TORQUE_TOL
+    assert set(j["pin_peak_N"]) == set(PINS)
+    assert j["links"]["coupler"]["payload_mass_kg"] == 1.5
+    path = tmp_path / "dynamics.csv"
+    dyn.write_csv(path)
+    rows = path.read_text().splitlines()
+    assert rows[0] == ",".join(CSV_COLUMNS) and len(rows) == dyn.steps + 1
+    first = [float(x) for x in rows[1].split(",")]
+    assert first[1] == pytest.approx(math.degrees(math.remainder(dyn.crank_angle[0], 2 * math.pi)))
+    assert first[2] < 0 and first[5] == pytest.approx(dyn.pin_loads[0, 0])
+
+
+# --- the task block -----------------------------------------------------------------------------------------
+def _with(dynamics, units="mm"):
+    obj = {"poses": [[0, 0, 0], [1, 0.5, 0.3], [2, 0.8, 0.6]], "dynamics": dynamics}
+    if units is not None:
+        obj["units"] = units
+    return obj
+
+
+@pytest.mark.parametrize("dynamics, units, field", [
+    ({"payload": {"mass": -1}}, "mm", "dynamics.payload.mass"),
+    ({"payload": {"inertia": -0.1}}, "mm", "dynamics.payload.inertia"),
+    ({"density": 0}, "mm", "dynamics.density"),
+    ({"rpm": -60}, "mm", "dynamics.rpm"),
+    ({"rpm": float("inf")}, "mm", "dynamics.rpm"),
+    ({"rpm": "60"}, "mm", "dynamics.rpm"),
+    ({"section": [0.02]}, "mm", "dynamics.section"),
+    ({"section": [0.02, -0.005]}, "mm", "dynamics.section"),
+    ({"gravity": [0, -9.81, 0]}, "mm", "dynamics.gravity"),
+    ({"gravity": [0, float("nan")]}, "mm", "dynamics.gravity"),
+    ({"payload": {"center": [0, True]}}, "mm", "dynamics.payload.center"),
+    ({"payload": []}, "mm", "dynamics.payload"),
+    ({"speed": 3}, "mm", "dynamics.speed"),
+    ([60], "mm", "dynamics"),
+    ({}, "furlong", "units"),
+    ({}, None, "units"),
+])
+def test_bad_dynamics_block_names_the_field(dynamics, units, field):
+    with pytest.raises(InputError) as e:
+        task_from_json(_with(dynamics, units))
+    assert e.value.field == field
+
+
+def test_block_defaults_units_and_round_trip():
+    t = task_from_json(_with({"rpm": 30, "gravity": None}, "in"))
+    d = t.dynamics
+    assert (d.rpm, d.density, d.section, d.payload_mass, d.gravity, d.metres) == (
+        30.0, 2700.0, (0.02, 0.005), 1.0, None, 0.0254)
+    again = task_from_json(t.to_json())
+    assert again.dynamics == d and again.to_json()["dynamics"]["gravity"] is None
+    # without a dynamics block `units` stays free display text
+    plain = task_from_json({"poses": _with({})["poses"], "units": "furlong"})
+    assert plain.dynamics is None and plain.units == "furlong" and "dynamics" not in plain.to_json()
