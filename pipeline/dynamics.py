@@ -21,7 +21,13 @@ the constraint force read at a step boundary would carry the stair's spring forc
 motor: a flywheel body hinged at A0 whose inertia is :data:`MOTOR_INERTIA_RATIO` times the linkage's,
 coupled to the crank by the joint equality ``drive`` (``crank − φ0 = motor − φ0``). Both start at the
 analytic velocities of the constant-speed motion, so the coupling starts satisfied; the flywheel's
-speed then changes by the torque impulse over its inertia (reported: ``speed_drift``). Per step, after
+speed then changes by the torque impulse over its inertia (reported: ``speed_drift``). MuJoCo's soft
+loop leaves out the curvature term of the constraint acceleration and settles into a small following
+error a few time constants after the start, so :data:`PREROLL_STEPS` lead-in steps before the range
+are simulated and dropped. The step is the range's duration over at least :data:`MIN_STEPS` (at
+most 2 ms, whole nanoseconds); the equalities' time constant is 4 steps (``SOLREF_TIMESTEPS``): the
+error against virtual work shrinks with its square (measured 1.3 % at 0.004 s, 0.08 % at 0.001 s on
+the thesis' linkage). Per step, after
 ``mj_forward`` and ``mj_rnePostConstraint`` at the step's own state:
 
 * **torque**: the drive row's ``efc_force`` (the generalized force of the joint equality on the crank

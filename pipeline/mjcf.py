@@ -59,9 +59,10 @@ SITE_RADIUS = 0.02
 TEMPLATE_SIZE = 0.35
 #: Link density scaled so that masses do not depend on the length unit: ``DENSITY · (TEMPLATE_SIZE/size)³``.
 DENSITY = 1000.0
-#: With an explicit ``timestep``, the equalities' time constant in timesteps (MuJoCo's ``refsafe``
-#: floor: a constraint cannot be stiffer than 2 steps).
-SOLREF_TIMESTEPS = 3.0
+#: With an explicit ``timestep``, the equalities' time constant in timesteps. MuJoCo's ``refsafe``
+#: floor is 2 steps; at 2 the virtual-work error of a dynamics sweep was 5–15× that at 4 (notes of
+#: :mod:`pipeline.dynamics`), at 4 it is within 1e-3 of the peak torque.
+SOLREF_TIMESTEPS = 4.0
 #: Names of the bodies and joints (the same in :mod:`pipeline.trajectory`).
 CRANK, COUPLER, FOLLOWER = "crank", "coupler", "follower"
 #: Name of the optional motor flywheel body and joint (dynamics models only).
@@ -177,7 +178,7 @@ def build_mjcf(
     than the linkage turns the crank at its own, constant speed; the solver then starts cold at every
     step (its warm start is accepted at once when the flywheel dominates the mean inertia, which scales
     the convergence test). ``timestep`` (s) replaces the template's, and the equalities' time constant
-    becomes ``SOLREF_TIMESTEPS`` of it (the stiffest MuJoCo allows). The text loads with
+    becomes ``SOLREF_TIMESTEPS`` of it. The text loads with
     ``mujoco.MjModel.from_xml_path`` and opens in ``python -m mujoco.viewer --mjcf=FILE``.
     Raises :class:`InputError` for a four-bar that is not finite or does not assemble at φ0.
     """

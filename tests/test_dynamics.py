@@ -176,7 +176,7 @@ def crank_rocker_cw():
 
 @pytest.fixture(scope="module")
 def hsieh():
-    task, fb = _hsieh(rpm=45)
+    task, fb = _hsieh(rpm=45, payload={"mass": 1.0, "center": [2.0, -1.5], "inertia": 0.001})
     return task, fb, _run(fb, task)
 
 
@@ -346,3 +346,62 @@ def test_block_defaults_units_and_round_trip():
     # without a dynamics block `units` stays free display text
     plain = task_from_json({"poses": _with({})["poses"], "units": "furlong"})
     assert plain.dynamics is None and plain.units == "furlong" and "dynamics" not in plain.to_json()
+
+
+# --- command line, MCAP, run directory ----------------------------------------------------------------------
+def _hsieh_files(tmp_path, **dynamics):
+    obj = json.loads((TASKS / "hsieh2017-9.json").read_text())
+    obj["units"] = "mm"
+    obj["dynamics"] = dynamics
+    task_path, fb_path = tmp_path / "task.json", tmp_path / "fb.json"
+    task_path.write_text(json.dumps(obj))
+    fb_path.write_text(json.dumps(obj["published_solution"]))
+    return task_path, fb_path
+
+
+def test_check_dynamics_json(tmp_path, capsys):
+    from pipeline.cli import main
+
+    task_path, fb_path = _hsieh_files(tmp_path, rpm=20, gravity=None)
+    main(["check", str(task_path), "--fourbar", str(fb_path), "--dynamics", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    d = out["dynamics"]
+    assert d["status"] == "ok" and d["gravity_m_s2"] == [0.0, 0.0] and d["rpm"] == pytest.approx(20)
+    assert d["virtual_work"]["max_error_over_peak"] <= TORQUE_TOL
+    # a task without a block and without a known unit: exit 2, one line naming the option
+    code = main(["check", "hsieh2017-9", "--fourbar", str(fb_path), "--dynamics"])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and "--dynamics" in err[0] and "units" in err[0]
+
+
+def test_run_writes_dynamics_outputs_and_the_mcap_channel(tmp_path):
+    from mcap.reader import make_reader
+
+    from pipeline.recording import TOPIC_DYNAMICS, load_schema
+    from pipeline.runner import execute
+
+    task_path, _ = _hsieh_files(tmp_path, rpm=60)
+    outcome = execute(str(task_path), out=tmp_path / "runs", starts=2, seed=0)
+    run = Path(outcome.run_dir)
+    rep = outcome.report
+    d = rep["dynamics"]
+    assert list(rep).index("dynamics") == list(rep).index("simulation") + 1
+    assert d["status"] == "ok", d["reason"]
+    assert d["virtual_work"]["max_error_over_peak"] <= TORQUE_TOL
+    for role, name in (("dynamics_csv", "dynamics.csv"), ("figure_torque", "torque.png"),
+                       ("mjcf_dynamics", "dynamics.xml")):
+        assert rep["files"][role] == name and (run / name).stat().st_size > 0
+    rows = (run / "dynamics.csv").read_text().splitlines()
+    assert rows[0] == ",".join(CSV_COLUMNS) and len(rows) == d["steps"] + 1
+    compile_model((run / "dynamics.xml").read_text())
+    with open(run / "motion.mcap", "rb") as fh:
+        msgs = [(ch, json.loads(m.data)) for _s, ch, m in make_reader(fh).iter_messages(
+            topics=[TOPIC_DYNAMICS])]
+    assert len(msgs) == d["steps"]
+    assert msgs[0][0].metadata["torque"] == "N·m"
+    peak = max(abs(m["torque"]) for _, m in msgs)
+    assert peak == pytest.approx(abs(d["torque_peak_Nm"]))
+    jsonschema = pytest.importorskip("jsonschema")
+    schema = load_schema("fourbar.Dynamics")
+    for _, m in msgs[::200]:
+        jsonschema.validate(m, schema)
