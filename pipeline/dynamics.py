@@ -317,7 +317,7 @@ class DynamicsResult:
     when it drives the crank in its direction of motion), ``power (T,)`` W, ``pin_forces (T, 4, 2)`` N
     (on the outer link, world x–y, pins :data:`PINS`), ``virtual_work (T,)`` the analytic torque at
     the simulated crank angles (same sign convention); the setting (``range``, ``mass``, ``omega``,
-    ``timestep``), MuJoCo's ``warnings``, the loop ``gap (T,)`` m, ``status`` (``"ok"`` or
+    ``rpm``, ``timestep``), MuJoCo's ``warnings``, the loop ``gap (T,)`` m, ``status`` (``"ok"`` or
     ``"failed"``) and ``reason``."""
 
     time: Array
@@ -331,6 +331,7 @@ class DynamicsResult:
     range: WorkingRange
     mass: MassModel
     omega: float
+    rpm: float
     timestep: float
     warnings: dict[str, int] = field(default_factory=dict)
     status: str = "ok"
@@ -370,7 +371,7 @@ class DynamicsResult:
             "reason": self.reason,
             "units": {"torque": "N·m", "power": "W", "force": "N", "angle": "deg", "speed": "rad/s",
                       "mass": "kg", "length": "m", "inertia": "kg·m²", "time": "s"},
-            "rpm": abs(self.omega) * 60.0 / (2.0 * math.pi),
+            "rpm": self.rpm,
             "crank_speed_rad_s": self.omega,
             "direction": "counter-clockwise" if r.direction > 0 else "clockwise",
             "working_range": {"start_deg": _wrap_deg(r.start), "end_deg": _wrap_deg(r.end),
@@ -530,7 +531,8 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
     return DynamicsResult(
         time=rows["time"] - rows["time"][0], crank_angle=rows["phi"], crank_speed=rows["omega"],
         torque=tau_ccw * wr.direction, power=tau_ccw * rows["omega"], pin_forces=pins,
-        virtual_work=vw * wr.direction, gap=rows["gap"], range=wr, mass=mm, omega=omega, timestep=dt,
+        virtual_work=vw * wr.direction, gap=rows["gap"], range=wr, mass=mm, omega=omega,
+        rpm=float(spec.rpm), timestep=dt,
         warnings=warnings, status=status, reason=reason, mjcf=xml)
 
 

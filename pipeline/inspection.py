@@ -49,7 +49,7 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from .errors import InputError
-from .recording import CHUNK_SIZE, TOPIC_CLOSEST, TOPIC_STATE, TOPIC_TARGETS
+from .recording import CHUNK_SIZE, TOPIC_CLOSEST, TOPIC_DYNAMICS, TOPIC_STATE, TOPIC_TARGETS
 from .se2 import Array, to_affine, wrap
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -514,6 +514,33 @@ def motion_summary(c: Contents) -> Motion | None:
                   target_source=source)
 
 
+def dynamics_summary(c: Contents) -> dict[str, Any] | None:
+    """Summary of the ``/fourbar/dynamics`` messages (a file with dynamics, :mod:`pipeline.recording`):
+    ``steps``, ``undecodable``, ``time_range`` (s, the dynamics sweep's own clock), the peak
+    ``|torque|`` (N·m) and ``|power|`` (W) with the crank angle of each (deg, wrapped), the RMS torque
+    and the peak load per pin (N). ``None`` without such messages."""
+    rows, bad = [], 0
+    for _cid, log_ns, _pub, _seq, data in sorted(c.topic_messages(TOPIC_DYNAMICS), key=lambda m: m[1]):
+        try:
+            m = json.loads(data, parse_constant=_no_constants)
+            rows.append((log_ns, float(m["crank_angle"]), float(m["torque"]), float(m["power"]),
+                         [float(m["pins"][p]["norm"]) for p in ("A0", "A", "B", "B0")]))
+        except (ValueError, KeyError, TypeError):
+            bad += 1
+    if not rows:
+        return None
+    t = np.array([r[0] for r in rows], dtype=float) * 1e-9
+    phi = np.degrees(wrap(np.array([r[1] for r in rows])))
+    tau, power = np.array([r[2] for r in rows]), np.array([r[3] for r in rows])
+    pins = np.array([r[4] for r in rows])
+    kt, kp = int(np.argmax(np.abs(tau))), int(np.argmax(np.abs(power)))
+    return {"steps": len(rows), "undecodable": bad, "time_range": [float(t[0]), float(t[-1])],
+            "torque_peak_Nm": float(tau[kt]), "torque_peak_crank_angle_deg": float(phi[kt]),
+            "torque_rms_Nm": float(np.sqrt(np.mean(tau**2))), "power_peak_W": float(power[kp]),
+            "power_peak_crank_angle_deg": float(phi[kp]),
+            "pin_peak_N": dict(zip(("A0", "A", "B", "B0"), np.max(pins, axis=0).tolist(), strict=True))}
+
+
 # --- the report ------------------------------------------------------------------------------------
 @dataclass
 class Inspection:
@@ -536,6 +563,7 @@ class Inspection:
     attachments: list[dict[str, Any]]
     motion: Motion | None
     index: dict[str, Any] | None
+    dynamics: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -585,7 +613,7 @@ def inspect_mcap(path: str | Path) -> tuple[Inspection, Contents]:
         metadata={m.name: sorted(m.metadata) for m in c.metadata},
         attachments=[{"name": a.name, "media_type": a.media_type, "bytes": len(a.data),
                       "log_time": a.log_time} for a in c.attachments],
-        motion=motion_summary(c), index=index)
+        motion=motion_summary(c), index=index, dynamics=dynamics_summary(c))
     return rep, c
 
 
@@ -617,6 +645,16 @@ def format_report(rep: Inspection) -> str:
     lines += [f"  {name}: {', '.join(keys)}" for name, keys in rep.metadata.items()]
     lines.append(f"attachments: {len(rep.attachments)}")
     lines += [f"  {a['name']} ({a['media_type']}, {a['bytes']} bytes)" for a in rep.attachments]
+    dyn = rep.dynamics
+    if dyn is not None:
+        pins = ", ".join(f"{k} {v:.4g}" for k, v in dyn["pin_peak_N"].items())
+        t0, t1 = dyn["time_range"]
+        lines += [f"dynamics:    {dyn['steps']} steps, {t0:.6g} .. {t1:.6g} s"
+                  + (f" ({dyn['undecodable']} undecodable)" if dyn["undecodable"] else ""),
+                  f"  torque:    peak {dyn['torque_peak_Nm']:.4g} N·m at crank "
+                  f"{dyn['torque_peak_crank_angle_deg']:.2f}°, RMS {dyn['torque_rms_Nm']:.4g} N·m; "
+                  f"peak power {dyn['power_peak_W']:.4g} W",
+                  f"  pin loads: peak {pins} N"]
     m = rep.motion
     if m is None:
         lines.append("motion:      no readable /fourbar/state messages")

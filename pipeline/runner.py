@@ -77,7 +77,9 @@ FILES = {
     "figure_coupler_curve": "coupler_curve.png",
     "animation": "motion.gif",
     "log": "run.log",
-    # only for a task with a dynamics block
+}
+#: The files a run adds for a task with a ``dynamics`` block, by role.
+DYNAMICS_FILES = {
     "dynamics_csv": "dynamics.csv",
     "figure_torque": "torque.png",
     "mjcf_dynamics": "dynamics.xml",
@@ -295,7 +297,7 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
             timings["dynamics"] = time.perf_counter() - t
         t = time.perf_counter()
         _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
-                settings, dyn)
+                settings, None if isinstance(dyn, dict) else dyn)
         timings["recording"] = time.perf_counter() - t
         log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
@@ -322,16 +324,15 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
                                                                      "grashof", "lengths")}
         if analysis else None,
         "simulation": simulation,
-        "dynamics": None if task.dynamics is None else (
-            dyn.to_json() if dyn is not None else {"status": "failed", "reason": "no working range: the "
-                                                   "four-bar does not assemble or its closest poses "
-                                                   "span no crank angle"}),
+        "dynamics": None if task.dynamics is None else _dynamics_json(dyn),
         "synthesis": _synthesis_summary(result, n_starts, seed, settings),
         "published": published,
         "timings": timings,
         "files": {role: name for role, name in FILES.items()
                   if role in ("report", "log") or os.path.exists(path(role))},
     }
+    parts["files"].update({role: name for role, name in DYNAMICS_FILES.items()
+                           if os.path.exists(os.path.join(tmp, name))})
     report = assemble(parts)
     write_json(path("report"), report)
     return report
@@ -380,23 +381,38 @@ def _simulate(fb: FourBar, task: Task, closest: Any, mjcf_path: str, log: _Log) 
 
 def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log) -> Any:
     """The dynamics sweep (:mod:`pipeline.dynamics`) and its files: ``dynamics.csv``, ``torque.png``,
-    ``dynamics.xml``. ``None`` when there is no working range."""
+    ``dynamics.xml``. ``None`` when there is no working range, a failed ``dynamics`` object when the
+    sweep raised."""
     from . import dynamics, mjcf, plots
 
     assert task.dynamics is not None
 
     log("dynamics: driving the crank at constant speed in MuJoCo …")
-    dyn = dynamics.simulate_dynamics(fb, task.dynamics, closest, ordered=task.ordered, progress=log)
+    try:
+        dyn = dynamics.simulate_dynamics(fb, task.dynamics, closest, ordered=task.ordered, progress=log)
+    except (RuntimeError, ValueError) as e:  # numerical trouble is a status, never a crash
+        log(f"dynamics: failed ({type(e).__name__}: {e})")
+        return {"status": "failed", "reason": f"{type(e).__name__}: {e}"}
     if dyn is None:
         log("dynamics: no working range")
         return None
-    dyn.write_csv(os.path.join(tmp, FILES["dynamics_csv"]))
-    mjcf.write_mjcf(os.path.join(tmp, FILES["mjcf_dynamics"]), dyn.mjcf)
-    plots.plot_torque(os.path.join(tmp, FILES["figure_torque"]), dyn,
+    dyn.write_csv(os.path.join(tmp, DYNAMICS_FILES["dynamics_csv"]))
+    mjcf.write_mjcf(os.path.join(tmp, DYNAMICS_FILES["mjcf_dynamics"]), dyn.mjcf)
+    plots.plot_torque(os.path.join(tmp, DYNAMICS_FILES["figure_torque"]), dyn,
                       title=f"{task.name}: crank torque and power at {task.dynamics.rpm:g} rpm")
     s = dyn.to_json()
     log(f"dynamics: {s['status']}; peak torque {s['torque_peak_Nm']} N·m, peak power {s['power_peak_W']} W")
     return dyn
+
+
+def _dynamics_json(dyn: Any) -> dict[str, Any]:
+    """The report's ``dynamics`` object: the result's, or a failed status saying why there is none."""
+    if isinstance(dyn, dict):
+        return dyn
+    if dyn is None:
+        return {"status": "failed", "reason": "no working range: the four-bar does not assemble or its "
+                "closest poses span no crank angle"}
+    return dict(dyn.to_json())
 
 
 def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification: Any,

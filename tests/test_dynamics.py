@@ -220,6 +220,21 @@ def test_ordered_rocking_range_runs_from_first_to_last_target_on_their_branch(hs
     assert np.all(np.diff(u) > 0)
 
 
+def test_unordered_task_turns_counter_clockwise_over_the_span_of_its_closest_poses():
+    from pipeline.dynamics import working_range
+
+    task, fb = _hsieh()
+    poses = task.poses[::-1]  # the thesis' targets in reverse: met clockwise
+    cp = closest_poses(fb, poses, task.metric)
+    ordered = working_range(fb, cp, True)
+    free = working_range(fb, cp, False)
+    assert ordered is not None and free is not None
+    assert ordered.direction == -1 and free.direction == 1
+    assert free.start == pytest.approx(ordered.end) and free.end == pytest.approx(ordered.start)
+    forward = working_range(fb, closest_poses(fb, task.poses, task.metric), True)
+    assert forward is not None and forward.direction == 1
+
+
 def test_pin_forces_match_newton_euler(crank_rocker_cw, hsieh):
     for task, fb, dyn in ((*crank_rocker_cw[:1], CRANK_ROCKER, crank_rocker_cw[1]), hsieh):
         truth = Truth(fb, task.dynamics, dyn.range.sigma)
@@ -401,6 +416,15 @@ def test_run_writes_dynamics_outputs_and_the_mcap_channel(tmp_path):
     assert msgs[0][0].metadata["torque"] == "N·m"
     peak = max(abs(m["torque"]) for _, m in msgs)
     assert peak == pytest.approx(abs(d["torque_peak_Nm"]))
+    # fourbar inspect lists the channel and summarises it from the file alone
+    from pipeline.inspection import format_report, inspect_mcap
+
+    rep_mcap, _ = inspect_mcap(run / "motion.mcap")
+    assert rep_mcap.intact and TOPIC_DYNAMICS in {c["topic"] for c in rep_mcap.channels}
+    assert rep_mcap.dynamics["steps"] == d["steps"]
+    assert rep_mcap.dynamics["torque_peak_Nm"] == pytest.approx(d["torque_peak_Nm"])
+    assert rep_mcap.dynamics["pin_peak_N"] == pytest.approx(d["pin_peak_N"])
+    assert "dynamics:" in format_report(rep_mcap)
     jsonschema = pytest.importorskip("jsonschema")
     schema = load_schema("fourbar.Dynamics")
     for _, m in msgs[::200]:
