@@ -80,6 +80,9 @@ GAP_LIMIT = 1e-3
 MIN_RANGE = 1e-3
 #: A speed (rad/s) below this is zero (virtual work divides by ω).
 MIN_SPEED = 1e-12
+#: The x, y force entries of a spatial force in MuJoCo's ``[rotation(3), translation(3)]`` layout
+#: (``cfrc_int``).
+FORCE_XY = slice(3, 5)
 #: Pins, in the order of :attr:`DynamicsResult.pin_forces`.
 PINS = ("A0", "A", "B", "B0")
 #: Columns of ``dynamics.csv``.
@@ -333,6 +336,7 @@ class DynamicsResult:
     omega: float
     rpm: float
     timestep: float
+    lead_in: int = 0
     warnings: dict[str, int] = field(default_factory=dict)
     status: str = "ok"
     reason: str = ""
@@ -378,6 +382,7 @@ class DynamicsResult:
                               "swept_deg": math.degrees(r.span), "full_turn": r.full,
                               "sigma": r.sigma, "targets": r.targets, "note": r.note},
             "steps": self.steps,
+            "lead_in_steps": self.lead_in,
             "timestep_s": self.timestep,
             "duration_s": float(self.time[-1] - self.time[0]) if self.steps else 0.0,
             "torque_peak_Nm": tq,
@@ -499,7 +504,7 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
             rows["omega"][k] = v_qvel[crank_v]
             rows["drive"][k] = v_force[drive_row]
             rows["loop"][k] = v_force[loop_rows][:2]
-            rows["cfrc"][k] = v_cfrc[bodies, 3:5]
+            rows["cfrc"][k] = v_cfrc[bodies, FORCE_XY]
             rows["gap"][k] = np.linalg.norm(v_site[s1] - v_site[s2])
             if k < n - 1:
                 check(model, data)
@@ -517,6 +522,9 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
     pins = np.stack([rows["cfrc"][:, 0], rows["cfrc"][:, 1], rows["loop"], rows["cfrc"][:, 2]], axis=1)
     vw = virtual_work_torque(mm, rows["phi"], wr.sigma, omega)
     status, reason = "ok", f"{steps} steps, {math.degrees(wr.span):.1f}° at {spec.rpm:g} rpm"
+    if pre < PREROLL_STEPS:
+        reason += (f"; only {pre} lead-in steps (the range starts at a dead-point stop), so the first "
+                   "steps carry MuJoCo's start transient")
     finite = all(np.all(np.isfinite(x)) for x in (tau_ccw, pins, rows["phi"], rows["omega"]))
     gap_max = float(np.max(rows["gap"])) if finite else math.inf
     if warnings or not finite:
@@ -532,7 +540,7 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
         time=rows["time"] - rows["time"][0], crank_angle=rows["phi"], crank_speed=rows["omega"],
         torque=tau_ccw * wr.direction, power=tau_ccw * rows["omega"], pin_forces=pins,
         virtual_work=vw * wr.direction, gap=rows["gap"], range=wr, mass=mm, omega=omega,
-        rpm=float(spec.rpm), timestep=dt,
+        rpm=float(spec.rpm), timestep=dt, lead_in=pre,
         warnings=warnings, status=status, reason=reason, mjcf=xml)
 
 

@@ -302,7 +302,6 @@ def _set_inertial(body: ET.Element, inertial: Inertial) -> None:
     el = ET.Element("inertial", pos=_num(inertial.center[0], inertial.center[1], 0.0),
                     mass=_num(inertial.mass),
                     fullinertia=_num(t[0, 0], t[1, 1], t[2, 2], t[0, 1], t[0, 2], t[1, 2]))
-    el.tail = body.text
     body.insert(0, el)
 
 

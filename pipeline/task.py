@@ -253,7 +253,7 @@ def dynamics_from_json(obj: Any, units: Any) -> DynamicsSpec:
     return DynamicsSpec(
         rpm=_scalar(d["rpm"], "dynamics.rpm", "rev/min", positive=True),
         density=_scalar(d["density"], "dynamics.density", "kg/m³", positive=True),
-        section=_vector(d["section"], "dynamics.section", "[width, thickness] in m", positive=True),
+        section=_vector(d["section"], "dynamics.section", "[width, thickness] in m", unit="m"),
         payload_mass=_scalar(pay["mass"], "dynamics.payload.mass", "kg"),
         payload_center=_vector(pay["center"], "dynamics.payload.center",
                                f"[x, y] in the coupler frame, {units}"),
@@ -282,11 +282,11 @@ def _scalar(v: Any, fld: str, unit: str, positive: bool = False) -> float:
     return x
 
 
-def _vector(v: Any, fld: str, what: str, positive: bool = False) -> tuple[float, float]:
+def _vector(v: Any, fld: str, what: str, unit: str | None = None) -> tuple[float, float]:
+    """Two finite numbers; with ``unit`` both must also be positive (a size in that unit)."""
     if not isinstance(v, list) or len(v) != 2:
         raise InputError(fld, f"must be a list of 2 numbers: {what}")
-    unit = what.split(" in ")[-1]
-    if positive:
+    if unit is not None:
         x, y = (_scalar(c, fld, unit, positive=True) for c in v)
         return x, y
     for c in v:
