@@ -11,8 +11,9 @@ coupler is the bar A–B plus the payload (mass ``m_p`` at ``payload.center`` of
 Working range (:func:`working_range`): a crank that turns fully makes one whole turn from the first
 target's crank angle; a rocking crank goes from the first to the last target's crank angle on the
 branch that holds most closest poses (an ordered task: in the task's order; otherwise the span of
-those closest poses; the others are listed in the range's ``note``), never closer to a dead point than :data:`pipeline.simulate.DEAD_POINT_STOP`. The direction is
-the one that meets an ordered task's targets in order (:func:`pipeline.circuits.defects`), otherwise
+those closest poses; the others are listed in the range's ``note``), never closer to a dead point
+than :data:`pipeline.simulate.DEAD_POINT_STOP`. The direction is the one that meets an ordered task's
+targets in order (:func:`pipeline.circuits.defects`), otherwise
 counter-clockwise. (Issue 11's drivable arc will supply the range; this is the stand-in.)
 
 The drive (:func:`simulate_dynamics`). Constant speed needs a reference that moves *continuously*,
