@@ -447,14 +447,16 @@ def _finite(obj: Any) -> Any:
 
 def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ordered: bool = False,
                       min_steps: int = MIN_STEPS, stop: float = DEAD_POINT_STOP,
+                      working: WorkingRange | None = None,
                       progress: Callable[[str], None] | None = None) -> DynamicsResult | None:
     """Drive ``fourbar`` (task length units) at the constant speed of ``spec`` (a
     :class:`pipeline.task.DynamicsSpec`) through its working range for the closest poses ``closest``
     (``ordered``: the task's order sets the direction) in MuJoCo, and read the torque and pin forces
     at every step (module doc). ``None`` when there is no working range (the four-bar does not
-    assemble, or the closest poses span no crank angle)."""
-    wr = working_range(fourbar, closest, ordered, stop=stop)
-    if wr is None:
+    assemble, or the closest poses span no crank angle). ``working`` replaces :func:`working_range`
+    (e.g. the working range of a drivable arc: its ends must stay clear of the crank's dead points)."""
+    wr = working if working is not None else working_range(fourbar, closest, ordered, stop=stop)
+    if wr is None or wr.span < MIN_RANGE:
         return None
     mm = mass_model(fourbar, spec)
     omega = wr.direction * float(spec.rpm) * 2.0 * math.pi / 60.0
@@ -548,7 +550,8 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
 def _preroll(fourbar: FourBar, wr: WorkingRange, step_angle: float, stop: float) -> int:
     """Lead-in steps before the working range: :data:`PREROLL_STEPS`, fewer where a rocking crank's
     stop short of its dead point comes first."""
-    if wr.full or step_angle <= 0:
+    lp = loops(fourbar)
+    if wr.full or step_angle <= 0 or (lp and lp[0].kind == "full"):  # no dead point on the way in
         return PREROLL_STEPS
     stops = crank_stops(fourbar, wr.start, stop=stop)
     if stops is None:

@@ -20,7 +20,14 @@ import numpy as np
 import pytest
 
 from pipeline.closest import closest_poses
-from pipeline.dynamics import CSV_COLUMNS, PINS, mass_model, simulate_dynamics, virtual_work_torque
+from pipeline.dynamics import (
+    CSV_COLUMNS,
+    PINS,
+    PREROLL_STEPS,
+    mass_model,
+    simulate_dynamics,
+    virtual_work_torque,
+)
 from pipeline.errors import InputError
 from pipeline.fourbar import FourBar, configuration
 from pipeline.mjcf import build_mjcf, compile_model
@@ -198,7 +205,7 @@ def test_torque_matches_virtual_work_at_every_step_full_turn(crank_rocker_cw):
 
 def test_torque_matches_virtual_work_rocking_crank_in_millimetres(hsieh):
     task, fb, dyn = hsieh
-    assert not dyn.range.full
+    assert not dyn.range.full and dyn.lead_in == PREROLL_STEPS
     truth = Truth(fb, task.dynamics, dyn.range.sigma)
     tau_vw = truth.virtual_work(dyn.crank_angle, dyn.omega) * dyn.range.direction
     assert np.max(np.abs(dyn.torque - tau_vw)) <= TORQUE_TOL * np.max(np.abs(dyn.torque))
@@ -233,6 +240,22 @@ def test_unordered_task_turns_counter_clockwise_over_the_span_of_its_closest_pos
     assert free.start == pytest.approx(ordered.end) and free.end == pytest.approx(ordered.start)
     forward = working_range(fb, closest_poses(fb, task.poses, task.metric), True)
     assert forward is not None and forward.direction == 1
+
+
+def test_a_given_working_range_is_driven_as_given():
+    from pipeline.dynamics import WorkingRange
+
+    task = _task(CRANK_ROCKER, [0.3, 1.4, 2.9, 4.4, 5.6], rpm=30)
+    cp = closest_poses(CRANK_ROCKER, task.poses, task.metric)
+    given = WorkingRange(2.0, 0.5, 1.0, -1, False, [1], "a piece of the turn, clockwise")
+    dyn = simulate_dynamics(CRANK_ROCKER, task.dynamics, cp, working=given)
+    assert dyn is not None and dyn.status == "ok" and dyn.range == given
+    assert dyn.lead_in == PREROLL_STEPS  # the crank turns fully: nothing stops the lead-in
+    assert dyn.crank_angle[0] == pytest.approx(2.0, abs=1e-6)
+    assert dyn.crank_angle[-1] == pytest.approx(0.5, abs=1e-4) and np.all(dyn.crank_speed < 0)
+    truth = Truth(CRANK_ROCKER, task.dynamics, 1.0)
+    tau_vw = truth.virtual_work(dyn.crank_angle, dyn.omega) * -1
+    assert np.max(np.abs(dyn.torque - tau_vw)) <= TORQUE_TOL * np.max(np.abs(dyn.torque))
 
 
 def test_pin_forces_match_newton_euler(crank_rocker_cw, hsieh):
