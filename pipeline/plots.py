@@ -185,21 +185,22 @@ def plot_residual(path: str | os.PathLike[str], data: Any, *, title: str | None 
 
 
 def plot_torque(path: str | os.PathLike[str], dyn: Any, *, title: str | None = None) -> str:
-    """Crank torque (N·m) and power (W) against the crank angle (degrees, continuous from the start
-    of the sweep) of a :class:`pipeline.dynamics.DynamicsResult`, with the virtual-work torque dashed."""
+    """Crank torque (N·m, the virtual-work torque dashed) and power (W) of a
+    :class:`pipeline.dynamics.DynamicsResult` in two panels over the crank angle (degrees, continuous
+    from the start of the sweep). At constant speed the power is the torque times the speed, so the
+    two curves have one shape; the panels give each its own unit."""
     deg = np.degrees(np.asarray(dyn.crank_angle, dtype=float))
-    fig, ax = plt.subplots(figsize=FIGSIZE)
-    ax.plot(deg, dyn.torque, color="tab:blue", lw=1.4, label="torque, MuJoCo")
-    ax.plot(deg, dyn.virtual_work, color="k", lw=0.8, ls="--", label="torque, virtual work")
-    ax.set_xlabel("crank angle (deg, world angle of A0→A)")
-    ax.set_ylabel("crank torque (N·m)", color="tab:blue")
-    ax.axhline(0.0, color="0.7", lw=0.6)
-    ax.grid(alpha=0.3)
-    ax2 = ax.twinx()
-    ax2.plot(deg, dyn.power, color="tab:red", lw=1.0, label="power")
-    ax2.set_ylabel("power (W)", color="tab:red")
-    lines = ax.get_lines()[:2] + ax2.get_lines()
-    ax.legend(lines, [str(x.get_label()) for x in lines], loc="best", fontsize=8)
+    fig, (ax, ax2) = plt.subplots(2, 1, figsize=FIGSIZE, sharex=True)
+    ax.plot(deg, dyn.torque, color="tab:blue", lw=1.6, label="MuJoCo")
+    ax.plot(deg, dyn.virtual_work, color="k", lw=0.8, ls="--", label="virtual work")
+    ax.set_ylabel("crank torque (N·m)")
+    ax.legend(loc="best", fontsize=8)
+    ax2.plot(deg, dyn.power, color="tab:red", lw=1.2)
+    ax2.set_ylabel("power (W)")
+    ax2.set_xlabel("crank angle (deg, world angle of A0→A)")
+    for a in (ax, ax2):
+        a.axhline(0.0, color="0.7", lw=0.6)
+        a.grid(alpha=0.3)
     ax.set_title(title or "crank torque and power at constant speed")
     return _save(fig, path)
 
