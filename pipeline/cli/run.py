@@ -142,6 +142,12 @@ def summary(report: dict[str, Any], run_dir: str) -> list[str]:
         f"  simulation  {sim.get('verdict', 'not run')}"
         + (f" ({sim.get('steps')} steps, max loop gap {_num(sim.get('max_gap'), '.2g')})" if sim else ""),
     ]
+    dyn = report.get("dynamics")
+    if dyn is not None:
+        ok = dyn.get("status") == "ok"
+        lines.append(f"  dynamics    {dyn.get('status')}: " + (
+            f"peak torque {_num(dyn.get('torque_peak_Nm'))} N·m, peak power {_num(dyn.get('power_peak_W'))} W "
+            f"at {_num(dyn.get('rpm'))} rpm" if ok else str(dyn.get("reason"))))
     if report.get("reasons"):
         lines.append(f"  why         {'; '.join(report['reasons'])}")
     lines.append(f"  files       {run_dir}/ ({', '.join(sorted((report.get('files') or {}).values()))})")
