@@ -144,10 +144,10 @@ def summary(report: dict[str, Any], run_dir: str) -> list[str]:
     ]
     dyn = report.get("dynamics")
     if dyn is not None:
-        ok = dyn.get("status") == "ok"
-        lines.append(f"  dynamics    {dyn.get('status')}: " + (
-            f"peak torque {_num(dyn.get('torque_peak_Nm'))} N·m, peak power "
-            f"{_num(dyn.get('power_peak_W'))} W at {_num(dyn.get('rpm'))} rpm" if ok else str(dyn.get("reason"))))
+        what = (f"peak torque {_num(dyn.get('torque_peak_Nm'))} N·m, peak power "
+                f"{_num(dyn.get('power_peak_W'))} W at {_num(dyn.get('rpm'))} rpm")
+        lines.append(f"  dynamics    {dyn.get('status')}: "
+                     + (what if dyn.get("status") == "ok" else str(dyn.get("reason"))))
     if report.get("reasons"):
         lines.append(f"  why         {'; '.join(report['reasons'])}")
     lines.append(f"  files       {run_dir}/ ({', '.join(sorted((report.get('files') or {}).values()))})")
