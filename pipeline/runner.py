@@ -66,6 +66,12 @@ FILES = {
     "html": "report.html",
     "log": "run.log",
 }
+#: The files a run adds for a task with a ``dynamics`` block, by role.
+DYNAMICS_FILES = {
+    "dynamics_csv": "dynamics.csv",
+    "figure_torque": "torque.png",
+    "mjcf_dynamics": "dynamics.xml",
+}
 
 
 @dataclass(frozen=True)
@@ -272,14 +278,19 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     # 3. MJCF + MuJoCo sweep + verification, 4. MCAP log
     verification = None
     simulation = None
+    dyn = None
     if assembled:
         t = time.perf_counter()
         verification = _simulate(fb, task, closest, path("mjcf"), log)
         simulation = verification.to_json()
         timings["simulation"] = time.perf_counter() - t
+        if task.dynamics is not None:
+            t = time.perf_counter()
+            dyn = _dynamics(fb, task, closest, tmp, log, mu_min)
+            timings["dynamics"] = time.perf_counter() - t
         t = time.perf_counter()
         _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
-                settings)
+                settings, None if isinstance(dyn, dict) else dyn)
         timings["recording"] = time.perf_counter() - t
         log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
@@ -309,12 +320,15 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
                                                                      "grashof", "lengths", "drivable")}
         if analysis else None,
         "simulation": simulation,
+        "dynamics": None if task.dynamics is None else _dynamics_json(dyn),
         "synthesis": _synthesis_summary(result, n_starts, seed, settings),
         "published": published,
         "timings": timings,
         "files": {role: name for role, name in FILES.items()
                   if role in ("report", "log", "html") or os.path.exists(path(role))},
     }
+    parts["files"].update({role: name for role, name in DYNAMICS_FILES.items()
+                           if os.path.exists(os.path.join(tmp, name))})
     report = assemble(parts)
     # 6. the interactive page (it embeds the report; its own time is added to the report after)
     t = time.perf_counter()
@@ -382,9 +396,47 @@ def _simulate(fb: FourBar, task: Task, closest: Any, mjcf_path: str, log: _Log) 
     return v
 
 
+def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min: float) -> Any:
+    """The dynamics sweep (:mod:`pipeline.dynamics`) and its files: ``dynamics.csv``, ``torque.png``,
+    ``dynamics.xml``. ``None`` when there is no working range, a failed ``dynamics`` object when the
+    sweep raised."""
+    from . import dynamics, mjcf, plots
+
+    assert task.dynamics is not None
+
+    log("dynamics: driving the crank at constant speed in MuJoCo …")
+    try:
+        wr = dynamics.arc_working_range(fb, closest, mu_min, task.ordered)
+        dyn = dynamics.simulate_dynamics(fb, task.dynamics, closest, ordered=task.ordered, working=wr,
+                                         progress=log)
+    except (RuntimeError, ValueError) as e:  # numerical trouble is a status, never a crash
+        log(f"dynamics: failed ({type(e).__name__}: {e})")
+        return {"status": "failed", "reason": f"{type(e).__name__}: {e}"}
+    if dyn is None:
+        log("dynamics: no working range")
+        return None
+    dyn.write_csv(os.path.join(tmp, DYNAMICS_FILES["dynamics_csv"]))
+    mjcf.write_mjcf(os.path.join(tmp, DYNAMICS_FILES["mjcf_dynamics"]), dyn.mjcf)
+    plots.plot_torque(os.path.join(tmp, DYNAMICS_FILES["figure_torque"]), dyn,
+                      title=f"{task.name}: crank torque and power at {task.dynamics.rpm:g} rpm")
+    s = dyn.to_json()
+    log(f"dynamics: {s['status']}; peak torque {s['torque_peak_Nm']} N·m, peak power {s['power_peak_W']} W")
+    return dyn
+
+
+def _dynamics_json(dyn: Any) -> dict[str, Any]:
+    """The report's ``dynamics`` object: the result's, or a failed status saying why there is none."""
+    if isinstance(dyn, dict):
+        return dyn
+    if dyn is None:
+        return {"status": "failed", "reason": "no working range: the four-bar does not assemble or its "
+                "closest poses span no crank angle"}
+    return dict(dyn.to_json())
+
+
 def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification: Any,
             analysis: dict[str, Any] | None, errors: dict[str, float], seed: int, n_starts: int,
-            settings: PenaltySettings) -> None:
+            settings: PenaltySettings, dynamics: Any = None) -> None:
     from . import recording
 
     sim = verification.to_json()
@@ -396,7 +448,8 @@ def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification:
         metadata={"task": task.name, "starts": n_starts, "seed": seed,
                   "penalties": settings.to_json(), "version": __version__},
         results={"errors": errors, "defects": (analysis or {}).get("defects"),
-                 "verdict": sim.get("verdict"), "max_gap": sim.get("max_gap")})
+                 "verdict": sim.get("verdict"), "max_gap": sim.get("max_gap")},
+        dynamics=dynamics)
 
 
 def _figures(tmp: str, task: Task, fb: FourBar, closest: Any, result: Any, verification: Any,
