@@ -379,12 +379,13 @@ def _refine_one(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
         trial = min(max(mid + d, lo), hi)
         ft = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
         if not ft < f:
-            if abs(d) < 1e-14:
-                break
             trial = min(max(mid + 0.25 * d, lo), hi)  # one shorter try
             ft = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
             if not ft < f:
-                break
+                if h <= MIN_ANGLE_STEP:
+                    break
+                h = max(1e-2 * h, MIN_ANGLE_STEP)  # the difference step's truncation may be the cause
+                continue
         converged = abs(trial - phi) < 1e-13
         # the difference step follows the Newton step down (its truncation error, ∝ h², would
         # otherwise stop the iteration about 1e-11 rad from the minimum)

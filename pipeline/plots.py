@@ -85,7 +85,16 @@ def draw_fourbar(ax: Axes, fb: FourBar, pose: Array, *, color: str = "tab:blue")
     ax.add_patch(Polygon(tri, closed=True, facecolor=color, alpha=0.15, edgecolor=color, lw=1.5,
                          label="coupler"))
     ax.plot(*np.array([A0, B0]).T, "k^", ms=9)
+    _driven_pivot(ax, fb)
     ax.plot(*np.array([A, B]).T, "o", color="k", mfc="white", ms=6)
+
+
+def _driven_pivot(ax: Axes, fb: FourBar) -> None:
+    """Ring and label the driven ground pivot (A0: the crank's, SPEC §1)."""
+    A0 = fb.ground[0]
+    ax.plot(A0[0], A0[1], "o", ms=15, mfc="none", mec="tab:red", mew=1.6, label="driven pivot (A0)")
+    ax.annotate("A0 driven", xy=(float(A0[0]), float(A0[1])), fontsize=7, color="tab:red",
+                xytext=(6, -10), textcoords="offset points")
 
 
 def _panel(ax: Axes, fb: FourBar, task: Task, closest: ClosestPoses, at: int, title: str) -> None:
@@ -142,6 +151,7 @@ def plot_coupler_curve(path: str | os.PathLike[str], fourbar: FourBar, task: Tas
         ax.plot(closest.pose[:, 0], closest.pose[:, 1], "o", mfc="none", color="tab:red", ms=7,
                 label="closest poses")
     ax.plot(*fourbar.ground.T, "k^", ms=9, label="ground pivots")
+    _driven_pivot(ax, fourbar)
     _labels(ax, task)
     ax.set_title(title or f"{task.name}: coupler curve (path of the coupler origin)", fontsize=9)
     ax.legend(fontsize=7, loc="best")

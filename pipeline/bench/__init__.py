@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 #: Benchmark modules by name, in the order ``fourbar bench all`` runs them.
-BENCHMARKS = ("closest", "synth", "sim", "mcap", "scaling", "html", "dynamics")
+BENCHMARKS = ("closest", "synth", "sim", "mcap", "scaling", "html", "dynamics", "drivable")
 
 
 @dataclass(frozen=True)
