@@ -196,7 +196,8 @@ def test_end_rows_move_the_pose_with_the_end_of_its_arc():
                         f = FourBar.from_params(s + sg * eps * np.eye(10)[k])
                         b = min((b for b in arcs(f, mu0) if not b.closed and b.sigma == a.sigma),
                                 key=lambda b: abs(getattr(b, end) - phi))
-                        ys.append(m.coords(to_affine(_end_pose(f, getattr(b, end), a.sigma, kind))).reshape(6))
+                        pose = _end_pose(f, getattr(b, end), a.sigma, kind)
+                        ys.append(m.coords(to_affine(pose)).reshape(6))
                     fd[:, k] = (ys[0] - ys[1]) / (2 * eps)
                 assert np.max(np.abs(J[0] - fd)) <= 1e-5 * np.max(np.abs(fd))
             done += 1
