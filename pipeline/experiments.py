@@ -63,8 +63,6 @@ FIGURE3_ITERATIONS = 300
 FIGURE3_STARTS = 40
 TRADEOFF_STARTS = 60
 TRADEOFF_MINIMA = (0.0, 10.0, 20.0, 30.0, 40.0)
-#: Width (degrees) of the transmission penalty's activation zone in the trade-off study.
-TRADEOFF_OFFSET_DEG = 0.5
 #: Iteration limit of each trade-off evolution.
 TRADEOFF_ITERATIONS = 200
 #: Perturbed starts around a neighbouring point's best four-bar, as a fraction of the starts.
@@ -290,21 +288,22 @@ def _fmt(x: float | None) -> str:
 
 
 def tradeoff_settings(min_deg: float) -> PenaltySettings:
-    """The penalties of one trade-off point: folding and one branch; the transmission angle bound
-    when ``min_deg > 0``, with the narrow activation zone ``TRADEOFF_OFFSET_DEG`` (the results end
-    closer to the bound than with the library default of 2°: at 30°, position RMS 0.213 against
-    0.225 in a 12-start comparison)."""
-    opts: dict[str, Any] = {"folding": True, "branch": True}
-    if min_deg > 0:
-        opts["transmission"] = {"min_deg": float(min_deg), "offset_deg": TRADEOFF_OFFSET_DEG}
+    """The requirements of one trade-off point, under the whole-range rule (SPEC §6): the closest
+    poses on one drivable arc, the transmission angle within [``min_deg``, 180° − ``min_deg``]
+    everywhere on it (``min_deg = 0``: one branch, no crank dead point between the targets)."""
+    opts: dict[str, Any] = {"drivable": True,
+                            "transmission": {"enabled": min_deg > 0, "min_deg": float(min_deg)}}
     return PenaltySettings.from_json(opts)
 
 
 def _summary(a: Analysis) -> dict[str, Any]:
+    """Errors, defects and the transmission angle: over the working range when the closest poses lie
+    on one drivable arc (the whole-range rule), else at the targets."""
     j = a.to_json()
+    mu = (j.get("drivable") or {}).get("transmission_over_range_deg") or j["transmission"]
     return {"position_rms": j["rms"]["position"], "metric_rms": j["rms"]["distance"],
-            "angle_max_deg": j["max_angle_error_deg"], "transmission_min_deg": j["transmission"]["min_deg"],
-            "transmission_max_deg": j["transmission"]["max_deg"],
+            "angle_max_deg": j["max_angle_error_deg"], "transmission_min_deg": mu["min_deg"],
+            "transmission_max_deg": mu["max_deg"],
             "defects": {k: j["defects"][k] for k in ("circuit", "branch", "order")}}
 
 
@@ -361,7 +360,7 @@ def transmission_tradeoff(task: Task | None = None, minima: Sequence[float] = TR
             points.append(TradeoffPoint(mu, 0, runs[mu], None, None, None, None, None, None, None))
             continue
         c = best[mu]
-        s = _summary(analyse(c.fourbar, task, c.closest))
+        s = _summary(analyse(c.fourbar, task, c.closest, mu_min=math.radians(mu)))
         points.append(TradeoffPoint(min_deg=mu, feasible=count[mu], starts=runs[mu],
                                     position_rms=s["position_rms"], metric_rms=s["metric_rms"],
                                     angle_max_deg=s["angle_max_deg"],
@@ -385,7 +384,7 @@ def plot_tradeoff(result: TradeoffResult, path: str | os.PathLike[str]) -> str:
     pts = [p for p in result.points if p.position_rms is not None]
     rms = [float(p.position_rms) for p in pts if p.position_rms is not None]  # all of pts (typed for mypy)
     ax.plot([p.min_deg for p in pts], rms, "o-", color="tab:blue",
-            label="best defect-free result (penalties on)")
+            label="best drivable result (μ in bounds over the whole working range)")
     for p in pts:
         ax.annotate(f"{p.position_rms:.3g}", (p.min_deg, p.position_rms), textcoords="offset points",
                     xytext=(4, 6), fontsize=8)
