@@ -38,6 +38,7 @@ LAYERS: dict[str, int] = {
     "evolution": 6,
     "starts": 6,
     "synthesis": 6,
+    "burmester": 6,
     # physics
     "mjcf": 7,
     "simulate": 7,
