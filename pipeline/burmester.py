@@ -435,19 +435,21 @@ CURVE_LINES = 400
 CURVE_WINDOW = 2.5
 
 
-def curves(poses: ArrayLike, lines: int = CURVE_LINES, window: float = CURVE_WINDOW,
+def curves(poses: ArrayLike, lines: int = CURVE_LINES, half_width: float | None = None,
            centre: ArrayLike | None = None) -> Curves:
     """The circle-point and centre-point cubics of four poses ``(4, 3)`` as sampled points.
 
     The circle-point cubic ``det[M_1 v, M_2 v, M_3 v] = 0`` is cut by ``lines`` vertical and
-    ``lines`` horizontal lines over a square window (half-width ``window`` spreads about ``centre``,
-    coupler frame; default the coupler origin): on each line it is a cubic in one variable (its
+    ``lines`` horizontal lines over a square window (``half_width``, length units, default
+    ``CURVE_WINDOW`` spreads of the positions, about ``centre``, coupler frame; default the coupler
+    origin): on each line it is a cubic in one variable (its
     coefficients from four values, its roots from the companion matrices). The centre of each circle
     point is the null vector of ``[M_j v]`` (points with the centre at infinity are dropped)."""
     q = check_poses(poses, 4)
     frame = _normalised(q)
     M = frame.M
     c0 = np.zeros(2) if centre is None else np.asarray(centre, float) / frame.scale
+    window = CURVE_WINDOW if half_width is None else float(half_width) / frame.scale
     grid = np.linspace(-window, window, lines)
     nodes = np.array([-1.0, -1 / 3, 1 / 3, 1.0]) * window
     V = np.vander(nodes, 4)

@@ -48,6 +48,7 @@ LAYERS: dict[str, int] = {
     "inspection": 8,
     "report": 8,
     "plots": 8,
+    "burmester_plot": 8,
     "animation": 8,
     # orchestration
     "runner": 9,

@@ -13,7 +13,7 @@ import sys
 from ..errors import InputError
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMANDS = ("run", "check", "inspect", "batch", "bench")
+COMMANDS = ("run", "check", "inspect", "batch", "bench", "exact")
 
 
 def build_parser() -> argparse.ArgumentParser:
