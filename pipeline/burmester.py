@@ -48,6 +48,7 @@ over all the task's targets.
 
 from __future__ import annotations
 
+import cmath
 import itertools
 import math
 from dataclasses import dataclass
@@ -209,53 +210,77 @@ def _newton(M: Array, x: Array) -> Array:
     return x
 
 
-def _poly_mul(a: Array, b: Array) -> Array:
-    return np.convolve(a, b)
-
-
-def _poly_add(*ps: Array) -> Array:
-    n = max(len(p) for p in ps)
-    out = np.zeros(n, dtype=ps[0].dtype)
-    for p in ps:
-        out[n - len(p):] += p
+def _poly_mul(a: list[float], b: list[float]) -> list[float]:
+    """Product of polynomials given by coefficients, highest power first (plain floats: these are
+    three to five numbers, where numpy's per-call overhead would dominate)."""
+    out = [0.0] * (len(a) + len(b) - 1)
+    for i, x in enumerate(a):
+        for j, y in enumerate(b):
+            out[i + j] += x * y
     return out
+
+
+def _poly_sub(a: list[float], b: list[float]) -> list[float]:
+    n = max(len(a), len(b))
+    a, b = [0.0] * (n - len(a)) + a, [0.0] * (n - len(b)) + b
+    return [x - y for x, y in zip(a, b, strict=True)]
+
+
+def _polyval(c: list[float], x: complex) -> complex:
+    v = 0j
+    for ci in c:
+        v = v * x + ci
+    return v
+
+
+def _conic_at(a: list[list[float]], s: complex, t: complex) -> complex:
+    """The conic ``[s, t, 1] a [s, t, 1]ᵀ`` (``a`` 3×3 symmetric, as lists)."""
+    return (a[0][0] * s + 2 * a[0][1] * t + 2 * a[0][2]) * s + (a[1][1] * t + 2 * a[1][2]) * t + a[2][2]
 
 
 def _conic_points(Q1: Array, Q2: Array) -> tuple[Array, int]:
     """The common points of two conics ``Q (3, 3)`` (symmetric, on ``(s, t, 1)``): ``(k, 2)`` complex
-    points and the number of intersections at infinity (``4 − k`` for a quartic eliminant)."""
+    points and the number of intersections at infinity (``4 − k``: the degree the eliminant lost).
+
+    With ``Q_k = a_k t² + β_k(s) t + γ_k(s)`` the resultant in t is
+    ``(a1 γ2 − a2 γ1)² − (a1 β2 − a2 β1)(β1 γ2 − β2 γ1)``, a quartic in s; its roots are the
+    eigenvalues of its companion matrix, and t is the root of ``Q_1(s, ·)`` (or of the linear
+    combination ``a2 Q1 − a1 Q2``) that best satisfies both."""
     c, s = math.cos(_GENERIC_TURN), math.sin(_GENERIC_TURN)
     T = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     A = [T.T @ Q @ T for Q in (Q1, Q2)]
-    A = [a / np.linalg.norm(a) for a in A]
-    # Q(s, t) = a t² + β(s) t + γ(s), coefficients highest power first
-    al = [a[1, 1] for a in A]
-    be = [np.array([2 * a[0, 1], 2 * a[1, 2]]) for a in A]
-    ga = [np.array([a[0, 0], 2 * a[0, 2], a[2, 2]]) for a in A]
-    p = _poly_add(al[0] * ga[1], -al[1] * ga[0])  # a1 γ2 − a2 γ1
-    q = _poly_add(al[0] * be[1], -al[1] * be[0])  # a1 β2 − a2 β1
-    r = _poly_add(_poly_mul(be[0], ga[1]), -_poly_mul(be[1], ga[0]))  # β1 γ2 − β2 γ1
-    res = _poly_add(_poly_mul(p, p), -_poly_mul(q, r))
-    lead = np.max(np.abs(res)) if np.any(res) else 0.0
-    if lead == 0.0:
+    A = [(a / np.linalg.norm(a)).tolist() for a in A]
+    al = [a[1][1] for a in A]
+    be = [[2 * a[0][1], 2 * a[1][2]] for a in A]
+    ga = [[a[0][0], 2 * a[0][2], a[2][2]] for a in A]
+    p = _poly_sub([al[0] * x for x in ga[1]], [al[1] * x for x in ga[0]])  # a1 γ2 − a2 γ1
+    q = _poly_sub([al[0] * x for x in be[1]], [al[1] * x for x in be[0]])  # a1 β2 − a2 β1
+    r = _poly_sub(_poly_mul(be[0], ga[1]), _poly_mul(be[1], ga[0]))  # β1 γ2 − β2 γ1
+    res = _poly_sub(_poly_mul(p, p), _poly_mul(q, r))
+    while res and res[0] == 0.0:
+        res = res[1:]
+    if len(res) < 2:
         return np.zeros((0, 2), complex), 0
-    roots = np.roots(res)
-    missing = 4 - len(roots)
-    sv = roots.astype(complex)
-    b1 = be[0][0] * sv + be[0][1]
-    g1 = (ga[0][0] * sv + ga[0][1]) * sv + ga[0][2]
-    qv = q[0] * sv + q[1] if len(q) == 2 else np.full(sv.shape, q[-1], complex)
-    pv = np.polyval(p, sv)
-    with np.errstate(all="ignore"):
-        disc = np.sqrt(b1 * b1 - 4 * al[0] * g1)
-        cand = np.stack([(-b1 + disc) / (2 * al[0]), (-b1 - disc) / (2 * al[0]), -pv / qv])  # (3, k)
-        err = sum(np.abs((a[0, 0] * sv + 2 * a[0, 1] * cand + 2 * a[0, 2]) * sv
-                         + (a[1, 1] * cand + 2 * a[1, 2]) * cand + a[2, 2]) for a in A)
-    err = np.where(np.isfinite(err), err, np.inf)
-    tv = cand[np.argmin(err, axis=0), np.arange(len(sv))]
-    keep = np.isfinite(tv)
-    pts = np.stack([sv[keep], tv[keep]], axis=1) @ T[:2, :2].T
-    return pts, missing
+    deg = len(res) - 1
+    comp = np.zeros((deg, deg))
+    comp[0, :] = [-x / res[0] for x in res[1:]]
+    comp[np.arange(1, deg), np.arange(deg - 1)] = 1.0
+    pts = []
+    for sv in np.linalg.eigvals(comp).tolist():
+        b1, g1 = be[0][0] * sv + be[0][1], (ga[0][0] * sv + ga[0][1]) * sv + ga[0][2]
+        cand = []
+        if al[0] != 0.0:
+            disc = cmath.sqrt(b1 * b1 - 4 * al[0] * g1)
+            cand += [(-b1 + disc) / (2 * al[0]), (-b1 - disc) / (2 * al[0])]
+        qv = _polyval(q, sv)
+        if qv != 0:
+            cand.append(-_polyval(p, sv) / qv)
+        if not cand:
+            continue
+        err = [abs(_conic_at(A[0], sv, t)) + abs(_conic_at(A[1], sv, t)) for t in cand]
+        tv = cand[err.index(min(err))]
+        pts.append((c * sv - s * tv, s * sv + c * tv))
+    return np.array(pts, dtype=complex).reshape(-1, 2), 4 - deg
 
 
 def _null_and_particular(L: Array, rhs: Array) -> tuple[Array, Array, int]:
