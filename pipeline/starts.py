@@ -19,6 +19,15 @@ same way among the candidates whose moving and ground pivots are both at least `
 the scale away from the first's. For exact targets the exact dyads have ``e ≈ 0`` and are drawn
 almost surely; for an approximate task the good dyads are drawn often, but not always.
 
+**Exact starts** (tasks of five poses or more, :func:`exact_starts`): the exact dyads through
+``EXACT_SUBSETS`` well-spread five-pose subsets (Burmester points, :func:`pipeline.burmester.burmester`;
+the subsets drawn from the seed: farthest-point selections in the metric from a drawn first pose, and
+one pose drawn from each fifth of the task's sequence) join the pool, ranked by their relative radial
+error over *all* targets; pairs of the ``EXACT_TOP`` best become four-bars, ranked by their metric RMS
+over all targets (closest poses), and the best pairs (each in both dyad orders, i.e. either ground
+pivot driven) are starts. For an exact task the generating four-bar is among them, near-degenerate
+targets (a short stretch of motion) included.
+
 **Perturbed start.** Every shape parameter moves by ``fraction · size · u``, ``u`` uniform in
 ``[−1, 1]`` and ``size`` the four-bar's largest link (lengths kept positive).
 """
@@ -28,7 +37,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from .burmester import burmester, most_spread, swapped
+from .closest import closest_poses
+from .errors import InputError
 from .fourbar import FourBar
+from .metric import Metric
 from .se2 import Array, apply
 
 #: Radius of the disc (about the coupler origin, coupler frame) the moving pivots are drawn from, as a
@@ -55,6 +68,12 @@ REFINE_DAMPING = 1e-3
 MAX_ATTEMPTS = 20
 #: Default relative perturbation of a user-given start.
 PERTURBATION = 0.1
+#: Exact starts: five-pose subsets solved, and best exact dyads paired.
+EXACT_SUBSETS = 6
+EXACT_TOP = 10
+#: Exact dyads admitted as starts: radius and pivots within this many task scales. Looser than
+#: ``MAX_RADIUS``: targets on a short stretch of motion have a spread far below the link lengths.
+EXACT_MAX_RADIUS = 1e3
 
 
 def fit_dyads(poses: ArrayLike, pivots: ArrayLike) -> tuple[Array, Array, Array]:
@@ -191,10 +210,72 @@ def perturbed_start(fourbar: FourBar, rng: np.random.Generator, fraction: float 
     return FourBar.from_params(s)
 
 
-def _ranked(piv: Array, centres: Array, radii: Array, err: Array, scale: float) -> Array:
-    """Indices of the admissible dyads (finite, radius and pivot within bounds), best relative fit
-    first; ``piv, centres (k, 2)``, ``radii, err (k,)``."""
-    ok = (np.isfinite(radii) & np.isfinite(err) & (radii > MIN_LINK * scale) & (radii < MAX_RADIUS * scale)
-          & (np.linalg.norm(piv, axis=1) < MAX_RADIUS * scale))
+def _ranked(piv: Array, centres: Array, radii: Array, err: Array, scale: float,
+            max_radius: float = MAX_RADIUS) -> Array:
+    """Indices of the admissible dyads (finite, radius and pivot within ``max_radius`` task scales,
+    radius above ``MIN_LINK``), best relative fit first; ``piv, centres (k, 2)``, ``radii, err (k,)``."""
+    ok = (np.isfinite(radii) & np.isfinite(err) & (radii > MIN_LINK * scale) & (radii < max_radius * scale)
+          & (np.linalg.norm(piv, axis=1) < max_radius * scale))
     idx = np.nonzero(ok)[0]
     return idx[np.argsort(err[idx] / radii[idx], kind="stable")]
+
+
+def _subsets(poses: Array, metric: Metric, rng: np.random.Generator) -> list[list[int]]:
+    """``EXACT_SUBSETS`` distinct well-spread five-pose subsets of ``poses (n, 3)`` (module doc)."""
+    n = len(poses)
+    out: list[list[int]] = [most_spread(poses, metric)]
+    for k in range(1, EXACT_SUBSETS):
+        if k % 2:
+            cut = np.linspace(0, n, 6).astype(int)
+            idx = sorted(int(rng.integers(cut[i], max(cut[i + 1], cut[i] + 1))) for i in range(5))
+        else:
+            idx = most_spread(poses, metric, first=int(rng.integers(n)))
+        if len(set(idx)) == 5 and idx not in out:
+            out.append(idx)
+    return out
+
+
+def exact_starts(poses: ArrayLike, metric: Metric, scale: float, rng: np.random.Generator, count: int
+                 ) -> list[FourBar]:
+    """Up to ``count`` four-bars from exact dyads through five-pose subsets of ``poses (n, 3)``, best
+    first (module doc); empty for fewer than five poses."""
+    q = np.asarray(poses, dtype=float)
+    if len(q) < 5 or count < 1:
+        return []
+    P, C, R = [], [], []
+    for idx in _subsets(q, metric, rng):
+        try:
+            res = burmester(q[idx])
+        except InputError:  # (nearly) coincident poses in this subset
+            continue
+        for d in res.dyads:
+            P.append(d.circle_point)
+            C.append(d.centre_point)
+            R.append(d.radius)
+    if len(P) < 2:
+        return []
+    piv, cen, rad = np.array(P), np.array(C), np.array(R)
+    w = apply(q[None, :, :], piv[:, None, :])
+    err = np.sqrt(np.mean((np.linalg.norm(w - cen[:, None, :], axis=2) - rad[:, None]) ** 2, axis=1))
+    best: list[int] = []
+    for i in _ranked(piv, cen, rad, err, scale, EXACT_MAX_RADIUS):
+        if all(np.linalg.norm(piv[i] - piv[j]) > MIN_LINK * scale or np.linalg.norm(cen[i] - cen[j])
+               > MIN_LINK * scale for j in best):
+            best.append(int(i))
+        if len(best) == EXACT_TOP:
+            break
+    pairs = []
+    for a, i in enumerate(best):
+        for j in best[a + 1:]:
+            if (np.linalg.norm(piv[i] - piv[j]) < SEPARATION * scale
+                    or np.linalg.norm(cen[i] - cen[j]) < SEPARATION * scale):
+                continue
+            fb = FourBar(ground=np.array([cen[i], cen[j]]), coupler=np.array([piv[i], piv[j]]),
+                         crank=rad[i], follower=rad[j])
+            dist = closest_poses(fb, q, metric).distance
+            pairs.append((float(np.sqrt(np.mean(dist**2))) if np.all(np.isfinite(dist)) else np.inf, fb))
+    pairs.sort(key=lambda p: p[0])
+    out: list[FourBar] = []
+    for _, fb in pairs:
+        out += [fb, swapped(fb)]
+    return out[:count]

@@ -25,7 +25,7 @@ from .fourbar import FourBar
 from .metric import Metric
 from .penalties import PenaltySettings, feasible
 from .se2 import Array, angle_difference
-from .starts import generated_start, perturbed_start
+from .starts import exact_starts, generated_start, perturbed_start
 from .task import Task
 
 #: Default number of starts and of distinct results kept.
@@ -38,6 +38,8 @@ DEFAULT_KEEP = 3
 DISTINCT_TOL = 1e-2
 #: Upper bound on the number of starts accepted.
 MAX_STARTS = 100_000
+#: The random stream of the exact starts' subsets: ``default_rng([seed, EXACT_STREAM])``.
+EXACT_STREAM = 12
 
 
 @dataclass(frozen=True)
@@ -184,14 +186,20 @@ def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = No
                 ) -> list[tuple[FourBar, bool]]:
     """The starts of a multi-start: ``(four-bar, generated)`` pairs, one seed each.
 
-    Without ``initial``, ``starts`` generated four-bars; with it, ``initial`` itself and
+    Without ``initial``, ``starts`` generated four-bars, the first up to half of them (at least one)
+    from exact dyads through five-pose subsets for a task of five poses or more
+    (:func:`pipeline.starts.exact_starts`, drawn from ``seed``); with it, ``initial`` itself and
     ``starts − 1`` perturbations of it (:func:`pipeline.starts.perturbed_start`).
     """
     seeds = np.random.SeedSequence(seed).spawn(starts)
     out: list[tuple[FourBar, bool]] = []
+    exact = [] if initial is not None else exact_starts(  # ≥ 5 poses: from exact five-pose dyads
+        task.poses, task.metric, task.scale, np.random.default_rng([seed, EXACT_STREAM]), max(1, starts // 2))
     for k, ss in enumerate(seeds):
         rng = np.random.default_rng(ss)
-        if initial is None:
+        if initial is None and k < len(exact):
+            out.append((exact[k], True))
+        elif initial is None:
             out.append((generated_start(task.poses, task.scale, rng), True))
         elif k == 0:
             out.append((initial, False))
