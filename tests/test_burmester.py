@@ -19,6 +19,7 @@ from pipeline.burmester import (
     subtask,
     swapped,
 )
+from pipeline.circuits import transmission_angles
 from pipeline.errors import InputError
 from pipeline.fourbar import FourBar, Grashof, configuration, loops
 from pipeline.se2 import apply, rotation
@@ -241,8 +242,18 @@ def _rocker_crank_task() -> tuple[FourBar, object]:
     return fb, task_from_json({"name": "rc", "poses": cfg.pose.tolist(), "ordered": True})
 
 
-def test_drivability_judges_each_ground_pivot_and_the_exact_list_puts_the_crank_at_the_driver():
+@pytest.mark.parametrize("reverse", [False, True])
+def test_drivability_judges_each_ground_pivot_and_the_exact_list_puts_the_crank_at_the_driver(
+        reverse, monkeypatch):
     fb, task = _rocker_crank_task()
+    if reverse:  # the dyads in the other order, so each pair is met both ways round
+        import dataclasses
+
+        import pipeline.burmester as bm
+
+        plain = bm.burmester
+        monkeypatch.setattr(bm, "burmester",
+                            lambda q: dataclasses.replace(plain(q), dyads=plain(q).dyads[::-1]))
     ok, driver, dr = _drivable(fb, task)
     assert ok and driver == 1 and dr.by_pivot == (False, True)
     ok, driver, _ = _drivable(swapped(fb), task)
@@ -251,6 +262,8 @@ def test_drivability_judges_each_ground_pivot_and_the_exact_list_puts_the_crank_
     hit = [s for s in ex.solutions
            if np.abs(s.fourbar.params - swapped(fb).params).max() < 1e-8 * fb.size]
     assert len(hit) == 1 and hit[0].drivability.drivable and hit[0].grashof == Grashof.CRANK_ROCKER
+    # a drivable four-bar is listed with its crank at a driving pivot
+    assert all(s.drivability.by_pivot[0] == s.drivability.drivable for s in ex.solutions)
 
 
 def test_most_spread_picks_distinct_far_apart_poses_and_subtask_keeps_the_metric():
@@ -261,3 +274,32 @@ def test_most_spread_picks_distinct_far_apart_poses_and_subtask_keeps_the_metric
     sub = subtask(task, idx)
     assert sub.metric is task.metric and np.array_equal(sub.poses, task.poses[idx])
     assert most_spread(task.poses[:4], task.metric) == [0, 1, 2, 3]
+
+
+def test_the_polish_brings_near_degenerate_dyads_to_machine_precision():
+    """Five poses within 8° of crank motion: the eliminant's roots alone are off by up to ~1e-13 of
+    the size there; every polished dyad meets its circle to a few rounding errors."""
+    rng = np.random.default_rng(1)
+    worst = 0.0
+    for k in range(60):
+        fb = random_fourbar(rng, TYPES[k % len(TYPES)])
+        phi, sig = loops(fb)[0].crank(0.1 + np.linspace(0.0, np.radians(8.0) / (2 * np.pi), 5))
+        cfg = configuration(fb, phi, sig)
+        if not np.all(cfg.valid):
+            continue
+        res = burmester(cfg.pose)
+        for d in res.dyads:
+            r = np.linalg.norm(apply(cfg.pose, d.circle_point) - d.centre_point, axis=1)
+            worst = max(worst, float(np.max(np.abs(r - d.radius))) / max(d.radius, res.scale))
+    assert worst <= 8e-15
+
+
+def test_drivability_bounds_the_transmission_angle_on_both_sides():
+    fb = KNOWN[Grashof.CRANK_ROCKER]  # μ from 51.9° (u = 0) to 93.7° (u = ½) on either circuit
+    phi, sig = loops(fb)[0].crank(np.linspace(0.47, 0.53, 5))
+    task = task_from_json({"name": "mu", "poses": configuration(fb, phi, sig).pose.tolist()})
+    mu = np.degrees(transmission_angles(fb, phi, sig))
+    assert 92.0 < mu.max() < 94.0 and mu.min() > 88.0
+    assert _drivable(fb, task, min_deg=86.0)[2].by_pivot[0]
+    assert not _drivable(fb, task, min_deg=87.0)[2].by_pivot[0]  # 93.7° > 180° − 87°
+    assert not _drivable(fb, task, min_deg=89.0)[2].by_pivot[0]  # below 89°
