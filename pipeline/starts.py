@@ -23,7 +23,8 @@ almost surely; for an approximate task the good dyads are drawn often, but not a
 ``EXACT_SUBSETS`` well-spread five-pose subsets (Burmester points, :func:`pipeline.burmester.burmester`;
 the subsets drawn from the seed: farthest-point selections in the metric from a drawn first pose, and
 one pose drawn from each fifth of the task's sequence) join the pool, ranked by their relative radial
-error over *all* targets; pairs of the ``EXACT_TOP`` best become four-bars, ranked by their metric RMS
+error over *all* targets; pairs of the ``EXACT_TOP`` best (pivots at least ``EXACT_DISTINCT`` apart,
+not ``SEPARATION``: an exact four-bar may have a short link) become four-bars, ranked by their metric RMS
 over all targets (closest poses), and the best pairs (each in both dyad orders, i.e. either ground
 pivot driven) are starts. For an exact task the generating four-bar is among them, near-degenerate
 targets (a short stretch of motion) included.
@@ -74,6 +75,10 @@ EXACT_TOP = 10
 #: Exact dyads admitted as starts: radius and pivots within this many task scales. Looser than
 #: ``MAX_RADIUS``: targets on a short stretch of motion have a spread far below the link lengths.
 EXACT_MAX_RADIUS = 1e3
+#: Two exact dyads are one when both pivots are within this many task scales; a pair needs both
+#: pivots at least this far apart. Far below ``SEPARATION``: an exact four-bar may have a short
+#: ground or coupler link (a double-crank's ground is its shortest link).
+EXACT_DISTINCT = 1e-3
 
 
 def fit_dyads(poses: ArrayLike, pivots: ArrayLike) -> tuple[Array, Array, Array]:
@@ -259,16 +264,16 @@ def exact_starts(poses: ArrayLike, metric: Metric, scale: float, rng: np.random.
     err = np.sqrt(np.mean((np.linalg.norm(w - cen[:, None, :], axis=2) - rad[:, None]) ** 2, axis=1))
     best: list[int] = []
     for i in _ranked(piv, cen, rad, err, scale, EXACT_MAX_RADIUS):
-        if all(np.linalg.norm(piv[i] - piv[j]) > MIN_LINK * scale or np.linalg.norm(cen[i] - cen[j])
-               > MIN_LINK * scale for j in best):
+        if all(np.linalg.norm(piv[i] - piv[j]) > EXACT_DISTINCT * scale or np.linalg.norm(cen[i] - cen[j])
+               > EXACT_DISTINCT * scale for j in best):
             best.append(int(i))
         if len(best) == EXACT_TOP:
             break
     pairs = []
     for a, i in enumerate(best):
         for j in best[a + 1:]:
-            if (np.linalg.norm(piv[i] - piv[j]) < SEPARATION * scale
-                    or np.linalg.norm(cen[i] - cen[j]) < SEPARATION * scale):
+            if (np.linalg.norm(piv[i] - piv[j]) < EXACT_DISTINCT * scale
+                    or np.linalg.norm(cen[i] - cen[j]) < EXACT_DISTINCT * scale):
                 continue
             fb = FourBar(ground=np.array([cen[i], cen[j]]), coupler=np.array([piv[i], piv[j]]),
                          crank=rad[i], follower=rad[j])

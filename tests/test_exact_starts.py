@@ -8,7 +8,7 @@ from known import KNOWN, sampled_poses, task_of
 
 from pipeline.burmester import swapped
 from pipeline.closest import closest_poses
-from pipeline.fourbar import Grashof, configuration, loops
+from pipeline.fourbar import FourBar, Grashof, configuration, grashof, loops
 from pipeline.penalties import PenaltySettings
 from pipeline.starts import exact_starts
 from pipeline.synthesis import make_starts, synthesize
@@ -67,3 +67,14 @@ def test_the_hsieh_59_pose_task_is_solved_exactly():
     task = load_task(builtin_task_path("hsieh2017-59"))
     res = synthesize(task, starts=2, seed=0, penalties=PenaltySettings.off())
     assert res.errors.position_max <= 1e-9 * task.scale
+
+
+def test_an_exact_fourbar_with_a_short_ground_link_is_a_start():
+    """A double-crank whose ground link is 3 % of the task scale (below the random starts'
+    separation of the two dyads)."""
+    fb = FourBar(np.array([[1.0, 2.0], [1.2, 2.05]]), np.array([[-1.0, 0.5], [2.0, -0.5]]), 3.0, 3.5)
+    assert grashof(fb) == Grashof.DOUBLE_CRANK
+    task = task_of(sampled_poses(fb, 9, 2))
+    assert fb.ground_length < 0.05 * task.scale
+    got = exact_starts(task.poses, task.metric, task.scale, np.random.default_rng(0), 2)
+    assert got and _rms(got[0], task) <= RECOVER_TOL * fb.size
