@@ -14,9 +14,10 @@ settings, i.e. the library default: folding only) ends with every closest pose w
 Also measured with :meth:`pipeline.penalties.PenaltySettings.off`.
 
 **Burmester timing**: one :func:`pipeline.burmester.burmester` call (best of repetitions) on five
-poses of each task, against ``scipy.optimize.least_squares`` on the same five circle equations from
-``BASELINE_STARTS`` starts (moving pivot drawn in a disc of ``BASELINE_DISC`` spreads, centre and radius
-from the circle fit), which also shows how many of the exact dyads many starts find.
+poses of each task, against ``scipy.optimize.least_squares`` (Levenberg–Marquardt, analytic Jacobian)
+on the same five circle equations from ``BASELINE_STARTS`` starts (moving pivot drawn in a disc of
+``BASELINE_DISC`` spreads, centre and radius from the circle fit), which also shows how many of the
+exact dyads many starts find.
 """
 
 from __future__ import annotations
@@ -32,7 +33,6 @@ from ..burmester import burmester
 from ..circuits import transmission_angles
 from ..fourbar import FourBar, Grashof, configuration, grashof, loops
 from ..penalties import PenaltySettings
-from ..se2 import apply
 from ..starts import fit_dyads
 from ..synthesis import Errors, synthesize
 from ..task import Task, task_from_json
@@ -154,11 +154,21 @@ def baseline_dyads(poses: np.ndarray, rng: np.random.Generator) -> list[np.ndarr
     piv = np.stack([r * np.cos(t), r * np.sin(t)], axis=1)
     cen, rad, _ = fit_dyads(poses, piv)
     found: list[np.ndarray] = []
+    R = np.stack([np.stack([np.cos(poses[:, 2]), -np.sin(poses[:, 2])], -1),
+                  np.stack([np.sin(poses[:, 2]), np.cos(poses[:, 2])], -1)], -2)  # (5, 2, 2)
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(R @ x[:2] + poses[:, :2] - x[2:4], axis=1) - x[4]
+
+    def jac(x: np.ndarray) -> np.ndarray:  # analytic: d|w − c|/dm = uᵀR, /dc = −uᵀ, /dr = −1
+        d = R @ x[:2] + poses[:, :2] - x[2:4]
+        u = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return np.concatenate([np.einsum("ni,nij->nj", u, R), -u, -np.ones((len(u), 1))], axis=1)
+
     for m0, c0, r0 in zip(piv, cen, rad, strict=True):
         if not np.isfinite(r0):
             continue
-        sol = least_squares(lambda x: np.linalg.norm(apply(poses, x[:2]) - x[2:4], axis=1) - x[4],
-                            np.r_[m0, c0, r0], method="lm")
+        sol = least_squares(fun, np.r_[m0, c0, r0], jac=jac, method="lm")
         if np.max(np.abs(sol.fun)) <= BASELINE_EXACT * L and 0 < sol.x[4] < 1e6 * L:
             if all(np.linalg.norm(sol.x[:4] - f[:4]) > 1e-6 * L for f in found):
                 found.append(sol.x)
@@ -218,7 +228,7 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     # Burmester timing against the many-start root finder, on five poses of each task
     t_b, t_base, n_exact, n_base = [], [], 0, 0
     brng = np.random.default_rng(1)
-    for r in rows[: (10 if quick else 30)]:
+    for r in rows[: (5 if quick else 15)]:
         idx = np.linspace(0, len(r.task.poses) - 1, 5).round().astype(int)
         q = r.task.poses[idx]
         bres = burmester(q)
