@@ -49,6 +49,7 @@ over all the task's targets.
 from __future__ import annotations
 
 import cmath
+import dataclasses
 import itertools
 import math
 from dataclasses import dataclass
@@ -627,10 +628,7 @@ def most_spread(poses: ArrayLike, metric: Metric, count: int = 5, first: int | N
 def subtask(task: Task, indices: ArrayLike) -> Task:
     """The task restricted to the poses ``indices`` (same metric, order and settings)."""
     idx = [int(i) for i in np.asarray(indices).ravel()]
-    return Task(name=task.name, poses=task.poses[idx], metric=task.metric, ordered=task.ordered,
-                units=task.units, feature_points_default=task.feature_points_default,
-                penalties=dict(task.penalties), published_solution=task.published_solution,
-                source=task.source)
+    return dataclasses.replace(task, poses=task.poses[idx])
 
 
 def fourbars_of(dyads: tuple[Dyad, ...] | list[Dyad], scale: float) -> list[tuple[tuple[int, int], FourBar]]:
