@@ -608,20 +608,21 @@ def _finite(x: float) -> float | None:
 
 def most_spread(poses: ArrayLike, metric: Metric, count: int = 5, first: int | None = None) -> list[int]:
     """``count`` indices of well-spread poses ``(n, 3)`` (sorted): farthest-point selection in the
-    task's metric, from ``first`` (default: one end of the farthest pair)."""
+    task's metric, from ``first`` (default: the pose farthest from pose 0, one end of a long chord).
+    ``O(count · n)``: no matrix of all distances."""
     q = np.asarray(poses, dtype=float)
     n = len(q)
     if n <= count:
         return list(range(n))
-    D = metric.distance(q[:, None, :], q[None, :, :])
     if first is None:
-        first = int(np.unravel_index(np.argmax(D), D.shape)[0])
-    chosen = [first]
-    best = D[first].copy()
+        first = int(np.argmax(metric.distance(q, q[0])))
+    chosen = [int(first)]
+    best = metric.distance(q, q[first])
     while len(chosen) < count:
-        k = int(np.argmax(np.where(np.isin(np.arange(n), chosen), -1.0, best)))
+        best[chosen] = -1.0
+        k = int(np.argmax(best))
         chosen.append(k)
-        best = np.minimum(best, D[k])
+        best = np.minimum(best, metric.distance(q, q[k]))
     return sorted(chosen)
 
 

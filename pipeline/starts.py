@@ -23,11 +23,12 @@ almost surely; for an approximate task the good dyads are drawn often, but not a
 ``EXACT_SUBSETS`` well-spread five-pose subsets (Burmester points, :func:`pipeline.burmester.burmester`;
 the subsets drawn from the seed: farthest-point selections in the metric from a drawn first pose, and
 one pose drawn from each fifth of the task's sequence) join the pool, ranked by their relative radial
-error over *all* targets; pairs of the ``EXACT_TOP`` best (pivots at least ``EXACT_DISTINCT`` apart,
-not ``SEPARATION``: an exact four-bar may have a short link) become four-bars, ranked by their metric RMS
-over all targets (closest poses), and the best pairs (each in both dyad orders, i.e. either ground
-pivot driven) are starts. For an exact task the generating four-bar is among them, near-degenerate
-targets (a short stretch of motion) included.
+error over all targets (at most ``EXACT_RANK_POSES`` of them, evenly strided); pairs of the
+``EXACT_TOP`` best (pivots at least ``EXACT_DISTINCT`` apart, not ``SEPARATION``: an exact four-bar may
+have a short link) become four-bars, ranked by their metric RMS over the same targets (closest
+poses), and the best pairs (each in both dyad orders, i.e. either ground pivot driven) are starts. For
+an exact task the generating four-bar is among them, near-degenerate targets (a short stretch of
+motion) included.
 
 **Perturbed start.** Every shape parameter moves by ``fraction · size · u``, ``u`` uniform in
 ``[−1, 1]`` and ``size`` the four-bar's largest link (lengths kept positive).
@@ -79,6 +80,9 @@ EXACT_MAX_RADIUS = 1e3
 #: pivots at least this far apart. Far below ``SEPARATION``: an exact four-bar may have a short
 #: ground or coupler link (a double-crank's ground is its shortest link).
 EXACT_DISTINCT = 1e-3
+#: Exact dyads and pairs are ranked on at most this many targets (evenly strided), so that a task of
+#: many thousand poses does not pay a closest-pose search per pair over all of them.
+EXACT_RANK_POSES = 256
 
 
 def fit_dyads(poses: ArrayLike, pivots: ArrayLike) -> tuple[Array, Array, Array]:
@@ -260,6 +264,7 @@ def exact_starts(poses: ArrayLike, metric: Metric, scale: float, rng: np.random.
     if len(P) < 2:
         return []
     piv, cen, rad = np.array(P), np.array(C), np.array(R)
+    q = q[np.unique(np.linspace(0, len(q) - 1, min(len(q), EXACT_RANK_POSES)).round().astype(int))]
     w = apply(q[None, :, :], piv[:, None, :])
     err = np.sqrt(np.mean((np.linalg.norm(w - cen[:, None, :], axis=2) - rad[:, None]) ** 2, axis=1))
     best: list[int] = []
