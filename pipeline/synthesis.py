@@ -26,7 +26,7 @@ from .fourbar import FourBar
 from .metric import Metric
 from .penalties import PenaltySettings, default_settings, feasible
 from .se2 import Array, angle_difference
-from .starts import generated_start, perturbed_start
+from .starts import exact_starts, generated_start, perturbed_start
 from .task import Task
 
 #: Default number of starts and of distinct results kept.
@@ -55,6 +55,8 @@ EXPLORE_ALL_POSES = 6
 MAX_REDRAWS = 50
 #: Upper bound on the number of starts accepted.
 MAX_STARTS = 100_000
+#: The random stream of the exact starts' subsets: ``default_rng([seed, EXACT_STREAM])``.
+EXACT_STREAM = 12
 
 
 @dataclass(frozen=True)
@@ -237,26 +239,38 @@ def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = No
                 mu_min: float | None = None, rejected: list[int] | None = None) -> list[tuple[FourBar, bool]]:
     """The starts of a multi-start: ``(four-bar, generated)`` pairs, one seed each.
 
-    Without ``initial``, ``starts`` generated four-bars; with it, ``initial`` itself and
+    Without ``initial``, ``starts`` generated four-bars, the first up to half of them (at least one)
+    from exact dyads through five-pose subsets for a task of five poses or more
+    (:func:`pipeline.starts.exact_starts`, drawn from ``seed``); with it, ``initial`` itself and
     ``starts − 1`` perturbations of it (:func:`pipeline.starts.perturbed_start`). With ``mu_min``
-    (radians; drivable mode) the starts of index ``k`` with ``k % 4`` in :data:`EXPLORING` are
-    exploring ones (:func:`pipeline.starts.generated_start` with ``explore``), so that with
+    (radians; drivable mode) the generated starts of index ``k`` with ``k % 4`` in :data:`EXPLORING`
+    are exploring ones (:func:`pipeline.starts.generated_start` with ``explore``), so that with
     :data:`ROWS_FIRST_EVERY` the four kinds (sharp or exploring, arc or rows first) take turns; a
-    generated start counts only if it has a drivable arc
-    (:func:`pipeline.drivable.arcs`, at the task's driver): one without is redrawn from the same seed's
-    generator, up to ``MAX_REDRAWS`` times; ``rejected`` (a list) receives the count of redraws.
+    start counts only if it has a drivable arc (:func:`pipeline.drivable.arcs`, at the task's
+    driver): an exact start without one gives way to a generated start, a generated one is redrawn
+    from the same seed's generator, up to ``MAX_REDRAWS`` times; ``rejected`` (a list) receives the
+    count of starts turned away.
     """
     seeds = np.random.SeedSequence(seed).spawn(starts)
     out: list[tuple[FourBar, bool]] = []
     pivots = ("A0", "B0") if task.driver == "either" else (task.driver,)
     n_rejected = 0
+
+    def has_arc(fb: FourBar) -> bool:
+        return mu_min is None or any(arcs(driven(fb, p), mu_min) for p in pivots)
+
+    exact = [] if initial is not None else exact_starts(  # ≥ 5 poses: from exact five-pose dyads
+        task.poses, task.metric, task.scale, np.random.default_rng([seed, EXACT_STREAM]), max(1, starts // 2))
     for k, ss in enumerate(seeds):
         rng = np.random.default_rng(ss)
-        if initial is None:
+        if initial is None and k < len(exact) and has_arc(exact[k]):
+            out.append((exact[k], True))
+        elif initial is None:
+            n_rejected += k < len(exact)
             explore = mu_min is not None and (k % 4 in EXPLORING or len(task.poses) <= EXPLORE_ALL_POSES)
             fb = generated_start(task.poses, task.scale, rng, explore)
             for _ in range(MAX_REDRAWS if mu_min is not None else 0):
-                if any(arcs(driven(fb, p), mu_min or 0.0) for p in pivots):
+                if has_arc(fb):
                     break
                 n_rejected += 1
                 fb = generated_start(task.poses, task.scale, rng, explore)

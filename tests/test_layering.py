@@ -39,6 +39,7 @@ LAYERS: dict[str, int] = {
     "evolution": 6,
     "starts": 6,
     "synthesis": 6,
+    "burmester": 6,
     # physics
     "mjcf": 7,
     "simulate": 7,
@@ -49,6 +50,7 @@ LAYERS: dict[str, int] = {
     "inspection": 8,
     "report": 8,
     "plots": 8,
+    "burmester_plot": 8,
     "animation": 8,
     "html": 8,
     # orchestration
