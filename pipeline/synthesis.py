@@ -235,6 +235,13 @@ def _same(a: FourBar, b: FourBar, tol: float) -> bool:
     return bool(np.max(np.abs(pa - pb)) < tol or np.max(np.abs(pa - swapped)) < tol)
 
 
+def _exact_count(task: Task, starts: int) -> int:
+    """How many starts come from exact five-pose dyads: half (at least one); a quarter with at most
+    :data:`EXPLORE_ALL_POSES` targets, where exploring starts find the drivable optima that exact
+    dyads, exact but often defective, miss (figure3-5)."""
+    return max(1, starts // (4 if len(task.poses) <= EXPLORE_ALL_POSES else 2))
+
+
 def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = None,
                 mu_min: float | None = None, rejected: list[int] | None = None) -> list[tuple[FourBar, bool]]:
     """The starts of a multi-start: ``(four-bar, generated)`` pairs, one seed each.
@@ -260,7 +267,7 @@ def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = No
         return mu_min is None or any(arcs(driven(fb, p), mu_min) for p in pivots)
 
     exact = [] if initial is not None else exact_starts(  # ≥ 5 poses: from exact five-pose dyads
-        task.poses, task.metric, task.scale, np.random.default_rng([seed, EXACT_STREAM]), max(1, starts // 2))
+        task.poses, task.metric, task.scale, np.random.default_rng([seed, EXACT_STREAM]), _exact_count(task, starts))
     for k, ss in enumerate(seeds):
         rng = np.random.default_rng(ss)
         if initial is None and k < len(exact) and has_arc(exact[k]):
