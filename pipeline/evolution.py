@@ -55,11 +55,13 @@ move further than ``H``. Choices made here where the paper is silent:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
@@ -162,23 +164,13 @@ def constraint_gradients(fourbar: FourBar, X: ArrayLike) -> tuple[Array, Array]:
 
     Returns ``dF_dX (n, 5, 2, 3)`` (with respect to the entries of ``X``) and ``F_s (n, 5, 10)``
     (with respect to the shape parameters; rows of the SE(2) constraints are zero).
+    Compiled: :func:`_gradients_kernel`.
     """
-    X = np.asarray(X, dtype=float)
+    X = np.ascontiguousarray(X, dtype=float).reshape(-1, 2, 3)
     n = X.shape[0]
-    s = fourbar.params
-    dX = np.zeros((n, 5, 2, 3))
-    dX[:, 0, 0, 0], dX[:, 0, 1, 1] = 1.0, -1.0
-    dX[:, 1, 0, 1], dX[:, 1, 1, 0] = 1.0, 1.0
-    dX[:, 2, 0, 0], dX[:, 2, 1, 0] = 2.0 * X[:, 0, 0], 2.0 * X[:, 1, 0]
-    Fs = np.zeros((n, 5, 10))
-    rot = X[:, :, :2]
-    for i, o in ((0, 0), (1, 5)):
-        m = np.array([s[o], s[o + 1], 1.0])
-        e = X @ m - s[o + 2:o + 4]  # (n, 2): pin minus ground pivot
-        dX[:, 3 + i] = 2.0 * e[:, :, None] * m[None, None, :]
-        Fs[:, 3 + i, o:o + 2] = 2.0 * np.einsum("nk,nkl->nl", e, rot)
-        Fs[:, 3 + i, o + 2:o + 4] = -2.0 * e
-        Fs[:, 3 + i, o + 4] = -2.0 * s[o + 4]
+    dX, Fs = np.empty((n, 5, 2, 3)), np.empty((n, 5, 10))
+    for j in range(n):
+        _gradients_kernel(fourbar.params, X[j], dX[j], Fs[j])
     return dX, Fs
 
 
@@ -196,15 +188,115 @@ def normal_rows(fourbar: FourBar, closest_pose: ArrayLike, targets: ArrayLike, m
 
 def _rows(fourbar: FourBar, X: Array, Yq: Array, L: Array, Linv_T: Array) -> tuple[Array, Array, Array]:
     """:func:`normal_rows` with the closest poses as affine matrices ``X (n, 2, 3)``, the targets'
-    coordinates ``Yq (n, 6)`` and the metric's factors precomputed."""
+    coordinates ``Yq (n, 6)`` and the metric's factors precomputed. Compiled: :func:`_rows_kernel`
+    (per target: the gradients, ``N_j``, its Householder QR with LAPACK's signs, ``R_jᵀ`` solved by
+    substitution)."""
     n = len(X)
-    dX, Fs = constraint_gradients(fourbar, X)
-    N = (dX @ Linv_T).reshape(n, 5, 6).transpose(0, 2, 1)  # gradients in Y = X L, as columns
-    Q, R = np.linalg.qr(N)
-    A = -np.linalg.solve(np.swapaxes(R, -1, -2), Fs)
-    diff = Yq - (X @ L).reshape(n, 6)
-    b = np.einsum("nki,nk->ni", Q, diff)
+    A, b, Q = np.empty((n, 5, 10)), np.empty((n, 5)), np.empty((n, 6, 5))
+    _rows_kernel(fourbar.params, np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(Yq, dtype=float),
+                 np.ascontiguousarray(L, dtype=float), np.ascontiguousarray(Linv_T, dtype=float), A, b, Q)
     return A, b, Q
+
+
+@njit(cache=True, error_model="numpy")
+def _gradients_kernel(s: Array, X: Array, dX: Array, Fs: Array) -> None:
+    """:func:`constraint_gradients` at one affine displacement ``X (2, 3)``: fills ``dX (5, 2, 3)``
+    and ``Fs (5, 10)``."""
+    dX[:] = 0.0
+    Fs[:] = 0.0
+    dX[0, 0, 0], dX[0, 1, 1] = 1.0, -1.0
+    dX[1, 0, 1], dX[1, 1, 0] = 1.0, 1.0
+    dX[2, 0, 0], dX[2, 1, 0] = 2.0 * X[0, 0], 2.0 * X[1, 0]
+    for i in range(2):
+        o = 5 * i
+        m0, m1 = s[o], s[o + 1]
+        e0 = X[0, 0] * m0 + X[0, 1] * m1 + X[0, 2] - s[o + 2]  # pin minus ground pivot
+        e1 = X[1, 0] * m0 + X[1, 1] * m1 + X[1, 2] - s[o + 3]
+        for r, e in ((0, e0), (1, e1)):
+            dX[3 + i, r, 0] = 2.0 * e * m0
+            dX[3 + i, r, 1] = 2.0 * e * m1
+            dX[3 + i, r, 2] = 2.0 * e
+        Fs[3 + i, o] = 2.0 * (e0 * X[0, 0] + e1 * X[1, 0])
+        Fs[3 + i, o + 1] = 2.0 * (e0 * X[0, 1] + e1 * X[1, 1])
+        Fs[3 + i, o + 2] = -2.0 * e0
+        Fs[3 + i, o + 3] = -2.0 * e1
+        Fs[3 + i, o + 4] = -2.0 * s[o + 4]
+
+
+@njit(cache=True, error_model="numpy")
+def _rows_kernel(s: Array, X: Array, Yq: Array, L: Array, Linv_T: Array, A: Array, b: Array, Q: Array
+                 ) -> None:
+    """:func:`_rows`: fills ``A (n, 5, 10)``, ``b (n, 5)``, ``Q (n, 6, 5)``."""
+    dX, Fs = np.empty((5, 2, 3)), np.empty((5, 10))
+    N, R, V = np.empty((6, 5)), np.zeros((5, 5)), np.zeros((6, 5))
+    tau, diff = np.empty(5), np.empty(6)
+    for j in range(X.shape[0]):
+        _gradients_kernel(s, X[j], dX, Fs)
+        for i in range(5):  # N[:, i] = vec(dX_i L⁻ᵀ): the gradient in Y = X L
+            for r in range(2):
+                for c in range(3):
+                    N[3 * r + c, i] = dX[i, r, 0] * Linv_T[0, c] + dX[i, r, 1] * Linv_T[1, c] \
+                        + dX[i, r, 2] * Linv_T[2, c]
+        # Householder QR, R's diagonal signs as LAPACK's dgeqrf (β = −sign(α) ‖x‖)
+        for k in range(5):
+            alpha = N[k, k]
+            xn = 0.0
+            for r in range(k + 1, 6):
+                xn += N[r, k] * N[r, k]
+            xn = math.sqrt(xn)
+            V[k, k] = 1.0
+            if xn == 0.0:
+                tau[k], beta = 0.0, alpha
+                for r in range(k + 1, 6):
+                    V[r, k] = 0.0
+            else:
+                beta = -math.copysign(math.hypot(alpha, xn), alpha)
+                tau[k] = (beta - alpha) / beta
+                for r in range(k + 1, 6):
+                    V[r, k] = N[r, k] / (alpha - beta)
+            R[k, k] = beta
+            for c in range(k + 1, 5):
+                w = N[k, c]
+                for r in range(k + 1, 6):
+                    w += V[r, k] * N[r, c]
+                w *= tau[k]
+                N[k, c] -= w
+                for r in range(k + 1, 6):
+                    N[r, c] -= w * V[r, k]
+                R[k, c] = N[k, c]
+        # Q = H_0 … H_4 I[:, :5]
+        Qj = Q[j]
+        Qj[:] = 0.0
+        for i in range(5):
+            Qj[i, i] = 1.0
+        for k in range(4, -1, -1):
+            for c in range(k, 5):
+                w = 0.0
+                for r in range(k, 6):
+                    w += V[r, k] * Qj[r, c]
+                w *= tau[k]
+                for r in range(k, 6):
+                    Qj[r, c] -= w * V[r, k]
+        # A = −R⁻ᵀ F_s (forward substitution with the lower triangular Rᵀ)
+        for c in range(10):
+            for i in range(5):
+                acc = Fs[i, c]
+                for k in range(i):
+                    acc -= R[k, i] * A[j, k, c]
+                A[j, i, c] = acc / R[i, i]
+        for i in range(5):
+            for c in range(10):
+                A[j, i, c] = -A[j, i, c]
+        # b = Qᵀ (q − p) in the metric's coordinates
+        for r in range(2):
+            for c in range(3):
+                diff[3 * r + c] = Yq[j, 3 * r + c] - (X[j, r, 0] * L[0, c] + X[j, r, 1] * L[1, c]
+                                                      + X[j, r, 2] * L[2, c])
+        for i in range(5):
+            acc = 0.0
+            for r in range(6):
+                acc += Qj[r, i] * diff[r]
+            b[j, i] = acc
 
 
 def motion_jacobian_fd(fourbar: FourBar, closest: ClosestPoses, metric: Metric, step: float) -> Array:

@@ -67,17 +67,20 @@ lengths within bounds when given.
 from __future__ import annotations
 
 import math
+import weakref
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from .circuits import defects, transmission_angles
 from .closest import ClosestPoses
 from .errors import InputError
-from .fourbar import FourBar, configuration, crank_turns_fully, dyad_solve, loops
+from .fourbar import DEAD_POINT_TOL, FourBar, configuration, crank_turns_fully, loops
 from .metric import Metric
-from .se2 import Array, wrap
+from .se2 import Array
 
 #: Parameter indices in s = (a1, b1, ξ1, η1, ρ1, a2, b2, ξ2, η2, ρ2).
 _A1, _B1, _XI1, _ETA1, _RHO1, _A2, _B2, _XI2, _ETA2, _RHO2 = range(10)
@@ -271,16 +274,14 @@ def _crank_distance(fb: FourBar, phi: Array) -> tuple[Array, Array]:
 
 
 def folding_quantities(fb: FourBar) -> tuple[Array, Array]:
-    """``C (3,)`` of eq. (4) and ``∂C/∂s (3, 10)``."""
-    g, h, dg, dh = _length_gradients(fb)
-    r1, r2 = fb.crank, fb.follower
-    d1, d2 = _unit(_RHO1), _unit(_RHO2)
-    N = np.array([r1 + r2 - g - h, r1 - r2 + g - h, r1 - r2 - g + h])
-    dN = np.stack([d1 + d2 - dg - dh, d1 - d2 + dg - dh, d1 - d2 - dg + dh])
-    P = r1 + r2 + g + h
-    dP = d1 + d2 + dg + dh
-    C = N**2 / P**2
-    dC = (2.0 * N / P**2)[:, None] * dN - (2.0 * N**2 / P**3)[:, None] * dP[None, :]
+    """``C (3,)`` of eq. (4) and ``∂C/∂s (3, 10)`` (compiled: :func:`_folding_kernel`)."""
+    return _folding(fb, fb.params)
+
+
+def _folding(fb: FourBar, s: Array) -> tuple[Array, Array]:
+    """:func:`folding_quantities` with the shape vector ``s = fb.params`` given."""
+    C, dC = np.empty(3), np.empty((3, 10))
+    _folding_kernel(s, fb.ground_length, fb.coupler_length, C, dC)
     return C, dC
 
 
@@ -354,70 +355,58 @@ def closest_chart(fb: FourBar, closest: ClosestPoses, idx: Array) -> _Chart:
                   side=np.where(crank, np.where(sig == 0, 1.0, sig), np.where(tau == 0, 1.0, tau)))
 
 
-def _chart_values(s: Array, ch: _Chart, metric: Metric) -> tuple[Array, Array, Array]:
-    """At chart parameters held fixed, for shape vectors ``s (..., 10)``: the embedded pose
-    ``(..., n, 4)`` (:meth:`Metric.embed`), the signed transmission angle ``arg((A − B)/(B0 − B))``
-    (μ is its magnitude) and the signed sine of the angle at the crank pin
-    ``sin ∠(A→B0, A→B)`` (σ times the dead-point sine), each ``(..., n)``."""
-    s = np.asarray(s, dtype=float)[..., None, :]
-    A0 = s[..., _XI1] + 1j * s[..., _ETA1]
-    B0 = s[..., _XI2] + 1j * s[..., _ETA2]
-    a = s[..., _A1] + 1j * s[..., _B1]
-    b = s[..., _A2] + 1j * s[..., _B2]
-    r1, r2 = s[..., _RHO1], s[..., _RHO2]
-    h = np.abs(b - a)
-    P, Q = np.where(ch.crank, A0, B0), np.where(ch.crank, B0, A0)
-    rp, rq = np.where(ch.crank, r1, r2), np.where(ch.crank, r2, r1)
-    driven, other, _ = dyad_solve(P, rp, Q, rq, h, ch.angle, ch.side)
-    A = np.where(ch.crank, driven, other)
-    B = np.where(ch.crank, other, driven)
-    rot = (B - A) * np.conj(b - a) / h**2
-    t = A - rot * a
-    pose = np.stack([t.real, t.imag, np.angle(rot)], axis=-1)
-    with np.errstate(invalid="ignore", divide="ignore"):  # NaN where it does not assemble
-        mu_s = np.angle((A - B) / (B0 - B))
-        sin_a = np.imag(np.conj(B0 - A) * (B - A)) / (np.abs(B0 - A) * h)
-    return metric.embed(pose), mu_s, sin_a
-
-
 def following_quantities(fb: FourBar, closest: ClosestPoses, idx: Array, metric: Metric | None = None
                          ) -> tuple[Array, Array, Array, Array]:
     """The transmission angle ``μ_j ∈ [0, π]`` and the signed crank-pin sine at the closest poses
     ``idx (n,)``, with their
     gradients ``(n, 10)`` *following the closest pose*: the configuration slides along the motion as s
     changes, to first order as the closest point to the current closest pose ``p_j``,
-    ``da_j/ds = −⟨∂p/∂s, ∂p/∂a⟩ / ⟨∂p/∂a, ∂p/∂a⟩`` (a the chart angle, inner products of the metric),
-    so ``dC/ds = ∂C/∂s + ∂C/∂a · da/ds``. Partial derivatives by central differences (step
-    ``FD_STEP`` times the four-bar's size in s, ``FD_STEP`` radians in a) of the closed-form chart
-    functions. ``metric`` defaults to :meth:`Metric.default_for` the closest poses (the task's default
-    metric, to first order, when the task gives no feature points).
+    ``da_j/ds = −⟨∂p/∂s, ∂p/∂a⟩ / ⟨∂p/∂a, ∂p/∂a⟩`` (a the chart angle of :func:`closest_chart`, inner
+    products of the metric), so ``dC/ds = ∂C/∂s + ∂C/∂a · da/ds``. Partial derivatives by central
+    differences (step ``FD_STEP`` times the four-bar's size in s, ``FD_STEP`` radians in a) of the
+    closed-form chart functions: the pose embedded by :meth:`Metric.embed`, the signed transmission
+    angle ``arg((A − B)/(B0 − B))`` (μ is its magnitude) and ``sin ∠(A→B0, A→B)`` (σ times the
+    dead-point sine), at chart parameters held fixed. ``metric`` defaults to
+    :meth:`Metric.default_for` the closest poses (the task's default metric, to first order, when the
+    task gives no feature points).
 
     μ is not differentiable where it is 0 or π (a crank dead point); elsewhere its gradient is that of
     the signed angle times its sign, which stays finite as the dead point is approached (the gradient
     of cos μ would vanish there, and the row's distance to the bound blow up).
 
+    Compiled (:func:`_following_kernel`, one loop over the targets with the arithmetic of the batched
+    numpy form it replaced, operation for operation, so the differences are the same to the last bit).
+
     Returns ``(mu, d_mu, sin_a, d_sin_a)``."""
-    idx = np.asarray(idx, dtype=int)
-    ch = closest_chart(fb, closest, idx)
     if metric is None:
         metric = Metric.default_for(np.asarray(closest.pose, dtype=float)[np.isfinite(closest.distance)])
-    s0 = fb.params
-    es = FD_STEP * fb.size
-    steps = np.concatenate([np.eye(10), -np.eye(10)]) * es
-    Y, cm, sa = _chart_values(np.concatenate([s0[None, :], s0 + steps]), ch, metric)
-    Ys = (Y[1:11] - Y[11:]) / (2 * es)  # (10, n, 4)
-    cms = wrap(cm[1:11] - cm[11:]) / (2 * es)
-    sas = (sa[1:11] - sa[11:]) / (2 * es)
-    plus = _Chart(ch.crank, ch.angle + FD_STEP, ch.side)
-    minus = _Chart(ch.crank, ch.angle - FD_STEP, ch.side)
-    Yp, cmp_, sap = _chart_values(s0[None, :], plus, metric)
-    Ym, cmm, sam = _chart_values(s0[None, :], minus, metric)
-    Ya = (Yp - Ym)[0] / (2 * FD_STEP)  # (n, 4)
-    da = -np.einsum("lnk,nk->nl", Ys, Ya) / np.maximum(np.sum(Ya * Ya, axis=1), np.finfo(float).tiny)[:, None]
-    dcm = cms.T + (wrap(cmp_ - cmm)[0] / (2 * FD_STEP))[:, None] * da
-    dsa = sas.T + ((sap - sam)[0] / (2 * FD_STEP))[:, None] * da
-    sign = np.where(cm[0] < 0, -1.0, 1.0)
-    return np.abs(cm[0]), sign[:, None] * dcm, sa[0], dsa
+    return _following(fb, fb.params, closest, np.asarray(idx, dtype=np.int64).reshape(-1), metric)
+
+
+def _following(fb: FourBar, s: Array, closest: ClosestPoses, idx: Array, metric: Metric
+               ) -> tuple[Array, Array, Array, Array]:
+    """:func:`following_quantities` with the shape vector ``s = fb.params`` given."""
+    phi = np.asarray(closest.crank_angle, dtype=float)[idx]
+    sig = np.asarray(closest.sigma, dtype=float)[idx]
+    n = len(idx)
+    mu, sa, dmu, dsa = np.empty(n), np.empty(n), np.empty((n, 10)), np.empty((n, 10))
+    sm, sj, bx, by = _embedding_constants(metric)
+    _following_kernel(s, fb.coupler_length, FD_STEP * fb.size, phi, sig, bx, by, sm, sj, mu, dmu, sa, dsa)
+    return mu, dmu, sa, dsa
+
+
+_EMBEDDING: weakref.WeakKeyDictionary[Metric, tuple[float, float, float, float]] = \
+    weakref.WeakKeyDictionary()
+
+
+def _embedding_constants(metric: Metric) -> tuple[float, float, float, float]:
+    """``(√M, √J, c̄x, c̄y)`` of :meth:`Metric.embed` (cached per metric)."""
+    got = _EMBEDDING.get(metric)
+    if got is None:
+        c = metric.barycenter
+        got = (float(np.sqrt(metric.mass)), float(np.sqrt(metric.polar_moment)), float(c[0]), float(c[1]))
+        _EMBEDDING[metric] = got
+    return got
 
 
 def length_quantities(fb: FourBar, lo: dict[str, float] | None, hi: dict[str, float] | None
@@ -456,37 +445,29 @@ def penalty_value(C: Array, delta: Array, offset: Array, gain: float) -> Array:
     return gain * np.maximum(np.asarray(delta) + offset - np.asarray(C), 0.0)
 
 
-def _rows(C: Array, dC: Array, delta: Any, offset: Any, group: dict[str, Any], names: list[str],
-          weight: float, size: float, power: int = 1) -> tuple[list[Array], list[Array], list[str]]:
-    """The active rows of quantities ``C (m,)`` with gradients ``dC (m, 10)`` (module doc, "Rows").
+def _rows(C: Array, dC: Array, delta: Any, offset: Any, group: dict[str, Any],
+          names: list[str] | Callable[[int], str], weight: float, size: float, power: int = 1
+          ) -> tuple[list[Array], list[Array], list[str]]:
+    """The active rows of quantities ``C (m,)`` with gradients ``dC (m, 10)`` (module doc, "Rows"),
+    by :func:`_rows_kernel`; ``names`` lists the quantities' names, or gives the name of quantity
+    ``i`` (so that only active rows are named).
 
     ``power = 2``: C is a square (the folding margins); the distance to the target is measured on
     ``√C``, whose gradient does not vanish at the zero set."""
-    C = np.asarray(C, dtype=float)
-    delta = np.broadcast_to(np.asarray(delta, dtype=float), C.shape)
-    offset = np.broadcast_to(np.asarray(offset, dtype=float), C.shape)
-    ok = np.isfinite(C) & np.all(np.isfinite(dC), axis=1)
-    act = ok & (C < delta + offset)
-    if not np.any(act):
+    C = np.ascontiguousarray(C, dtype=float).reshape(-1)
+    m = len(C)
+    dC = np.ascontiguousarray(dC, dtype=float).reshape(m, 10)
+    delta = np.full(m, float(delta)) if isinstance(delta, (int, float)) else \
+        np.ascontiguousarray(np.broadcast_to(np.asarray(delta, dtype=float), (m,)))
+    offset = np.full(m, float(offset)) if isinstance(offset, (int, float)) else \
+        np.ascontiguousarray(np.broadcast_to(np.asarray(offset, dtype=float), (m,)))
+    A, b, keep = np.empty((m, 10)), np.empty(m), np.empty(m, dtype=np.int64)
+    k = _rows_kernel(C, dC, delta, offset, float(group["gain"]), weight * group["weight"], float(size),
+                     power == 2, A, b, keep)
+    if k == 0:
         return [], [], []
-    C, dC, delta, offset = C[act], dC[act], delta[act], offset[act]
-    a = activator(C, delta, offset)
-    target = delta + offset
-    if power == 2:
-        r = np.sqrt(np.maximum(C, 0.0))
-        dr = dC / (2.0 * np.maximum(r, np.finfo(float).tiny))[:, None]
-        gap = np.sqrt(np.maximum(target, 0.0)) - r
-    else:
-        dr, gap = dC, target - C
-    norm = np.linalg.norm(dr, axis=1)
-    good = norm > 0
-    if not np.any(good):
-        return [], [], []
-    n = dr[good] / norm[good, None]
-    d = group["gain"] * gap[good] / norm[good]  # the parameter distance to the edge of the zone
-    k = weight * group["weight"] * a[good] / size
-    nm = [x for x, on in zip(names, act, strict=True) if on]
-    return [k[:, None] * n], [k * d], [x for x, g in zip(nm, good, strict=True) if g]
+    name = names.__getitem__ if isinstance(names, list) else names
+    return [A[:k]], [b[:k]], [name(int(i)) for i in keep[:k]]
 
 
 def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySettings,
@@ -513,43 +494,57 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         names.extend(parts[2])
 
     size = fourbar.size
+    s = fourbar.params
     phi = np.asarray(closest.crank_angle, dtype=float)
-    fin = np.isfinite(phi)
-    idx = np.nonzero(fin)[0]
-    if settings.on("folding"):
-        C, dC = folding_quantities(fourbar)
+    idx = np.nonzero(np.isfinite(phi))[0]
+    on = {g: settings.on(g) for g in ("folding", "transmission", "crank", "branch", "lengths")}
+    lp = loops(fourbar) if on["branch"] and len(idx) else []
+    branch = bool(lp) and lp[0].kind != "full"  # a rocking crank (not crank_turns_fully, assembles)
+    # the per-target quantities do not depend on which targets are asked for: computed once for both
+    follow = None
+    if (on["transmission"] or branch) and len(idx):
+        if metric is None:
+            metric = Metric.default_for(np.asarray(closest.pose, dtype=float)[np.isfinite(closest.distance)])
+        follow = _following(fourbar, s, closest, idx, metric)
+    if on["folding"]:
+        C, dC = _folding(fourbar, s)
         g = gr["folding"]
         add(_rows(C, dC, g["delta"], g["offset"], g, ["folding:C1", "folding:C2", "folding:C3"], scale,
                    size, power=2))
-    if settings.on("transmission") and len(idx):
+    if on["transmission"] and follow is not None:
         g = gr["transmission"]
         mu0, off = math.radians(g["min_deg"]), math.radians(g["offset_deg"])
-        mu, dmu, _, _ = following_quantities(fourbar, closest, idx, metric)
+        mu, dmu = follow[0], follow[1]
         C = np.concatenate([mu - mu0, math.pi - mu0 - mu])
         dC = np.concatenate([dmu, -dmu])
-        nm = [f"transmission:min[{j}]" for j in idx] + [f"transmission:max[{j}]" for j in idx]
-        add(_rows(C, dC, 0.0, off, g, nm, scale, size))
-    if settings.on("crank"):
+        nt = len(idx)
+        add(_rows(C, dC, 0.0, off, g,
+                  lambda i: f"transmission:min[{idx[i]}]" if i < nt else f"transmission:max[{idx[i - nt]}]",
+                  scale, size))
+    if on["crank"]:
         g = gr["crank"]
         K, dK = crank_quantities(fourbar)
         add(_rows(K, dK, g["delta"], g["offset"], g, ["crank:K1", "crank:K2"], scale, size))
-    if settings.on("branch") and len(idx) and not crank_turns_fully(fourbar) and loops(fourbar):
+    if branch and follow is not None:
         g = gr["branch"]
         circ = np.asarray(closest.circuit)[idx]
         main = np.bincount(circ[circ >= 0]).argmax() if np.any(circ >= 0) else -1
-        sel = idx[circ == main]
+        on_main = circ == main
+        sel = idx[on_main]
         sig = np.asarray(closest.sigma, dtype=float)[sel]
         ref = 1.0 if np.sum(sig > 0) >= np.sum(sig < 0) else -1.0
-        _, _, sa, dsa = following_quantities(fourbar, closest, sel, metric)
-        add(_rows(ref * sa, ref * dsa, g["delta"], g["offset"], g, [f"branch[{j}]" for j in sel],
+        sa, dsa = follow[2][on_main], follow[3][on_main]
+        add(_rows(ref * sa, ref * dsa, g["delta"], g["offset"], g, lambda i: f"branch[{sel[i]}]",
                   scale, size))
-    if settings.on("lengths"):
+    if on["lengths"]:
         g = gr["lengths"]
         C, dC, nm = length_quantities(fourbar, g["min"], g["max"])
         if len(C):
             add(_rows(C, dC, 0.0, g["offset"], g, nm, scale, size))
     if not As:
         return PenaltyRows.empty()
+    if len(As) == 1:
+        return PenaltyRows(As[0], bs[0], names)
     return PenaltyRows(np.concatenate(As, axis=0), np.concatenate(bs), names)
 
 
@@ -592,3 +587,217 @@ def violations(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetting
             out.append("lengths")
     return out
 
+
+
+# --- compiled kernels ----------------------------------------------------------------------------
+# Scalar loops with no allocation, compiled by numba and cached on disk like pipeline.closest's kernel.
+# Each repeats the arithmetic of the batched numpy form it replaced operation for operation
+# (complex numbers as real pairs, numpy's complex division and remainder), so that the central
+# differences of following_quantities, where rounding is amplified by 1/step, agree to the last bit.
+_TINY = float(np.finfo(float).tiny)
+_TWO_PI = 2.0 * np.pi
+
+
+@njit(cache=True, error_model="numpy")
+def _cdiv(nr: float, ni: float, dr: float, di: float) -> tuple[float, float]:
+    """``(nr + i ni)/(dr + i di)`` as numpy divides complex numbers (Smith's method)."""
+    if abs(dr) >= abs(di):
+        if dr == 0.0 and di == 0.0:
+            return nr / abs(dr), ni / abs(dr)
+        rat = di / dr
+        scl = 1.0 / (dr + di * rat)
+        return (nr + ni * rat) * scl, (ni - nr * rat) * scl
+    rat = dr / di
+    scl = 1.0 / (di + dr * rat)
+    return (nr * rat + ni) * scl, (ni * rat - nr) * scl
+
+
+@njit(cache=True, error_model="numpy")
+def _wrap(a: float) -> float:
+    """:func:`pipeline.se2.wrap` of one angle (numpy's floating remainder)."""
+    w = (a + np.pi) % _TWO_PI - np.pi  # fmod, moved to [0, 2π) as numpy's remainder does
+    return w + _TWO_PI if w <= -np.pi else w
+
+
+@njit(cache=True, error_model="numpy")
+def _dyad(p0r: float, p0i: float, r: float, q0r: float, q0i: float, rho: float, h: float, ca: float,
+          sa: float, sign: float) -> tuple[float, float, float, float]:
+    """:func:`pipeline.fourbar.dyad_solve` of one configuration, the driver at angle ``a`` given as
+    ``ca = cos a``, ``sa = sin a``: ``(Ar, Ai, Br, Bi)`` (B NaN where the circles do not meet)."""
+    ar = p0r + r * ca
+    ai = p0i + r * sa
+    vr, vi = q0r - ar, q0i - ai
+    e = math.hypot(vr, vi)
+    ur, ui = _cdiv(vr, vi, e, 0.0)
+    x = (h * h - rho * rho + e * e) / (2.0 * e)
+    h2 = h * h - x * x
+    height = math.sqrt(max(h2, 0.0)) if h2 >= -DEAD_POINT_TOL * h * h else np.nan
+    wi = sign * height
+    return ar, ai, ar + (ur * x - ui * wi), ai + (ur * wi + ui * x)
+
+
+@njit(cache=True, error_model="numpy")
+def _chart_eval(s: Array, crank: bool, ca: float, sa: float, side: float, bx: float, by: float, sm: float,
+                sj: float, Y: Array) -> tuple[float, float]:
+    """At a chart angle held fixed (``ca, sa``: its cosine and sine), for the shape vector ``s (10,)``:
+    the embedded pose into
+    ``Y (4,)`` (:meth:`Metric.embed`); returns the signed transmission angle ``arg((A − B)/(B0 − B))``
+    and the signed crank-pin sine ``sin ∠(A→B0, A→B)`` (NaN where it does not assemble)."""
+    a0r, a0i, b0r, b0i = s[_XI1], s[_ETA1], s[_XI2], s[_ETA2]
+    car, cai = s[_A2] - s[_A1], s[_B2] - s[_B1]  # b − a
+    h = math.hypot(car, cai)
+    if crank:
+        dr_, di_, or_, oi_ = _dyad(a0r, a0i, s[_RHO1], b0r, b0i, s[_RHO2], h, ca, sa, side)
+        Ar, Ai, Br, Bi = dr_, di_, or_, oi_
+    else:
+        dr_, di_, or_, oi_ = _dyad(b0r, b0i, s[_RHO2], a0r, a0i, s[_RHO1], h, ca, sa, side)
+        Ar, Ai, Br, Bi = or_, oi_, dr_, di_
+    dr, di = Br - Ar, Bi - Ai
+    pr, pi = dr * car - di * (-cai), dr * (-cai) + di * car  # (B − A) conj(b − a)
+    rr, ri = _cdiv(pr, pi, h * h, 0.0)
+    tr = Ar - (rr * s[_A1] - ri * s[_B1])
+    ti = Ai - (rr * s[_B1] + ri * s[_A1])
+    th = math.atan2(ri, rr)
+    c, sn = math.cos(th), math.sin(th)
+    Y[0] = sm * (c * bx - sn * by + tr)
+    Y[1] = sm * (sn * bx + c * by + ti)
+    Y[2] = sj * c
+    Y[3] = sj * sn
+    mr, mi = _cdiv(Ar - Br, Ai - Bi, b0r - Br, b0i - Bi)
+    c1r, c1i = b0r - Ar, b0i - Ai
+    sin_a = (c1r * (Bi - Ai) + (-c1i) * (Br - Ar)) / (math.hypot(c1r, c1i) * h)
+    return math.atan2(mi, mr), sin_a
+
+
+@njit(cache=True, error_model="numpy")
+def _following_kernel(s0: Array, h: float, es: float, phi: Array, sig: Array, bx: float, by: float,
+                      sm: float, sj: float, mu: Array, dmu: Array, sa: Array, dsa: Array) -> None:
+    """:func:`following_quantities` for the closest poses at crank angles ``phi (n,)`` and signs
+    ``sig (n,)`` of the four-bar ``s0 (10,)`` (coupler length ``h``; shape step ``es``); the metric's
+    embedding constants ``bx, by`` (barycenter), ``sm = √M``, ``sj = √J``. Fills ``mu, sa (n,)`` and
+    ``dmu, dsa (n, 10)``."""
+    a0r, a0i, b0r, b0i = s0[_XI1], s0[_ETA1], s0[_XI2], s0[_ETA2]
+    r1, r2 = s0[_RHO1], s0[_RHO2]
+    s = np.empty(10)
+    Yp, Ym, Y0 = np.empty(4), np.empty(4), np.empty(4)
+    Ys = np.empty((10, 4))
+    cms, sas, da = np.empty(10), np.empty(10), np.empty(10)
+    two_es, two_fd = 2 * es, 2 * FD_STEP
+    for j in range(len(phi)):
+        # the chart of the closest pose (closest_chart)
+        sg = 1.0 if sig[j] == 0 else sig[j]
+        Ar, Ai, Br, Bi = _dyad(a0r, a0i, r1, b0r, b0i, r2, h, math.cos(phi[j]), math.sin(phi[j]), sg)
+        sin_mu = abs((Br - Ar) * (Bi - b0i) + (-(Bi - Ai)) * (Br - b0r)) / r2
+        sin_la = abs((Ar - Br) * (Ai - a0i) + (-(Ai - Bi)) * (Ar - a0r)) / r1
+        crank = not (sin_mu < sin_la)
+        if crank:
+            angle, side = phi[j], sg
+        else:
+            tau = np.sign((a0r - Br) * (Ai - Bi) + (-(a0i - Bi)) * (Ar - Br))
+            angle, side = math.atan2(Bi - b0i, Br - b0r), (1.0 if tau == 0 else tau)
+        ca, sa_ = math.cos(angle), math.sin(angle)
+        # central differences in s at the chart parameter held fixed
+        s[:] = s0
+        for k in range(10):
+            s[k] = s0[k] + es
+            cp, sp = _chart_eval(s, crank, ca, sa_, side, bx, by, sm, sj, Yp)
+            s[k] = s0[k] + (-es)
+            cm, sm_ = _chart_eval(s, crank, ca, sa_, side, bx, by, sm, sj, Ym)
+            s[k] = s0[k]
+            for i in range(4):
+                Ys[k, i] = (Yp[i] - Ym[i]) / two_es
+            cms[k] = _wrap(cp - cm) / two_es
+            sas[k] = (sp - sm_) / two_es
+        c0, s_0 = _chart_eval(s0, crank, ca, sa_, side, bx, by, sm, sj, Y0)
+        # and in the chart angle
+        ap, am = angle + FD_STEP, angle - FD_STEP
+        cp, sp = _chart_eval(s0, crank, math.cos(ap), math.sin(ap), side, bx, by, sm, sj, Yp)
+        cm, sm_ = _chart_eval(s0, crank, math.cos(am), math.sin(am), side, bx, by, sm, sj, Ym)
+        yy = 0.0
+        for i in range(4):
+            Ym[i] = (Yp[i] - Ym[i]) / two_fd  # Ya
+            yy += Ym[i] * Ym[i]
+        yy = max(yy, _TINY)
+        for k in range(10):
+            dot = 0.0
+            for i in range(4):
+                dot += Ys[k, i] * Ym[i]
+            da[k] = -dot / yy
+        dc_a = _wrap(cp - cm) / two_fd
+        ds_a = (sp - sm_) / two_fd
+        sgn = -1.0 if c0 < 0 else 1.0
+        mu[j] = abs(c0)
+        sa[j] = s_0
+        for k in range(10):
+            dmu[j, k] = sgn * (cms[k] + dc_a * da[k])
+            dsa[j, k] = sas[k] + ds_a * da[k]
+
+
+@njit(cache=True, error_model="numpy")
+def _folding_kernel(s: Array, g: float, h: float, C: Array, dC: Array) -> None:
+    """:func:`folding_quantities`: ``C (3,)``, ``dC (3, 10)`` of ``s (10,)`` with ground length ``g``
+    and coupler length ``h``."""
+    r1, r2 = s[_RHO1], s[_RHO2]
+    dg, dh = np.zeros(10), np.zeros(10)
+    dx, dy = s[_XI2] - s[_XI1], s[_ETA2] - s[_ETA1]
+    dg[_XI1], dg[_ETA1], dg[_XI2], dg[_ETA2] = -dx / g, -dy / g, dx / g, dy / g
+    ex, ey = s[_A2] - s[_A1], s[_B2] - s[_B1]
+    dh[_A1], dh[_B1], dh[_A2], dh[_B2] = -ex / h, -ey / h, ex / h, ey / h
+    N = (r1 + r2 - g - h, r1 - r2 + g - h, r1 - r2 - g + h)
+    sg = ((1.0, 1.0, -1.0, -1.0), (1.0, -1.0, 1.0, -1.0), (1.0, -1.0, -1.0, 1.0))  # ρ1, ρ2, g, h
+    P = r1 + r2 + g + h
+    P2, P3 = P**2, math.pow(P, 3.0)
+    for i in range(3):
+        c1, c2 = 2.0 * N[i] / P2, 2.0 * N[i] ** 2 / P3
+        C[i] = N[i] ** 2 / P2
+        for k in range(10):
+            d1 = 1.0 if k == _RHO1 else 0.0
+            d2 = 1.0 if k == _RHO2 else 0.0
+            dN = sg[i][0] * d1 + sg[i][1] * d2 + sg[i][2] * dg[k] + sg[i][3] * dh[k]
+            dP = d1 + d2 + dg[k] + dh[k]
+            dC[i, k] = c1 * dN - c2 * dP
+
+
+@njit(cache=True, error_model="numpy")
+def _rows_kernel(C: Array, dC: Array, delta: Array, offset: Array, gain: float, weight: float, size: float,
+                 square: bool, A: Array, b: Array, keep: Array) -> int:
+    """:func:`_rows`: writes the active rows into ``A (m, 10)``, ``b (m,)`` and their quantities'
+    indices into ``keep (m,)``; returns how many. ``square``: C is a square (measured on √C)."""
+    k = 0
+    dr = np.empty(10)
+    for i in range(len(C)):
+        ok = np.isfinite(C[i])
+        for j in range(10):
+            ok = ok and np.isfinite(dC[i, j])
+        target = delta[i] + offset[i]
+        if not (ok and C[i] < target):
+            continue
+        t = min(max((C[i] - delta[i]) / offset[i], 0.0), 1.0)
+        act = 1.0 - t * t * t * (t * (6.0 * t - 15.0) + 10.0)
+        if square:
+            r = math.sqrt(max(C[i], 0.0))
+            den = 2.0 * max(r, _TINY)
+            for j in range(10):
+                dr[j] = dC[i, j] / den
+            gap = math.sqrt(max(target, 0.0)) - r
+        else:
+            for j in range(10):
+                dr[j] = dC[i, j]
+            gap = target - C[i]
+        # numpy's pairwise sum of ten squares (eight partial sums, then the rest)
+        p = np.empty(8)
+        for j in range(8):
+            p[j] = dr[j] * dr[j]
+        ss = ((p[0] + p[1]) + (p[2] + p[3])) + ((p[4] + p[5]) + (p[6] + p[7]))
+        ss += dr[8] * dr[8]
+        ss += dr[9] * dr[9]
+        norm = math.sqrt(ss)
+        if not norm > 0:
+            continue
+        w = weight * act / size
+        for j in range(10):
+            A[k, j] = w * (dr[j] / norm)
+        b[k] = w * (gain * gap / norm)
+        keep[k] = i
+        k += 1
+    return k
