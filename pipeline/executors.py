@@ -214,12 +214,22 @@ class ProcessExecutor(_Base):
 
     name = "processes"
 
-    def __init__(self, workers: int | None = None, retries: int = DEFAULT_RETRIES) -> None:
+    def __init__(self, workers: int | None = None, retries: int = DEFAULT_RETRIES,
+                 preload: tuple[str, ...] = ()) -> None:
         if workers is not None and workers < 1:
             raise InputError("workers", f"must be at least 1, not {workers}")
         self.workers = workers or os.cpu_count() or 1
         self.retries = retries
+        #: Modules the fork server imports once, before it forks the first worker: every worker then
+        #: has them (and whatever their import loaded) at no cost of its own. Only the first pool of a
+        #: process starts the fork server, so only the preload set before then counts.
+        self.preload = tuple(preload)
         self._pool: ProcessPoolExecutor | None = None
+
+    def start(self) -> None:
+        """Start the pool now (the fork server begins its preload while this process goes on); it
+        starts on first use otherwise."""
+        self._shared_pool()
 
     def _new_pool(self, n: int) -> ProcessPoolExecutor:
         ctx = multiprocessing.get_context(START_METHOD)
@@ -227,6 +237,8 @@ class ProcessExecutor(_Base):
             if START_METHOD == "forkserver":
                 from multiprocessing import forkserver
 
+                if self.preload:
+                    ctx.set_forkserver_preload(["__main__", *self.preload])  # type: ignore[attr-defined]
                 forkserver.ensure_running()  # the server (and every worker it forks) gets the environment
             return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_watch_parent,
                                        initargs=(os.getpid(),))

@@ -678,8 +678,8 @@ def _following_kernel(s0: Array, h: float, es: float, phi: Array, sig: Array, bx
     ``dmu, dsa (n, 10)``."""
     a0r, a0i, b0r, b0i = s0[_XI1], s0[_ETA1], s0[_XI2], s0[_ETA2]
     r1, r2 = s0[_RHO1], s0[_RHO2]
-    s = np.empty(10)
-    Yp, Ym, Y0 = np.empty(4), np.empty(4), np.empty(4)
+    s = s0.copy()
+    Yr, cv, sv = np.empty((23, 4)), np.empty(23), np.empty(23)
     Ys = np.empty((10, 4))
     cms, sas, da = np.empty(10), np.empty(10), np.empty(10)
     two_es, two_fd = 2 * es, 2 * FD_STEP
@@ -696,23 +696,30 @@ def _following_kernel(s0: Array, h: float, es: float, phi: Array, sig: Array, bx
             tau = np.sign((a0r - Br) * (Ai - Bi) + (-(a0i - Bi)) * (Ar - Br))
             angle, side = math.atan2(Bi - b0i, Br - b0r), (1.0 if tau == 0 else tau)
         ca, sa_ = math.cos(angle), math.sin(angle)
-        # central differences in s at the chart parameter held fixed
-        s[:] = s0
-        for k in range(10):
-            s[k] = s0[k] + es
-            cp, sp = _chart_eval(s, crank, ca, sa_, side, bx, by, sm, sj, Yp)
-            s[k] = s0[k] + (-es)
-            cm, sm_ = _chart_eval(s, crank, ca, sa_, side, bx, by, sm, sj, Ym)
-            s[k] = s0[k]
-            for i in range(4):
-                Ys[k, i] = (Yp[i] - Ym[i]) / two_es
-            cms[k] = _wrap(cp - cm) / two_es
-            sas[k] = (sp - sm_) / two_es
-        c0, s_0 = _chart_eval(s0, crank, ca, sa_, side, bx, by, sm, sj, Y0)
-        # and in the chart angle
         ap, am = angle + FD_STEP, angle - FD_STEP
-        cp, sp = _chart_eval(s0, crank, math.cos(ap), math.sin(ap), side, bx, by, sm, sj, Yp)
-        cm, sm_ = _chart_eval(s0, crank, math.cos(am), math.sin(am), side, bx, by, sm, sj, Ym)
+        cap, sap, cam, sam = math.cos(ap), math.sin(ap), math.cos(am), math.sin(am)
+        # 23 evaluations at one call site (compiles once): s0 ± es e_k, then s0, then the angle ± FD_STEP
+        for r in range(23):
+            k = r // 2
+            c_, s__ = ca, sa_
+            if r < 20:
+                s[k] = s0[k] + (es if r % 2 == 0 else -es)
+            elif r == 21:
+                c_, s__ = cap, sap
+            elif r == 22:
+                c_, s__ = cam, sam
+            cr, sr = _chart_eval(s, crank, c_, s__, side, bx, by, sm, sj, Yr[r])
+            cv[r], sv[r] = cr, sr
+            if r < 20:
+                s[k] = s0[k]
+        for k in range(10):
+            for i in range(4):
+                Ys[k, i] = (Yr[2 * k, i] - Yr[2 * k + 1, i]) / two_es
+            cms[k] = _wrap(cv[2 * k] - cv[2 * k + 1]) / two_es
+            sas[k] = (sv[2 * k] - sv[2 * k + 1]) / two_es
+        c0, s_0 = cv[20], sv[20]
+        cp, sp, cm, sm_ = cv[21], sv[21], cv[22], sv[22]
+        Yp, Ym = Yr[21], Yr[22]
         yy = 0.0
         for i in range(4):
             Ym[i] = (Yp[i] - Ym[i]) / two_fd  # Ya

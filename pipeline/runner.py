@@ -247,11 +247,16 @@ def _fsync_dir(path: str) -> None:
 def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySettings,
          executor: Executor | None, log: _Log, t0: float, t_load: float) -> dict[str, Any]:
     """The stages, each writing its files into ``tmp``; returns the report (also written)."""
-    from . import circuits, synthesis
+    from . import circuits, compiled, synthesis
 
     timings: dict[str, float] = {"load": t_load}
     path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
     write_json(path("task"), task.to_json())
+
+    # 0. the compiled kernels, compiled or loaded here before any worker process starts
+    t = time.perf_counter()
+    compiled.warm_up(log)
+    timings["compile"] = time.perf_counter() - t
 
     # 1. multi-start evolution
     t = time.perf_counter()

@@ -18,9 +18,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses
+from .compiled import prepare_workers, warm_up
 from .errors import InputError
 from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve
-from .executors import Executor, SerialExecutor, WorkerLost
+from .executors import Executor, Outcome, SerialExecutor, WorkerLost
 from .fourbar import FourBar
 from .metric import Metric
 from .penalties import PenaltySettings, feasible
@@ -85,6 +86,8 @@ class Candidate:
     errors: Errors
     feasible: bool
     seconds: float
+    #: When it ended (``time.time()`` in the process that ran it; for progress displays).
+    finished: float = 0.0
 
     @property
     def fourbar(self) -> FourBar:
@@ -171,7 +174,7 @@ def _run_start(job: _Job) -> Candidate:
     ok = bool(res.closest.assembled and res.status != Status.DIVERGED
               and feasible(res.fourbar, res.closest, job.settings, job.ordered))
     return Candidate(index=job.index, start=start, generated=job.generated, result=res, errors=errs,
-                     feasible=ok, seconds=time.perf_counter() - t)
+                     feasible=ok, seconds=time.perf_counter() - t, finished=time.time())
 
 
 def _same(a: FourBar, b: FourBar, tol: float) -> bool:
@@ -233,6 +236,8 @@ def synthesize(
         raise InputError("initial", "must be a FourBar (see pipeline.load_fourbar)")
     settings = penalties if penalties is not None else PenaltySettings.from_json(task.penalties)
     executor = executor if executor is not None else SerialExecutor()
+    t_compile = warm_up(progress)  # before any worker process starts (pipeline.compiled)
+    prepare_workers(executor)  # they start while the starts are drawn
     t0 = time.perf_counter()
     drawn = make_starts(task, starts, seed, initial)
     t_starts = time.perf_counter() - t0
@@ -243,7 +248,7 @@ def synthesize(
                  max_iterations=max_iterations, tolerance=float(tolerance),
                  check_derivatives=check_derivatives) for k, (fb, gen) in enumerate(drawn)]
     t1 = time.perf_counter()
-    outcomes = executor.run(_run_start, jobs)
+    outcomes = executor.run(_run_start, jobs, on_done=_reporter(progress, len(jobs)) if progress else None)
     t_evolve = time.perf_counter() - t1
     # a start whose worker process died (even after the executor's retries) is dropped and counted;
     # any other failure is a bug and is raised as it is
@@ -265,17 +270,51 @@ def synthesize(
             best.append(c)
     top = best[0]
     if progress is not None:
-        for c in results:
-            progress(f"start {c.index}: {c.status} after {c.result.iterations} iterations, metric RMS "
-                     f"{c.errors.metric_rms:.4g}{'' if c.feasible else ' (infeasible)'}, {c.seconds:.3f} s")
         progress(f"best: start {top.index}, metric RMS {top.errors.metric_rms:.4g}, position RMS "
                  f"{top.errors.position_rms:.4g}")
-    timings = {"starts": t_starts, "evolution": t_evolve, "total": time.perf_counter() - t0,
+    timings = {"starts": t_starts, "compile": t_compile, "evolution": t_evolve,
+               "total": time.perf_counter() - t0,
                "per_start": [c.seconds for c in results],
                "iterations": [c.result.iterations for c in results], "lost_starts": lost}
     return SynthesisResult(fourbar=top.fourbar, closest=top.closest, errors=top.errors, status=top.status,
                            history=top.history, feasible=top.feasible, candidates=tuple(best),
                            all=tuple(results), timings=timings)
+
+
+class StartLine(str):
+    """A progress line saying that a start ended: the text, the ``candidate`` it gave, and ``done`` of
+    ``total`` starts ended so far, ``best`` the best candidate among them (a display may draw a bar
+    from these)."""
+
+    candidate: Candidate
+    done: int
+    total: int
+    best: Candidate
+
+    def __new__(cls, text: str, candidate: Candidate, done: int, total: int, best: Candidate) -> StartLine:
+        line = super().__new__(cls, text)
+        line.candidate, line.done, line.total, line.best = candidate, done, total, best
+        return line
+
+
+def _reporter(progress: Callable[[str], None], total: int) -> Callable[[int, Outcome], None]:
+    """The executor's ``on_done``: a :class:`StartLine` as each start ends (in the order they end)."""
+    done: list[Candidate] = []
+
+    def on_done(i: int, o: Outcome) -> None:
+        if not o.ok:
+            progress(f"start {i}: {o.error}")
+            return
+        c: Candidate = o.value
+        done.append(c)
+        best = min(done, key=_rank)
+        progress(StartLine(
+            f"start {c.index} ({len(done)}/{total}): {c.status} after {c.result.iterations} iterations, "
+            f"metric RMS {c.errors.metric_rms:.4g}{'' if c.feasible else ' (infeasible)'}, "
+            f"{c.seconds:.3f} s; best so far start {best.index}, metric RMS {best.errors.metric_rms:.4g}"
+            f"{'' if best.feasible else ' (infeasible)'}", c, len(done), total, best))
+
+    return on_done
 
 
 def _rank(c: Candidate) -> tuple[bool, bool, float]:

@@ -38,6 +38,8 @@ LAYERS: dict[str, int] = {
     "evolution": 6,
     "starts": 6,
     "synthesis": 6,
+    "compiled": 6,
+    "warm": 6,
     # physics
     "mjcf": 7,
     "simulate": 7,

@@ -15,6 +15,7 @@ from typing import Any, TextIO
 from ..errors import InputError
 from ..executors import add_executor_arguments, executor_from_args
 from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS, check_options, execute, penalty_settings
+from ..synthesis import StartLine
 from ..task import builtin_task_path, load_task
 
 #: The task run when none is named.
@@ -93,16 +94,22 @@ def run(args: argparse.Namespace) -> int:
 
 class ProgressDisplay:
     """Progress lines on a stream. On a terminal, a line with the same prefix (the text before its
-    first digit or ``:``) as the one before replaces it in place (``start 3/8 …``,
-    ``simulate: step 1500/2000``); elsewhere (a file, a pipe) every line is kept."""
+    first digit or ``:``) as the one before replaces it in place (``simulate: step 1500/2000``), and
+    the starts of the multi-start also draw a progress bar (tqdm) with the best result so far, each
+    start's line printed above it as the start ends; elsewhere (a file, a pipe) every line is kept."""
 
     def __init__(self, stream: TextIO) -> None:
         self.stream = stream
         self.tty = bool(getattr(stream, "isatty", lambda: False)())
         self._prefix: str | None = None
         self._open = False  # a terminal line not yet ended
+        self._bar: Any = None
 
     def __call__(self, line: str) -> None:
+        if self.tty and isinstance(line, StartLine):
+            self._start(line)
+            return
+        self._end_bar()
         if not self.tty:
             self.stream.write(f"  {line}\n")
         else:
@@ -114,7 +121,26 @@ class ProgressDisplay:
             self._open, self._prefix = True, prefix
         self.stream.flush()
 
+    def _start(self, line: StartLine) -> None:
+        from tqdm import tqdm
+
+        if self._bar is None:
+            if self._open:
+                self.stream.write("\n")
+                self._open = False
+            self._bar = tqdm(total=line.total, file=self.stream, unit="start", desc="  multi-start",
+                             dynamic_ncols=True, leave=True)
+        self._bar.write(f"  {line}", file=self.stream)
+        self._bar.set_postfix_str(f"best metric RMS {line.best.errors.metric_rms:.4g}", refresh=False)
+        self._bar.update(line.done - self._bar.n)
+
+    def _end_bar(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
     def close(self) -> None:
+        self._end_bar()
         if self._open:
             self.stream.write("\n")
             self.stream.flush()

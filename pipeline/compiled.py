@@ -1,0 +1,143 @@
+"""The numba kernels of the synthesis, compiled (or loaded from numba's on-disk cache) once per process,
+before any worker process starts.
+
+The kernels (:func:`pipeline.closest._kernel` and ``_newton``, the row kernels of
+:mod:`pipeline.evolution` and :mod:`pipeline.penalties`) are compiled on their first call and cached on
+disk (``__pycache__`` next to their modules, or ``NUMBA_CACHE_DIR``); a later process loads them in a
+fraction of a second. Left to themselves, the worker processes of a multi-start would all find the
+cache empty after an install and compile the same kernels at once, each on its own core.
+:func:`warm_up` calls every kernel once, through the code that uses it, on a small four-bar, so the
+parent process fills the cache first (and then the workers only load it). It runs once per process;
+it reports through ``progress`` whether it had to compile (a first run after an install or a change
+of the kernels' source) and how long that took.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from . import closest, evolution, penalties
+from .executors import Executor, ProcessExecutor
+from .fourbar import FourBar, configuration
+from .metric import Metric
+from .se2 import to_affine
+
+#: The kernels that :func:`warm_up` prepares (the ones called from Python; they compile their callees).
+KERNELS: tuple[Any, ...] = (
+    closest._kernel, evolution._gradients_kernel, evolution._rows_kernel, penalties._following_kernel,
+    penalties._folding_kernel, penalties._rows_kernel,
+)
+#: A crank-rocker with its targets: every penalty group has active rows at its closest poses.
+_FOURBAR = FourBar(ground=np.array([[0.0, 0.0], [1.0, 0.0]]), coupler=np.array([[0.0, 0.0], [0.8, 0.3]]),
+                   crank=0.3, follower=0.9)
+_TARGETS = np.array([[0.2, 0.6, 0.3], [0.5, 0.7, -0.2], [-0.1, 0.4, 0.8]])
+#: Settings with every group on and wide zones (so that every kernel runs).
+_ALL_GROUPS: dict[str, Any] = {
+    "folding": {"offset": 0.5}, "transmission": {"min_deg": 60.0, "offset_deg": 25.0},
+    "crank": {"offset": 0.5}, "branch": {"offset": 0.9}, "lengths": {"min": 0.5, "offset": 0.5},
+}
+
+#: The module a fork server of worker processes imports to load the kernels once for all its workers.
+WORKER_PRELOAD = "pipeline.warm"
+
+_done: float | None = None
+
+
+def cached() -> bool:
+    """Whether every kernel has a current entry in numba's cache (an index written for this source)."""
+    return all(_has_cache(k) for k in KERNELS)
+
+
+def _has_cache(kernel: Any) -> bool:
+    try:
+        return bool(kernel._cache._cache_file._load_index())  # empty when missing or stale
+    except (AttributeError, OSError, EOFError):  # numba's internals moved, or an unreadable file
+        return False
+
+
+def compiled_signatures() -> int:
+    """How many kernel signatures this process compiled rather than loaded from the cache."""
+    return sum(sum(k.stats.cache_misses.values()) for k in KERNELS)
+
+
+def warm_up(progress: Callable[[str], None] | None = None) -> float:
+    """Compile or load every kernel in this process (module doc); the seconds it took (0 after the
+    first call). ``progress`` gets a line before a compilation that the cache cannot spare, and one
+    after it with the time taken."""
+    global _done
+    if _done is not None:
+        return 0.0
+    t0 = time.perf_counter()
+    cold = not cached()
+    if cold and progress is not None:
+        progress("compiling the numerical kernels (the first run after an install or an update; "
+                 "they are cached for later runs) …")
+    helper = _start_helper() if cold else None  # the rows' kernels in a second process meanwhile
+    _warm_closest()
+    if helper is None or helper.wait() != 0:  # (a helper that failed: compile them here)
+        _warm_rows()
+    # everything loaded: one pass through the code that uses it
+    evolution.evolve(_FOURBAR, _TARGETS, _metric(),
+                     penalties=penalties.PenaltySettings.from_json(_ALL_GROUPS), max_iterations=2)
+    _done = time.perf_counter() - t0
+    if progress is not None and (cold or compiled_signatures()):
+        progress(f"compiled the numerical kernels in {_done:.1f} s")
+    return _done
+
+
+def prepare_workers(executor: Executor) -> None:
+    """Start a process executor's workers now, forked from a server that loaded the kernels (from the
+    cache :func:`warm_up` filled) once for all of them; other executors start on first use."""
+    if isinstance(executor, ProcessExecutor):
+        if WORKER_PRELOAD not in executor.preload:
+            executor.preload = (*executor.preload, WORKER_PRELOAD)
+        executor.start()
+
+
+def _metric() -> Metric:
+    return Metric.from_points(np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]))
+
+
+def _warm_closest() -> None:
+    """Compile (or load) the closest-pose kernel."""
+    closest.closest_poses(_FOURBAR, _TARGETS, _metric())
+
+
+def _warm_rows() -> None:
+    """Compile (or load) the kernels of the evolution's and the penalties' rows."""
+    m = _metric()
+    cl = closest.closest_poses(_FOURBAR, _TARGETS, m) if _has_cache(closest._kernel) else _fake_closest()
+    evolution.normal_rows(_FOURBAR, cl.pose, _TARGETS, m)
+    evolution.constraint_gradients(_FOURBAR, to_affine(cl.pose))
+    penalties.penalty_rows(_FOURBAR, cl, penalties.PenaltySettings.from_json(_ALL_GROUPS), 1.0, metric=m)
+
+
+def _fake_closest() -> closest.ClosestPoses:
+    """Closest poses of :data:`_FOURBAR` without the closest-pose kernel: configurations at three crank
+    angles (the helper process compiles the rows' kernels only; their types are all that matters)."""
+    phi = np.array([0.5, 1.5, 2.5])
+    sig = np.ones(3)
+    cfg = configuration(_FOURBAR, phi, sig)
+    return closest.ClosestPoses(cfg.pose, phi, sig, np.zeros(3, dtype=np.int64), np.full(3, 0.1))
+
+
+def _start_helper() -> subprocess.Popen[bytes] | None:
+    """A second process that compiles the rows' kernels into the cache (:func:`_warm_rows`), with this
+    process's package first on its path; ``None`` if it cannot be started."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
+    try:
+        code = "from pipeline.compiled import _warm_rows; _warm_rows()"
+        return subprocess.Popen([sys.executable, "-c", code], env=env, stdin=subprocess.DEVNULL,
+                                stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+    except OSError:
+        return None

@@ -1,0 +1,103 @@
+"""Progress of a run: a line as each start ends (with the best so far), delivered as the starts end on
+every executor; the kernels compiled once, in the parent, before any worker; silence with --quiet and
+nothing but the report on stdout with --json."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+
+import pytest
+from test_run import write_small_task
+
+from pipeline import compiled
+from pipeline.cli import main
+from pipeline.executors import ProcessExecutor, SerialExecutor
+from pipeline.synthesis import StartLine, synthesize
+from pipeline.task import builtin_task_path, load_task
+
+#: The acceptance bound: a start's line is printed at most this long after the start ended (seconds).
+LINE_LATENCY_S = 2.0
+STARTS = 6
+
+
+def _lines(executor) -> tuple[list[tuple[float, str]], object]:
+    got: list[tuple[float, str]] = []
+    res = synthesize(load_task(builtin_task_path("hsieh2017-9")), starts=STARTS, seed=3, executor=executor,
+                     progress=lambda line: got.append((time.time(), line)))
+    return got, res
+
+
+def _check(got: list[tuple[float, str]], res) -> None:
+    starts = [(t, ln) for t, ln in got if isinstance(ln, StartLine)]
+    assert sorted(ln.candidate.index for _, ln in starts) == list(range(STARTS)), "one line per start"
+    assert [ln.done for _, ln in starts] == list(range(1, STARTS + 1))
+    for t, ln in starts:
+        assert t - ln.candidate.finished <= LINE_LATENCY_S, ln
+        assert "best so far" in ln
+    # the best so far is the best of the starts ended before the line, and the last one is the result's
+    ended = []
+    for _, ln in starts:
+        ended.append(ln.candidate)
+        assert ln.best.errors.metric_rms == min(c.errors.metric_rms for c in ended if c.feasible == ln.best.feasible)
+    assert starts[-1][1].best.fourbar.to_json() == res.fourbar.to_json()
+    # the lines come before the ranking's summary line
+    assert got.index(starts[-1]) < max(i for i, (_, ln) in enumerate(got) if ln.startswith("best:"))
+
+
+def test_start_lines_as_the_starts_end_serial():
+    _check(*_lines(SerialExecutor()))
+
+
+def test_start_lines_as_the_starts_end_in_processes():
+    with ProcessExecutor(2) as ex:
+        got, res = _lines(ex)
+        # the workers were forked from a server that had loaded the kernels: none loads them itself
+        assert all(ex.map(_kernels_loaded, range(2)))
+    _check(got, res)
+    serial = synthesize(load_task(builtin_task_path("hsieh2017-9")), starts=STARTS, seed=3)
+    assert [c.fourbar.to_json() for c in res.all] == [c.fourbar.to_json() for c in serial.all]
+
+
+def _kernels_loaded(_: int) -> bool:
+    return compiled._done is not None
+
+
+def _cli(args: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(args)
+    return code, out.getvalue(), err.getvalue()
+
+
+def test_quiet_prints_nothing_and_json_only_the_report(tmp_path):
+    task = write_small_task(tmp_path / "small.json")
+    code, out, err = _cli(["run", str(task), "--out", str(tmp_path / "q"), "--starts", "3", "--quiet",
+                           "--executor", "serial"])
+    assert code == 0 and out == "" and err == ""
+    code, out, err = _cli(["run", str(task), "--out", str(tmp_path / "j"), "--starts", "3", "--json",
+                           "--executor", "serial"])
+    assert code == 0 and json.loads(out)["status"]
+    assert len([ln for ln in err.splitlines() if ln.strip().startswith("start ")]) == 3
+    assert "best so far" in err
+
+
+@pytest.mark.slow
+def test_a_cold_cache_is_compiled_once_and_said_so(tmp_path):
+    """A fresh numba cache folder: the first warm-up says it compiles and how long it took (the
+    rows' kernels in a second process meanwhile); the next process loads them silently."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    code = ("from pipeline import compiled; compiled.warm_up(print); "
+            "print('cached', compiled.cached(), 'compiled here', compiled.compiled_signatures())")
+    first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert "compiling the numerical kernels" in first.stdout
+    assert "compiled the numerical kernels in" in first.stdout
+    # the parent compiled the closest-pose kernel only; the helper process compiled the rows' kernels
+    assert "cached True compiled here 1" in first.stdout
+    second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert second.stdout.strip() == "cached True compiled here 0"
