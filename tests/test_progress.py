@@ -44,7 +44,9 @@ def _check(got: list[tuple[float, str]], res) -> None:
     ended = []
     for _, ln in starts:
         ended.append(ln.candidate)
-        assert ln.best.errors.metric_rms == min(c.errors.metric_rms for c in ended if c.feasible == ln.best.feasible)
+        same = [c.errors.metric_rms for c in ended if c.feasible == ln.best.feasible]
+        assert ln.best.errors.metric_rms == min(same)
+        assert ln.best.feasible or not any(c.feasible for c in ended)
     assert starts[-1][1].best.fourbar.to_json() == res.fourbar.to_json()
     # the lines come before the ranking's summary line
     assert got.index(starts[-1]) < max(i for i, (_, ln) in enumerate(got) if ln.startswith("best:"))
