@@ -1,23 +1,31 @@
-"""The motion of a four-bar as an animated GIF (matplotlib's ``PillowWriter``; Pillow ships with
+"""The motion of a four-bar as an animated GIF (drawn by matplotlib, written by Pillow, which ships with
 matplotlib).
 
 The frames come from a sequence of coupler poses: the simulated trajectory of a run (MuJoCo's
 ``coupler_pose``), or an analytic motion. Each frame draws the ground pivots, the crank, the coupler
 (the triangle of its two moving pivots and the coupler-frame origin), the follower, the path traced so
 far by the coupler origin, and the target poses as short arrows.
+
+Cheap frames: the static part (axes, title, the whole path in grey, the targets) is drawn once; each
+frame restores it and draws only the moving artists on it, the ground pivots last (blitting; the same
+pixels as a whole redraw). Every frame is mapped to one palette, made once from the last frame
+(Pillow's adaptive palette; that frame has every colour), instead of a palette of its own per frame:
+the GIF's colours are the few of the drawing, and quantising each frame was most of the time of
+writing the file.
 """
 
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.animation import PillowWriter  # noqa: E402
 from numpy.typing import ArrayLike  # noqa: E402
+from PIL import Image  # noqa: E402
 
 from .fourbar import FourBar  # noqa: E402
 from .se2 import apply  # noqa: E402
@@ -29,6 +37,8 @@ DEFAULT_FPS = 16
 #: Figure size (inches) and resolution of the frames.
 FIGSIZE = (4.0, 4.0)
 DPI = 72
+#: Colours of the GIF's one palette.
+GIF_COLORS = 256
 #: Margin around the drawing, as a fraction of its extent.
 MARGIN = 0.08
 #: Length of a target's direction arrow, as a fraction of the drawing's extent.
@@ -45,10 +55,11 @@ def frame_indices(n_steps: int, frames: int = DEFAULT_FRAMES) -> np.ndarray:
 
 def write_gif(path: str | os.PathLike[str], fourbar: FourBar, coupler_poses: ArrayLike,
               targets: ArrayLike | None = None, *, frames: int = DEFAULT_FRAMES, fps: int = DEFAULT_FPS,
-              title: str = "") -> int:
+              title: str = "", blit: bool = True) -> int:
     """Write the GIF of ``fourbar`` moving through ``coupler_poses (T, 3)``; ``targets (n, 3)``
     are drawn as arrows. Non-finite poses are skipped. Returns the number of frames written (0 if
-    there is no finite pose, in which case no file is written)."""
+    there is no finite pose, in which case no file is written). ``blit=False`` draws every frame
+    whole (slower, the same pixels: a check of the blitting)."""
     poses = np.asarray(coupler_poses, dtype=float).reshape(-1, 3)
     poses = poses[np.all(np.isfinite(poses), axis=1)]
     idx = frame_indices(len(poses), frames)
@@ -80,21 +91,41 @@ def write_gif(path: str | os.PathLike[str], fourbar: FourBar, coupler_poses: Arr
             d = ARROW_FRACTION * extent
             ax.quiver(tq[:, 0], tq[:, 1], d * np.cos(tq[:, 2]), d * np.sin(tq[:, 2]), color="tab:red",
                       angles="xy", scale_units="xy", scale=1, width=0.006, zorder=2)
-        ax.plot(*fourbar.ground.T, linestyle="none", marker="^", color="k", ms=8, zorder=5)
-        trace, = ax.plot([], [], color="tab:blue", lw=1.2, zorder=2)
-        crank, = ax.plot([], [], color="tab:orange", lw=2.5, zorder=4)
-        follower, = ax.plot([], [], color="tab:green", lw=2.5, zorder=4)
+        pivots, = ax.plot(*fourbar.ground.T, linestyle="none", marker="^", color="k", ms=8, zorder=5,
+                          animated=True)  # over the moving links: drawn with them
+        trace, = ax.plot([], [], color="tab:blue", lw=1.2, zorder=2, animated=True)
+        crank, = ax.plot([], [], color="tab:orange", lw=2.5, zorder=4, animated=True)
+        follower, = ax.plot([], [], color="tab:green", lw=2.5, zorder=4, animated=True)
         coupler = ax.fill([0, 0, 0], [0, 0, 0], facecolor="tab:blue", alpha=0.35, edgecolor="tab:blue",
-                          zorder=3)[0]
-        writer = PillowWriter(fps=fps)
-        with writer.saving(fig, os.fspath(path), DPI):
-            for k in idx:
-                a, b, o = pins_a[k], pins_b[k], origin[k]
-                trace.set_data(origin[: k + 1, 0], origin[: k + 1, 1])
-                crank.set_data([A0[0], a[0]], [A0[1], a[1]])
-                follower.set_data([B0[0], b[0]], [B0[1], b[1]])
-                coupler.set_xy(np.array([a, b, o]))
-                writer.grab_frame()
+                          zorder=3, animated=True)[0]
+        moving = sorted([trace, crank, follower, coupler, pivots], key=lambda a: a.get_zorder())
+        canvas: Any = fig.canvas  # Agg: copy_from_bbox, restore_region, buffer_rgba
+        canvas.draw()  # the static part, once
+        background = canvas.copy_from_bbox(fig.bbox)
+        images: list[Image.Image] = []
+        palette: Image.Image | None = None
+        for k in [idx[-1], *idx]:  # the last frame first, for the palette: it has every colour
+            a, b, o = pins_a[k], pins_b[k], origin[k]
+            trace.set_data(origin[: k + 1, 0], origin[: k + 1, 1])
+            crank.set_data([A0[0], a[0]], [A0[1], a[1]])
+            follower.set_data([B0[0], b[0]], [B0[1], b[1]])
+            coupler.set_xy(np.array([a, b, o]))
+            if blit:
+                canvas.restore_region(background)
+                for artist in moving:
+                    ax.draw_artist(artist)
+            else:
+                for artist in moving:
+                    artist.set_animated(False)
+                canvas.draw()
+            rgb = Image.frombuffer("RGBA", canvas.get_width_height(), canvas.buffer_rgba(), "raw", "RGBA",
+                                   0, 1).convert("RGB")
+            if palette is None:
+                palette = rgb.quantize(colors=GIF_COLORS)
+                continue
+            images.append(rgb.quantize(palette=palette, dither=Image.Dither.NONE))
+        images[0].save(os.fspath(path), save_all=True, append_images=images[1:], duration=int(1000 / fps),
+                       loop=0)
     finally:
         plt.close(fig)
     return len(idx)

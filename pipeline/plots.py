@@ -37,6 +37,9 @@ from .task import Task  # noqa: E402
 #: Figure resolution and size (inches) of single-panel figures.
 DPI = 120
 FIGSIZE = (6.4, 5.2)
+#: zlib level of the PNG files: 1 writes them several times faster than the default 6, about a third
+#: larger (a figure of flat colours compresses well either way).
+PNG_COMPRESSION = 1
 #: Samples per circuit of the drawn coupler curves.
 CURVE_SAMPLES = 400
 #: Smallest residual drawn on the log axis (an exact fit reaches rounding).
@@ -186,6 +189,6 @@ def plot_residual(path: str | os.PathLike[str], data: Any, *, title: str | None 
 
 def _save(fig: Any, path: str | os.PathLike[str]) -> str:
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESSION})
     plt.close(fig)
     return os.fspath(path)

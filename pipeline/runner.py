@@ -19,6 +19,7 @@ import os
 import re
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -253,6 +254,10 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
     write_json(path("task"), task.to_json())
 
+    # the drawing modules (matplotlib: about half a second) are imported meanwhile, while this process
+    # mostly waits for the multi-start's workers
+    threading.Thread(target=_import_drawing, name="fourbar-import-figures", daemon=True).start()
+
     # 0. the compiled kernels, compiled or loaded here before any worker process starts
     t = time.perf_counter()
     compiled.warm_up(log)
@@ -327,6 +332,10 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     report = assemble(parts)
     write_json(path("report"), report)
     return report
+
+
+def _import_drawing() -> None:
+    from . import animation, plots  # noqa: F401
 
 
 def _synthesis_summary(result: Any, n_starts: int, seed: int, settings: PenaltySettings) -> dict[str, Any]:
