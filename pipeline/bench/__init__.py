@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 #: Benchmark modules by name, in the order ``fourbar bench all`` runs them.
-BENCHMARKS = ("closest", "synth", "sim", "mcap", "scaling")
+BENCHMARKS = ("closest", "synth", "sim", "mcap", "scaling", "run")
 
 
 @dataclass(frozen=True)

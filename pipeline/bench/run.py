@@ -1,0 +1,118 @@
+"""``fourbar bench run``: the whole default ``fourbar run`` (the Hsieh task, 32 starts, penalties on,
+local processes), warm and cold, against the bare evolution as the baseline.
+
+Every run is a whole process (``python -m pipeline run --quiet`` in a fresh output folder), timed
+from outside, so imports, the kernels' loading, the worker pool and every stage count. Lines:
+
+* ``run warm``: the median wall time of ``repeats`` runs after one run that fills numba's cache,
+  against the bare evolution: the same 32 starts with no penalties, serial, in this process (the
+  issue: a whole run at most 1.6 times its synthesis);
+* ``run cold``: one run with a fresh numba cache folder (``NUMBA_CACHE_DIR``), as after an install,
+  against the warm run (the issue: at most twice the warm run);
+* ``stage …``: the split of the last warm run by stage (its report.json timings), each against the
+  run's total;
+* ``run / synthesis``: the last warm run's total against its synthesis stage;
+* ``iteration penalized``: the time of one evolution iteration with the default run's penalties
+  against one without (serial, in this process, warm; the issue: at most 1.3 times).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from typing import Any
+
+from ..evolution import evolve
+from ..penalties import PenaltySettings
+from ..runner import DEFAULT_STARTS, penalty_settings
+from ..synthesis import make_starts, synthesize
+from ..task import builtin_task_path, load_task
+from . import BenchLine
+
+TASK = "hsieh2017-9"
+#: Warm runs timed, full and quick.
+REPEATS = 5
+REPEATS_QUICK = 1
+#: Repetitions of the iteration timing (all starts evolved each time; the fastest counts).
+ITERATION_REPEATS = 5
+#: The report's stages, in the order of a run.
+STAGES = ("load", "compile", "synthesis", "analysis", "simulation", "recording", "figures")
+
+
+def _run_once(env: dict[str, str]) -> tuple[float, dict[str, Any]]:
+    """One whole ``fourbar run`` process: its wall time (s) and its report's timings."""
+    with tempfile.TemporaryDirectory(prefix="fourbar-bench-run-") as out:
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "pipeline", "run", "--out", out, "--quiet"], env=env,
+                       check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        (run_dir,) = (d for d in os.listdir(out) if not d.startswith("."))
+        with open(os.path.join(out, run_dir, "report.json"), encoding="utf-8") as fh:
+            return wall, json.load(fh)["timings"]
+
+
+def iteration_times(repeats: int = ITERATION_REPEATS) -> tuple[float, float]:
+    """Seconds per evolution iteration on the Hsieh task's default starts, with the default run's
+    penalties and without (serial, warm: each setting is evolved once before it is timed; the two
+    alternate, and the fastest of ``repeats`` passes of each counts, so that a busy machine slows
+    both alike)."""
+    task = load_task(builtin_task_path(TASK))
+    starts = [fb for fb, _ in make_starts(task, DEFAULT_STARTS, 0)]
+    settings = (penalty_settings(task), PenaltySettings.off())
+    best = [float("inf"), float("inf")]
+    for st in settings:
+        evolve(starts[0], task.poses, task.metric, penalties=st, scale=task.scale)
+    for _ in range(repeats):
+        for k, st in enumerate(settings):
+            t0 = time.perf_counter()
+            its = sum(evolve(fb, task.poses, task.metric, penalties=st, scale=task.scale).iterations
+                      for fb in starts)
+            best[k] = min(best[k], (time.perf_counter() - t0) / its)
+    return best[0], best[1]
+
+
+def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> list[BenchLine]:
+    say = progress or (lambda _: None)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+         *([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])])}
+    task = load_task(builtin_task_path(TASK))
+    say("bare evolution: 32 starts, no penalties, serial …")
+    synthesize(task, starts=2, penalties=PenaltySettings.off())  # warm (kernels, caches)
+    t0 = time.perf_counter()
+    synthesize(task, starts=DEFAULT_STARTS, penalties=PenaltySettings.off())
+    bare = time.perf_counter() - t0
+    say("warm runs (whole processes) …")
+    _run_once(env)  # fills the cache
+    warm = [_run_once(env) for _ in range(REPEATS_QUICK if quick else REPEATS)]
+    walls = [w for w, _ in warm]
+    timings = warm[-1][1]
+    say("cold run (a fresh numba cache folder) …")
+    with tempfile.TemporaryDirectory(prefix="fourbar-bench-numba-") as cache:
+        cold, cold_timings = _run_once({**env, "NUMBA_CACHE_DIR": cache})
+    say("iterations …")
+    pen, off = iteration_times(2 if quick else ITERATION_REPEATS)
+    warm_s = statistics.median(walls)
+    lines = [
+        BenchLine("run warm", "s", warm_s, bare, "bare evolution (32 starts, no penalties, serial)",
+                  note=f"median of {len(walls)}; min {min(walls):.2f}, max {max(walls):.2f}; "
+                  f"run / bare = {warm_s / bare:.2f}"),
+        BenchLine("run cold", "s", cold, warm_s, "run warm",
+                  note=f"fresh NUMBA_CACHE_DIR; compile {cold_timings.get('compile', 0.0):.2f} s; "
+                  f"cold / warm = {cold / warm_s:.2f}"),
+    ]
+    total = float(timings["total"])
+    for st in STAGES:
+        if st in timings:
+            lines.append(BenchLine(f"stage {st}", "s", float(timings[st]), total, "the run's total"))
+    lines.append(BenchLine("run / synthesis", "s", total, float(timings["synthesis"]), "its synthesis",
+                           note=f"total / synthesis = {total / float(timings['synthesis']):.2f}"))
+    lines.append(BenchLine("iteration penalized", "ms", 1e3 * pen, 1e3 * off, "unpenalized iteration",
+                           note=f"penalized / unpenalized = {pen / off:.2f}"))
+    return lines

@@ -1,0 +1,21 @@
+"""``fourbar bench run``: one whole default run as the benchmark times it, split by its report's stages,
+and the iteration timing of the penalized and the bare evolution."""
+
+from __future__ import annotations
+
+import math
+import os
+
+from pipeline.bench.run import STAGES, _run_once, iteration_times
+
+
+def test_a_whole_run_is_timed_from_outside_and_split_by_its_report():
+    wall, timings = _run_once(dict(os.environ))
+    assert set(STAGES) <= set(timings)
+    # the process's wall time holds every stage, and the report's total holds the stages
+    assert wall >= timings["total"] >= sum(timings[s] for s in STAGES) * 0.99
+
+
+def test_iteration_times_are_measured_for_both_settings():
+    pen, off = iteration_times(1)
+    assert math.isfinite(pen) and math.isfinite(off) and pen > 0 and off > 0
