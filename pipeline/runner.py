@@ -258,8 +258,11 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     # mostly waits for the multi-start's workers
     threading.Thread(target=_import_drawing, name="fourbar-import-figures", daemon=True).start()
 
-    # 0. the compiled kernels, compiled or loaded here before any worker process starts
+    # 0. the compiled kernels, compiled or loaded here before any worker process starts; with a cache
+    # to load them from, the workers start at once and load them meanwhile
     t = time.perf_counter()
+    if executor is not None and compiled.cached():
+        compiled.prepare_workers(executor)
     compiled.warm_up(log)
     timings["compile"] = time.perf_counter() - t
 

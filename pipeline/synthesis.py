@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses
-from .compiled import prepare_workers, warm_up
+from .compiled import cached, prepare_workers, warm_up
 from .errors import InputError
 from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve
 from .executors import Executor, Outcome, SerialExecutor, WorkerLost
@@ -236,8 +236,10 @@ def synthesize(
         raise InputError("initial", "must be a FourBar (see pipeline.load_fourbar)")
     settings = penalties if penalties is not None else PenaltySettings.from_json(task.penalties)
     executor = executor if executor is not None else SerialExecutor()
-    t_compile = warm_up(progress)  # before any worker process starts (pipeline.compiled)
-    prepare_workers(executor)  # they start while the starts are drawn
+    if cached():  # nothing to compile: the workers start at once and load the kernels meanwhile
+        prepare_workers(executor)
+    t_compile = warm_up(progress)  # else compiled here, before any worker process starts
+    prepare_workers(executor)  # (they start while the starts are drawn)
     t0 = time.perf_counter()
     drawn = make_starts(task, starts, seed, initial)
     t_starts = time.perf_counter() - t0
