@@ -101,6 +101,13 @@ def prepare_workers(executor: Executor) -> None:
         executor.start()
 
 
+def workers_first(executor: Executor) -> bool:
+    """Whether a run on ``executor`` may start its workers before this process has its kernels (they
+    then load them while this process prepares the work): worker processes do the work, and every
+    kernel has a current cache entry (nothing to compile, so nothing can be compiled twice at once)."""
+    return isinstance(executor, ProcessExecutor) and _done is None and cached()
+
+
 def _metric() -> Metric:
     return Metric.from_points(np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]))
 

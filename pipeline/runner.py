@@ -35,6 +35,7 @@ from .executors import Executor
 from .fourbar import FourBar, grashof
 from .penalties import PenaltySettings
 from .report import assemble, finite_or_null, write_json
+from .synthesis import StartLine
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -146,14 +147,20 @@ def safe_name(name: str) -> str:
 
 # --- the run -----------------------------------------------------------------------------------------
 class _Log:
-    """``run.log`` in the run directory, each line also sent to the progress callback."""
+    """``run.log`` in the run directory, each line also sent to the progress callback. The first line
+    of an ended start starts a thread that imports the drawing modules (matplotlib: about half a
+    second), while this process mostly waits for the rest of the multi-start."""
 
     def __init__(self, path: str, progress: Progress | None, t0: float) -> None:
         self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
         self._progress = progress
         self._t0 = t0
+        self._drawing_imported = False
 
     def __call__(self, line: str) -> None:
+        if not self._drawing_imported and isinstance(line, StartLine):
+            self._drawing_imported = True
+            threading.Thread(target=_import_drawing, name="fourbar-import-figures", daemon=True).start()
         self._fh.write(f"[{time.perf_counter() - self._t0:8.3f} s] {line}\n")
         self._fh.flush()
         if self._progress is not None:
@@ -254,16 +261,11 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
     write_json(path("task"), task.to_json())
 
-    # the drawing modules (matplotlib: about half a second) are imported meanwhile, while this process
-    # mostly waits for the multi-start's workers
-    threading.Thread(target=_import_drawing, name="fourbar-import-figures", daemon=True).start()
-
-    # 0. the compiled kernels, compiled or loaded here before any worker process starts; with a cache
-    # to load them from, the workers start at once and load them meanwhile
+    # 0. the compiled kernels, compiled or loaded here before any worker process starts (with a cache
+    # to load them from and worker processes, the synthesis starts the workers first)
     t = time.perf_counter()
-    if executor is not None and compiled.cached():
-        compiled.prepare_workers(executor)
-    compiled.warm_up(log)
+    if executor is None or not compiled.workers_first(executor):
+        compiled.warm_up(log)
     timings["compile"] = time.perf_counter() - t
 
     # 1. multi-start evolution

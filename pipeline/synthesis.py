@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses
-from .compiled import cached, prepare_workers, warm_up
+from .compiled import prepare_workers, warm_up, workers_first
 from .errors import InputError
 from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve
 from .executors import Executor, Outcome, SerialExecutor, WorkerLost
@@ -236,9 +236,11 @@ def synthesize(
         raise InputError("initial", "must be a FourBar (see pipeline.load_fourbar)")
     settings = penalties if penalties is not None else PenaltySettings.from_json(task.penalties)
     executor = executor if executor is not None else SerialExecutor()
-    if cached():  # nothing to compile: the workers start at once and load the kernels meanwhile
-        prepare_workers(executor)
-    t_compile = warm_up(progress)  # else compiled here, before any worker process starts
+    # the kernels: compiled (or loaded) here before any worker process starts; but with a cache to
+    # load them from and workers to do the work, the workers' server starts at once and loads them
+    # while this process draws the starts and then loads its own
+    early = workers_first(executor)
+    t_compile = 0.0 if early else warm_up(progress)
     prepare_workers(executor)  # (they start while the starts are drawn)
     t0 = time.perf_counter()
     drawn = make_starts(task, starts, seed, initial)
@@ -249,6 +251,8 @@ def synthesize(
                  settings=settings, scale=task.scale, ordered=task.ordered,
                  max_iterations=max_iterations, tolerance=float(tolerance),
                  check_derivatives=check_derivatives) for k, (fb, gen) in enumerate(drawn)]
+    if early:
+        t_compile = warm_up(progress)
     t1 = time.perf_counter()
     outcomes = executor.run(_run_start, jobs, on_done=_reporter(progress, len(jobs)) if progress else None)
     t_evolve = time.perf_counter() - t1
