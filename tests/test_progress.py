@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import time
+from multiprocessing import forkserver
 
 import pytest
 from test_run import write_small_task
@@ -57,10 +58,12 @@ def test_start_lines_as_the_starts_end_serial():
 
 
 def test_start_lines_as_the_starts_end_in_processes():
+    # a process has one fork server, started by its first pool: only a fresh one gets the preload
+    fresh = getattr(forkserver._forkserver, "_forkserver_pid", None) is None
     with ProcessExecutor(2) as ex:
         got, res = _lines(ex)
-        # the workers were forked from a server that had loaded the kernels: none loads them itself
-        assert all(ex.map(_kernels_loaded, range(2)))
+        if fresh:  # the workers were forked from a server that had loaded the kernels
+            assert all(ex.map(_kernels_loaded, range(2)))
     _check(got, res)
     serial = synthesize(load_task(builtin_task_path("hsieh2017-9")), starts=STARTS, seed=3)
     assert [c.fourbar.to_json() for c in res.all] == [c.fourbar.to_json() for c in serial.all]
