@@ -19,6 +19,7 @@ import os
 import re
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from .executors import Executor
 from .fourbar import FourBar, grashof
 from .penalties import PenaltySettings, default_settings
 from .report import assemble, finite_or_null, write_json
+from .synthesis import StartLine
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -137,14 +139,20 @@ def safe_name(name: str) -> str:
 
 # --- the run -----------------------------------------------------------------------------------------
 class _Log:
-    """``run.log`` in the run directory, each line also sent to the progress callback."""
+    """``run.log`` in the run directory, each line also sent to the progress callback. The first line
+    of an ended start starts a thread that imports the drawing modules (matplotlib: about half a
+    second), while this process mostly waits for the rest of the multi-start."""
 
     def __init__(self, path: str, progress: Progress | None, t0: float) -> None:
         self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
         self._progress = progress
         self._t0 = t0
+        self._drawing_imported = False
 
     def __call__(self, line: str) -> None:
+        if not self._drawing_imported and isinstance(line, StartLine):
+            self._drawing_imported = True
+            threading.Thread(target=_import_drawing, name="fourbar-import-figures", daemon=True).start()
         self._fh.write(f"[{time.perf_counter() - self._t0:8.3f} s] {line}\n")
         self._fh.flush()
         if self._progress is not None:
@@ -239,11 +247,18 @@ def _fsync_dir(path: str) -> None:
 def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySettings,
          executor: Executor | None, log: _Log, t0: float, t_load: float) -> dict[str, Any]:
     """The stages, each writing its files into ``tmp``; returns the report (also written)."""
-    from . import circuits, synthesis
+    from . import circuits, compiled, synthesis
 
     timings: dict[str, float] = {"load": t_load}
     path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
     write_json(path("task"), task.to_json())
+
+    # 0. the compiled kernels, compiled or loaded here before any worker process starts (with a cache
+    # to load them from and worker processes, the synthesis starts the workers first)
+    t = time.perf_counter()
+    if executor is None or not compiled.workers_first(executor):
+        compiled.warm_up(log)
+    timings["compile"] = time.perf_counter() - t
 
     # 1. multi-start evolution
     t = time.perf_counter()
@@ -353,6 +368,10 @@ def _driver(fb: FourBar, task: Task, analysis: dict[str, Any] | None, mu_min: fl
     return {"pivot": "A0", "position": fb.ground[0].tolist(), "other_position": fb.ground[1].tolist(),
             "pinned": task.driver != "either", "task_driver": task.driver,
             "other_pivot_drivable": other.get("drivable")}
+
+
+def _import_drawing() -> None:
+    from . import animation, plots  # noqa: F401
 
 
 def _synthesis_summary(result: Any, n_starts: int, seed: int, settings: PenaltySettings) -> dict[str, Any]:

@@ -40,6 +40,8 @@ LAYERS: dict[str, int] = {
     "starts": 6,
     "synthesis": 6,
     "burmester": 6,
+    "compiled": 6,
+    "warm": 6,
     # physics
     "mjcf": 7,
     "simulate": 7,
