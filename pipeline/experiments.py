@@ -410,20 +410,18 @@ def write_all(out_dir: str | os.PathLike[str], *, figure3_starts: int = FIGURE3_
               tradeoff_starts: int = TRADEOFF_STARTS, executor: Any = None,
               progress: Progress = None) -> dict[str, str]:
     """Run both experiments and write their figures and JSON into ``out_dir``; returns the paths."""
-    import json
+    from .report import write_json
 
     os.makedirs(out_dir, exist_ok=True)
     f3 = figure3(starts=figure3_starts, progress=progress)
     paths = {"figure3": plot_figure3(f3, os.path.join(out_dir, "figure3.png"))}
     p = os.path.join(out_dir, "figure3.json")
-    with open(p, "w") as fh:
-        json.dump(f3.to_json(), fh, indent=1)
+    write_json(p, f3.to_json())
     paths["figure3_json"] = p
     tr = transmission_tradeoff(starts=tradeoff_starts, executor=executor, progress=progress)
     paths["tradeoff"] = plot_tradeoff(tr, os.path.join(out_dir, "tradeoff.png"))
     p = os.path.join(out_dir, "tradeoff.json")
-    with open(p, "w") as fh:
-        json.dump(tr.to_json(), fh, indent=1)
+    write_json(p, tr.to_json())
     paths["tradeoff_json"] = p
     p = os.path.join(out_dir, "tradeoff.txt")
     with open(p, "w") as fh:
@@ -434,14 +432,12 @@ def write_all(out_dir: str | os.PathLike[str], *, figure3_starts: int = FIGURE3_
 
 def _write_task_file() -> str:
     """Regenerate ``pipeline/tasks/figure3-5.json`` from :func:`figure3_task_json` (developer aid)."""
-    import json
+    from .report import write_json
 
     doc = figure3_task_json()
     task_from_json(doc)  # validate
     path = os.path.join(os.path.dirname(__file__), "tasks", "figure3-5.json")
-    with open(path, "w") as fh:
-        json.dump(doc, fh, indent=1)
-        fh.write("\n")
+    write_json(path, doc)
     return path
 
 

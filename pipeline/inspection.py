@@ -50,6 +50,7 @@ from mcap.writer import CompressionType, Writer
 
 from .errors import InputError
 from .recording import CHUNK_SIZE, TOPIC_CLOSEST, TOPIC_STATE, TOPIC_TARGETS
+from .report import dumps
 from .se2 import Array, to_affine, wrap
 
 MAGIC = b"\x89MCAP0\r\n"
@@ -666,7 +667,7 @@ def recover(c: Contents, out: str | Path) -> int:
             "source": c.path.name, "messages": str(written),
             "dropped_messages": str(len(c.messages) - written),
             "lost_chunks": str(sum(1 for ch in c.chunks if not ch.ok)),
-            "problems": json.dumps(c.problems)})
+            "problems": dumps(c.problems, compact=True)})
         w.finish()
     return written
 

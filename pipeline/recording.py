@@ -53,6 +53,7 @@ from numpy.typing import ArrayLike
 from . import __version__
 from .errors import InputError
 from .fourbar import FourBar, configuration, grashof
+from .report import dumps as strict_dumps
 from .se2 import Array
 from .trajectory import BODIES, JOINTS, Trajectory
 
@@ -97,12 +98,10 @@ COLORS = {
     "follower": (0.47, 0.67, 0.19, 1.0),
 }
 
-_JSON_SEPARATORS = (",", ":")
-
-
 def dumps(obj: Any) -> bytes:
-    """Compact JSON bytes, rejecting NaN and infinity (invalid JSON that Foxglove cannot parse)."""
-    return json.dumps(obj, separators=_JSON_SEPARATORS, allow_nan=False).encode()
+    """Compact strict JSON bytes (:func:`pipeline.report.dumps`: a non-finite number, which Foxglove
+    could not parse, is ``null``)."""
+    return strict_dumps(obj, compact=True).encode()
 
 
 def step_payloads(step: int, ns: int, time: float, crank_angle: float, joint_angles: Sequence[float],
@@ -134,7 +133,7 @@ def _template(payload: dict[str, Any]) -> str:
             return o
         return "\0d" if isinstance(o, int) else "\0r"
 
-    text = json.dumps(walk(payload), separators=_JSON_SEPARATORS).replace("%", "%%")
+    text = strict_dumps(walk(payload), compact=True).replace("%", "%%")
     return text.replace('"\\u0000d"', "%d").replace('"\\u0000r"', "%r")
 
 
@@ -262,15 +261,7 @@ def metadata_value(v: Any) -> str:
         v = v.item()
     if isinstance(v, float):
         return repr(v)
-    return json.dumps(v, separators=_JSON_SEPARATORS, default=_json_default)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    return str(o)
+    return strict_dumps(v, compact=True)
 
 
 @dataclass(frozen=True)

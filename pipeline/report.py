@@ -86,9 +86,23 @@ def finite_or_null(obj: Any) -> Any:
     return obj
 
 
-def dumps(obj: Any) -> str:
-    """Strict JSON text (no NaN or Infinity tokens; raises ``ValueError`` if one slipped through)."""
-    return json.dumps(obj, indent=1, allow_nan=False, ensure_ascii=False)
+#: Separators of compact JSON (MCAP messages and metadata values).
+COMPACT_SEPARATORS = (",", ":")
+
+
+def dumps(obj: Any, *, compact: bool = False) -> str:
+    """The one strict JSON writer of the package: every ``--json`` output and every JSON file or
+    JSON-encoded record goes through it.
+
+    ``obj`` is made plain JSON (:func:`to_jsonable`), every non-finite float becomes ``null``
+    (:func:`finite_or_null`: a caller for whom a non-finite number matters records the reason next to
+    it, as :func:`assemble` does), and ``allow_nan=False`` is the final guard. Indented by one space,
+    or ``compact`` (no spaces). Non-ASCII text is kept as UTF-8.
+    """
+    plain = finite_or_null(to_jsonable(obj))
+    if compact:
+        return json.dumps(plain, separators=COMPACT_SEPARATORS, allow_nan=False, ensure_ascii=False)
+    return json.dumps(plain, indent=1, allow_nan=False, ensure_ascii=False)
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:

@@ -9,14 +9,13 @@ printed and written).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
 from ..batch import BatchRow, check_batch_options, run_batch
 from ..errors import InputError
 from ..executors import add_executor_arguments, describe, executor_from_args
-from ..report import finite_or_null
+from ..report import dumps
 from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS
 from .run import _int_arg, task_path
 
@@ -89,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
                            penalties=not args.no_penalties, executor=executor,
                            progress=progress if show else None)
     if args.json:
-        print(json.dumps(finite_or_null(result.to_json()), indent=1, allow_nan=False))
+        print(dumps(result.to_json()))
     elif not args.quiet:
         print("\n".join(table(result.rows)))
         ok = sum(r.verified for r in result.rows)

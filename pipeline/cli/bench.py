@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import math
 import os
 import platform
@@ -22,7 +21,7 @@ from typing import Any
 
 from ..bench import BENCHMARKS, BenchLine
 from ..errors import InputError
-from ..report import finite_or_null
+from ..report import dumps, write_json
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -109,10 +108,8 @@ def run(args: argparse.Namespace) -> int:
         out["benchmarks"][n] = {"available": True, "seconds": round(seconds, 3),
                                 "lines": [x.to_json() for x in lines]}
     if args.json:
-        text = json.dumps(finite_or_null(out), indent=1, allow_nan=False, ensure_ascii=False)
         if to_stdout:
-            print(text)
+            print(dumps(out))
         else:
-            with open(args.json, "w", encoding="utf-8") as fh:
-                fh.write(text + "\n")
+            write_json(args.json, out)
     return status

@@ -11,12 +11,12 @@ one JSON object (keys: see :meth:`pipeline.circuits.Analysis.to_json`; with ``--
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from typing import Any
 
 from ..circuits import analyse
 from ..errors import InputError
+from ..report import dumps
 from ..task import builtin_task_path, load_fourbar, load_task
 
 
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         out["simulation"] = _simulate(fb, task, a.closest, args.mjcf)
     ok = not a.defects.any and (not args.simulate or bool(out["simulation"].get("verified")))
     if args.json:
-        print(json.dumps(out, indent=1, allow_nan=False))
+        print(dumps(out))
     else:
         print(summary(out, task.name))
     return 0 if ok else 1

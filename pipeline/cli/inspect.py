@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
 from ..errors import InputError
+from ..report import dumps
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
             out["plot"] = args.plot
             notes.append(f"plot written to {args.plot}")
     if args.json:
-        print(json.dumps(out, indent=1, allow_nan=False, default=str))
+        print(dumps(out))
     else:
         print(format_report(rep))
         for n_ in notes:

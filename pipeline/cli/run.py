@@ -14,6 +14,7 @@ from typing import Any, TextIO
 
 from ..errors import InputError
 from ..executors import add_executor_arguments, executor_from_args
+from ..report import dumps
 from ..runner import DEFAULT_OUT, DEFAULT_SEED, DEFAULT_STARTS, check_options, execute, penalty_settings
 from ..task import builtin_task_path, load_task
 
@@ -83,8 +84,6 @@ def run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     if args.json:
-        from ..report import dumps
-
         print(dumps(outcome.report))
     elif show:
         print("\n".join(summary(outcome.report, outcome.run_dir)))
