@@ -39,7 +39,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
-from .fourbar import FourBar, Grashof, Loop, configuration, grashof, grashof_margin, loops
+from .fourbar import (
+    FourBar,
+    Grashof,
+    Loop,
+    configuration,
+    grashof,
+    grashof_margin,
+    loops,
+)
 from .se2 import Array, wrap
 
 #: A configuration with ``|sin ∠B0AB|`` (the angle at the crank pin between A→B0 and A→B) at most
@@ -56,6 +64,88 @@ def folding_margins(fb: FourBar) -> Array:
     g, h, r1, r2 = fb.ground_length, fb.coupler_length, fb.crank, fb.follower
     S = (r1 + r2 + g + h) ** 2
     return np.array([(r1 + r2 - g - h) ** 2, (r1 - r2 + g - h) ** 2, (r1 - r2 - g + h) ** 2]) / S
+
+
+# --- assembly ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Assembly:
+    """Whether a four-bar assembles at the closest poses of a task's targets.
+
+    ``assembled``: it does at every target (only then are the defects computed); ``anywhere``: it has a
+    motion at all; ``targets``: indices of the targets where it does not (no finite closest pose);
+    ``reason``: why, one sentence (empty when assembled).
+    """
+
+    assembled: bool
+    anywhere: bool
+    targets: tuple[int, ...]
+    reason: str
+
+    def describe(self) -> str:
+        """``"does not assemble at targets 0–8: <reason>"`` (or ``"assembles at every target"``)."""
+        return assembly_text(self.targets, self.reason)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"assembled": self.assembled, "anywhere": self.anywhere, "targets": list(self.targets),
+                "reason": self.reason or None}
+
+
+def assembly_text(targets: Any, reason: str) -> str:
+    """``"does not assemble at targets 0–8: <reason>"`` for the targets ``(k,)`` not met, or
+    ``"assembles at every target"`` when there are none."""
+    if not len(targets):
+        return "assembles at every target"
+    return f"does not assemble at {target_list(targets)}: {reason}"
+
+
+def target_list(targets: Any) -> str:
+    """``"targets 0–3, 5, 7–8"`` (or ``"target 4"``): indices ``(k,)`` with runs shown as ranges."""
+    idx = sorted({int(t) for t in targets})
+    runs: list[str] = []
+    k = 0
+    while k < len(idx):
+        j = k
+        while j + 1 < len(idx) and idx[j + 1] == idx[j] + 1:
+            j += 1
+        runs.append(str(idx[k]) if j == k else f"{idx[k]}–{idx[j]}")
+        k = j + 1
+    return ("target " if len(idx) == 1 else "targets ") + ", ".join(runs)
+
+
+def no_motion_reason(fb: FourBar) -> str:
+    """Why ``fb`` has no motion at all (law of cosines, SPEC §1): the distance ``e = |A − B0|`` from the
+    crank pin to the follower pivot ranges over ``[|g − ρ1|, g + ρ1]`` as the crank turns, and the
+    coupler and follower close the loop only where ``|h − ρ2| ≤ e ≤ h + ρ2``."""
+    g, r1, h, r2 = fb.ground_length, fb.crank, fb.coupler_length, fb.follower
+    e_min, e_max = abs(g - r1), g + r1
+    lo, hi = abs(h - r2), h + r2
+    if not all(np.isfinite([g, r1, h, r2])):
+        return "a link length is not a finite number"
+    if e_min > hi:
+        side = f"always above h + ρ2 = {hi:.6g}"
+    elif e_max < lo:
+        side = f"always below |h − ρ2| = {lo:.6g}"
+    else:  # not reached: loops() finds a motion exactly when the two ranges overlap
+        side = f"outside [{lo:.6g}, {hi:.6g}]"
+    return (f"the crank circle and the follower circle never meet: |h − ρ2| ≤ |A − B0| ≤ h + ρ2 fails "
+            f"for every crank angle (|A − B0| ranges over [{e_min:.6g}, {e_max:.6g}], {side})")
+
+
+def assembly(fb: FourBar, closest: ClosestPoses) -> Assembly:
+    """Where ``fb`` assembles at its closest poses ``closest`` (one per target): nowhere if it has no
+    motion at all (:func:`no_motion_reason`), else not at the targets whose closest pose is not a
+    finite configuration on one of its circuits (numerical trouble of the search)."""
+    n = len(np.asarray(closest.distance))
+    if not loops(fb):
+        return Assembly(False, False, tuple(range(n)), no_motion_reason(fb))
+    rows = np.column_stack([np.asarray(closest.pose, dtype=float).reshape(n, 3),
+                            np.asarray(closest.crank_angle, dtype=float).reshape(n, 1),
+                            np.asarray(closest.distance, dtype=float).reshape(n, 1)])
+    bad = ~np.all(np.isfinite(rows), axis=1) | (np.asarray(closest.circuit).reshape(n) < 0)
+    if not bad.any():
+        return Assembly(True, True, (), "")
+    return Assembly(False, True, tuple(int(j) for j in np.flatnonzero(bad)),
+                    "no finite closest pose on its motion was found there (numerical trouble)")
 
 
 # --- per-configuration labels -----------------------------------------------------------------
@@ -223,6 +313,16 @@ class Analysis:
     folding: Array  # (3,)
     n_circuits: int
     crank_turns_fully: bool
+    assembly: Assembly | None = None  # None: computed from ``closest`` (see :func:`assembly`)
+
+    def __post_init__(self) -> None:
+        if self.assembly is None:
+            object.__setattr__(self, "assembly", assembly(self.fourbar, self.closest))
+
+    @property
+    def assembled(self) -> bool:
+        """Whether the four-bar assembles at every target (only then are defects computed)."""
+        return bool(self.assembly is not None and self.assembly.assembled)
 
     @property
     def position_error(self) -> Array:
@@ -244,9 +344,15 @@ class Analysis:
         ``defects`` (``circuit``, ``branch``, ``order``, ``ordered``, ``targets_by_circuit``,
         ``targets_by_branch``, ``direction``), ``folding`` (``C1``, ``C2``, ``C3``),
         ``transmission`` (``min_deg``, ``max_deg``), ``rms`` (``distance``, ``position``),
-        ``max_angle_error_deg``.
+        ``max_angle_error_deg``, ``assembly`` (:meth:`Assembly.to_json`).
+
+        Where the four-bar does not assemble (:attr:`assembly`), the numbers that cannot be computed
+        are ``null``: the defects (never judged from NaN), and per target that is not met its circuit.
         """
         d = self.defects
+        asm = self.assembly
+        assert asm is not None
+        missing = set(asm.targets)
         pe, ae = self.position_error, self.angle_error
         rows = []
         for j in range(len(self.targets)):
@@ -259,7 +365,7 @@ class Analysis:
                 "angle_error_deg": _num(np.degrees(ae[j])),
                 "crank_angle_deg": _num(np.degrees(self.closest.crank_angle[j])),
                 "sigma": _num(self.closest.sigma[j]),
-                "circuit": int(d.circuit[j]),
+                "circuit": None if j in missing else int(d.circuit[j]),
                 "branch": bs[0] if len(bs) == 1 else None,
                 "branches": bs,
                 "loop_parameter": _num(d.u[j]),
@@ -276,12 +382,13 @@ class Analysis:
             "lengths": self.fourbar.lengths,
             "closest": rows,
             "defects": {
-                "circuit": d.circuit_defect,
-                "branch": d.branch_defect,
-                "order": d.order_defect,
+                "circuit": d.circuit_defect if asm.assembled else None,
+                "branch": d.branch_defect if asm.assembled else None,
+                "order": d.order_defect if asm.assembled else None,
                 "ordered": d.ordered,
                 "direction": d.direction,
-                "targets_by_circuit": {str(k): v for k, v in d.targets_by_circuit().items()},
+                "targets_by_circuit": {str(k): [j for j in v if j not in missing]
+                                       for k, v in d.targets_by_circuit().items() if k >= 0},
                 "targets_by_branch": d.targets_by_branch(),
             },
             "folding": dict(zip(("C1", "C2", "C3"), self.folding.tolist(), strict=True)),
@@ -294,6 +401,7 @@ class Analysis:
                 "position": _num(np.sqrt(np.mean(pe ** 2))),
             },
             "max_angle_error_deg": _num(np.degrees(np.max(ae))) if len(ae) else None,
+            "assembly": asm.to_json(),
         }
 
 

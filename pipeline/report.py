@@ -29,7 +29,7 @@ STATUSES = (STATUS_OK, STATUS_DEFECT, STATUS_INCONCLUSIVE, STATUS_FAILED)
 
 #: Top-level keys of a report, in the order they are written.
 REPORT_KEYS = ("schema", "version", "status", "exit_code", "reasons", "task", "fourbar", "lengths",
-               "grashof", "errors", "closest", "defects", "folding", "analysis", "simulation",
+               "grashof", "errors", "assembly", "closest", "defects", "folding", "analysis", "simulation",
                "synthesis", "published", "timings", "files")
 
 #: The keys of ``errors``.
@@ -115,17 +115,20 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
 
 
 def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
-                   simulation: Mapping[str, Any] | None, trouble: list[str]) -> tuple[str, list[str]]:
+                   simulation: Mapping[str, Any] | None, trouble: list[str],
+                   assembly: str = "") -> tuple[str, list[str]]:
     """The run's status and the reasons behind it.
 
     ``verified`` needs: a four-bar that assembles, finite numbers everywhere, no circuit, branch or
     order defect, and a simulation verdict of ``verified``. Otherwise the first failing condition
-    decides: ``failed`` (numerical trouble), ``defect`` (a defect found by the analysis or confirmed by
+    decides: ``failed`` (the four-bar does not assemble, ``assembly`` saying where and why, or
+    numerical trouble), ``defect`` (a defect found by the analysis or confirmed by
     the simulation), or ``inconclusive`` (the simulation could not decide).
     """
     reasons: list[str] = []
     if not assembled:
-        reasons.append("the synthesized four-bar does not assemble")
+        reasons.append(f"the synthesized four-bar {assembly}" if assembly
+                       else "the synthesized four-bar does not assemble")
     reasons += [f"non-finite value at {p}" for p in trouble]
     if reasons:
         return STATUS_FAILED, reasons
@@ -144,6 +147,15 @@ def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
     return STATUS_OK, []
 
 
+def _assembly_text(asm: Mapping[str, Any]) -> str:
+    """``"does not assemble at targets 0–8: <reason>"`` from a report's ``assembly`` (or "")."""
+    if not asm or asm.get("assembled") is not False:
+        return ""
+    from .circuits import assembly_text
+
+    return assembly_text(asm.get("targets") or [], asm.get("reason") or "")
+
+
 def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     """The report from its parts (any subset of :data:`REPORT_KEYS`; ``status``, ``exit_code`` and
     ``reasons`` are derived here).
@@ -156,9 +168,11 @@ def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     body["schema"] = REPORT_SCHEMA
     # a run that could not simulate or analyse has null there: that is a reason, not trouble
     trouble = non_finite({k: body[k] for k in ("fourbar", "errors", "closest", "simulation")})
-    status, reasons = overall_status(assembled=bool(parts.get("assembled", True)),
-                                     defects=body.get("defects"), simulation=body.get("simulation"),
-                                     trouble=trouble)
+    asm = body.get("assembly") or {}
+    assembled = bool(parts.get("assembled", True)) and asm.get("assembled", True) is not False
+    status, reasons = overall_status(assembled=assembled, defects=body.get("defects"),
+                                     simulation=body.get("simulation"), trouble=trouble,
+                                     assembly=_assembly_text(asm))
     body = finite_or_null(body)
     body["status"] = status
     body["exit_code"] = 0 if status == STATUS_OK else 1

@@ -271,6 +271,9 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     else:  # numerical trouble: reported as the status "failed", never raised
         closest = result.closest
     assembled = bool(closest.assembled and fb.is_finite())
+    assembly = (circuits.assembly(fb, closest) if fb.is_finite() else
+                circuits.Assembly(False, False, tuple(range(len(task.poses))),
+                                  "the synthesized four-bar has non-finite parameters"))
     analysis = circuits.analyse(fb, task, closest).to_json() if assembled else None
     errors = synthesis.pose_errors(task.poses, closest).to_json()
     timings["analysis"] = time.perf_counter() - t
@@ -306,6 +309,7 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         "lengths": fb.lengths,
         "grashof": str(grashof(fb)),
         "errors": errors,
+        "assembly": assembly.to_json(),
         "closest": analysis["closest"] if analysis else None,
         "defects": analysis["defects"] if analysis else None,
         "folding": analysis["folding"] if analysis else None,
@@ -415,8 +419,11 @@ def _published(task: Task) -> dict[str, Any] | None:
     if fb is None:
         return None
     cp = closest_poses(fb, task.poses, task.metric)
+    from .circuits import assembly
+
     out: dict[str, Any] = {"fourbar": fb.to_json(), "grashof": str(grashof(fb)),
-                           "errors": pose_errors(task.poses, cp).to_json() if cp.assembled else None}
+                           "errors": pose_errors(task.poses, cp).to_json() if cp.assembled else None,
+                           "assembly": assembly(fb, cp).to_json()}
     if cp.assembled:
         from . import circuits
 

@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .circuits import cyclically_ordered, defects, loop_parameter
+from .circuits import assembly, cyclically_ordered, defects, loop_parameter
 from .closest import ClosestPoses, closest_poses
 from .fourbar import (
     FourBar,
@@ -241,6 +241,16 @@ def verify(
     if closest is None:
         closest = closest_poses(fourbar, poses, metric)
     analytic = defects(fourbar, closest, ordered)
+    asm = assembly(fourbar, closest)
+    n = len(poses)
+    size_m = math.sqrt(metric.mass) * fourbar.size  # a length in metric units
+    if not asm.assembled or not fourbar.is_finite():
+        # nothing to simulate; the analytic labels cannot be judged either (never from NaN)
+        analytic_json: dict[str, Any] = {"grashof": str(grashof(fourbar)), "circuit": [None] * n, "branches": [[]] * n,
+                         "defects": {"circuit": None, "branch": None, "order": None},
+                         "verdict": "not assembled", "assembly": asm.to_json()}
+        return Verification("inconclusive", f"the four-bar {asm.describe()}; nothing to simulate",
+                            [], 0.0, 0, False, {"assembles": False}, 0.0, {}, analytic_json, [])
     analytic_json = {
         "grashof": str(grashof(fourbar)),
         "circuit": [int(c) for c in analytic.circuit],
@@ -249,11 +259,6 @@ def verify(
                     "order": analytic.order_defect},
         "verdict": "defect" if analytic.any else "verified",
     }
-    n = len(poses)
-    size_m = math.sqrt(metric.mass) * fourbar.size  # a length in metric units
-    if not loops(fourbar) or not closest.assembled or not fourbar.is_finite():
-        return Verification("inconclusive", "the four-bar does not assemble; nothing to simulate",
-                            [], 0.0, 0, False, {"assembles": False}, 0.0, {}, analytic_json, [])
 
     phi0, sig0, circ0 = _start(fourbar, closest, [len(b) == 2 for b in analytic.branches], stop)
     if progress is not None:

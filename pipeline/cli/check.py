@@ -14,7 +14,7 @@ import argparse
 import os
 from typing import Any
 
-from ..circuits import analyse
+from ..circuits import analyse, assembly_text
 from ..errors import InputError
 from ..report import dumps
 from ..task import builtin_task_path, load_fourbar, load_task
@@ -64,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     out = a.to_json()
     if args.simulate:
         out["simulation"] = _simulate(fb, task, a.closest, args.mjcf)
-    ok = not a.defects.any and (not args.simulate or bool(out["simulation"].get("verified")))
+    ok = a.assembled and not a.defects.any and (not args.simulate
+                                                or bool(out["simulation"].get("verified")))
     if args.json:
         print(dumps(out))
     else:
@@ -74,6 +75,12 @@ def run(args: argparse.Namespace) -> int:
 
 def _f(x: Any, fmt: str = ".4g") -> str:
     return "—" if x is None else format(x, fmt)
+
+
+def _assembly_line(asm: dict[str, Any] | None) -> str:
+    """``"assembles at every target"`` or ``"does not assemble at targets 0–8: <reason>"``."""
+    asm = asm or {}
+    return assembly_text(asm.get("targets") or [], asm.get("reason") or "")
 
 
 def summary(out: dict[str, Any], name: str) -> str:
@@ -86,12 +93,16 @@ def summary(out: dict[str, Any], name: str) -> str:
         f"four-bar: {out['grashof']}, {out['circuits']} circuit(s), crank "
         f"{'turns fully' if out['crank_turns_fully'] else 'rocks'}; lengths ground {L['ground']:.4g}, "
         f"crank {L['crank']:.4g}, coupler {L['coupler']:.4g}, follower {L['follower']:.4g}",
-        f"folding margins C1 {fo['C1']:.3g}, C2 {fo['C2']:.3g}, C3 {fo['C3']:.3g}",
+        f"assembly: {_assembly_line(out.get('assembly'))}",
+        f"folding margins C1 {_f(fo['C1'], '.3g')}, C2 {_f(fo['C2'], '.3g')}, C3 {_f(fo['C3'], '.3g')}",
         "",
         f"{'#':>3} {'distance':>10} {'pos err':>10} {'ang err°':>9} {'crank°':>8} {'σ':>3} {'circ':>4} "
         f"{'branch':>6} {'μ°':>7}",
     ]
     for j, r in enumerate(out["closest"]):
+        if r["circuit"] is None:
+            lines.append(f"{j:>3} {'—':>10} (no closest pose: the four-bar does not assemble here)")
+            continue
         br = "dead" if r["branch"] is None else str(r["branch"])
         sig = "0" if r["sigma"] == 0 else ("+" if (r["sigma"] or 0) > 0 else "−")
         lines.append(f"{j:>3} {_f(r['distance'], '10.4g')} {_f(r['position_error'], '10.4g')} "
@@ -103,8 +114,9 @@ def summary(out: dict[str, Any], name: str) -> str:
         f"RMS: metric distance {_f(rms['distance'])}, position {_f(rms['position'])}; max angle error "
         f"{_f(out['max_angle_error_deg'], '.3f')}°; transmission angle "
         f"{_f(out['transmission']['min_deg'], '.1f')}°–{_f(out['transmission']['max_deg'], '.1f')}°",
-        "defects: " + ", ".join(f"{k} {'YES' if d[k] else 'no'}" for k in ("circuit", "branch", "order"))
-        + ("" if d["ordered"] else " (unordered task)"),
+        ("defects: " + ", ".join(f"{k} {'YES' if d[k] else 'no'}" for k in ("circuit", "branch", "order"))
+         + ("" if d["ordered"] else " (unordered task)")) if d["circuit"] is not None
+        else "defects: not judged (the four-bar does not assemble at every target)",
         "targets by circuit: " + "; ".join(f"{k}: {v}" for k, v in d["targets_by_circuit"].items()),
     ]
     sim = out.get("simulation")
