@@ -246,9 +246,10 @@ def verify(
     size_m = math.sqrt(metric.mass) * fourbar.size  # a length in metric units
     if not asm.assembled or not fourbar.is_finite():
         # nothing to simulate; the analytic labels cannot be judged either (never from NaN)
-        analytic_json: dict[str, Any] = {"grashof": str(grashof(fourbar)), "circuit": [None] * n, "branches": [[]] * n,
-                         "defects": {"circuit": None, "branch": None, "order": None},
-                         "verdict": "not assembled", "assembly": asm.to_json()}
+        analytic_json: dict[str, Any] = {
+            "grashof": str(grashof(fourbar)), "circuit": [None] * n, "branches": [[]] * n,
+            "defects": {"circuit": None, "branch": None, "order": None},
+            "verdict": "not assembled", "assembly": asm.to_json()}
         return Verification("inconclusive", f"the four-bar {asm.describe()}; nothing to simulate",
                             [], 0.0, 0, False, {"assembles": False}, 0.0, {}, analytic_json, [])
     analytic_json = {
