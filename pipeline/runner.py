@@ -32,6 +32,7 @@ from .closest import closest_poses
 from .errors import InputError
 from .executors import Executor
 from .fourbar import FourBar, grashof
+from .paths import output_folder
 from .penalties import PenaltySettings
 from .report import assemble, finite_or_null, write_json
 from .task import Task, load_task
@@ -116,25 +117,7 @@ def check_options(out: str | os.PathLike[str], starts: int | None, seed: int) ->
         raise InputError("starts", f"must be a whole number from 1 to {MAX_STARTS}, not {starts!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError("seed", f"must be a whole number ≥ 0, not {seed!r}")
-    out = os.fspath(out)
-    if not out:
-        raise InputError("out", "must name a folder")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError("out", f"{out} exists and is not a folder")
-    parent = os.path.dirname(os.path.abspath(out))
-    probe = out if os.path.isdir(out) else _existing_ancestor(parent)
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError("out", f"cannot write in {probe}")
-    return out
-
-
-def _existing_ancestor(path: str) -> str:
-    while not os.path.isdir(path):
-        up = os.path.dirname(path)
-        if up == path:
-            break
-        path = up
-    return path
+    return output_folder(out, "out")
 
 
 def safe_name(name: str) -> str:

@@ -21,6 +21,7 @@ from typing import Any
 
 from ..bench import BENCHMARKS, BenchLine
 from ..errors import InputError
+from ..paths import output_file
 from ..report import dumps, write_json
 
 
@@ -73,9 +74,7 @@ def run(args: argparse.Namespace) -> int:
         names = list(BENCHMARKS)
     names = list(dict.fromkeys(names))
     if args.json and args.json != "-":
-        folder = os.path.dirname(os.path.abspath(args.json))
-        if not os.path.isdir(folder) or os.path.isdir(args.json):
-            raise InputError("--json", f"cannot write {args.json}: give a file in an existing folder")
+        output_file(args.json, "--json")
     out: dict[str, Any] = {"machine": machine(), "quick": bool(args.quick), "benchmarks": {}}
     to_stdout = args.json == "-"
     log = sys.stderr if to_stdout else sys.stdout

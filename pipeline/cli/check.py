@@ -16,6 +16,7 @@ from typing import Any
 
 from ..circuits import analyse, assembly_text
 from ..errors import InputError
+from ..paths import output_file
 from ..report import dumps
 from ..task import builtin_task_path, load_fourbar, load_task
 
@@ -58,6 +59,8 @@ def _simulate(fourbar: Any, task: Any, closest: Any, mjcf: str | None) -> dict[s
 def run(args: argparse.Namespace) -> int:
     if args.mjcf and not args.simulate:
         raise InputError("--mjcf", "only makes sense with --simulate")
+    if args.mjcf:
+        output_file(args.mjcf, "--mjcf")
     task = load_task(_task_path(args.task))
     fb = load_fourbar(args.fourbar)
     a = analyse(fb, task)

@@ -7,6 +7,7 @@ import sys
 from typing import Any
 
 from ..errors import InputError
+from ..paths import output_file
 from ..report import dumps
 
 
@@ -31,6 +32,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from ..inspection import format_report, inspect_mcap, plot_motion, recover
 
+    for option, path in (("--recover", args.recover), ("--plot", args.plot)):
+        if path is not None:  # checked before anything is written
+            output_file(path, option)
     rep, contents = inspect_mcap(args.file)
     out: dict[str, Any] = rep.to_json()
     notes = []

@@ -1,0 +1,59 @@
+"""Checks that an output path can be written, made before anything is written (bad input, exit 2).
+
+Every option that names an output (``--out DIR``, ``--mjcf FILE``, ``--plot FILE``, ``--recover FILE``,
+``--json FILE``) is checked here first, so that a file where a folder should be (``--out F/sub`` with
+``F`` a regular file), a missing folder, a folder where a file should be or a folder without write
+permission is one :class:`~pipeline.errors.InputError` naming the option, never an ``OSError``
+traceback half way through a run.
+"""
+
+from __future__ import annotations
+
+import os
+
+from .errors import InputError
+
+
+def _nearest_existing(path: str) -> str:
+    """``path`` or its nearest ancestor that exists (as any kind of file)."""
+    while not os.path.lexists(path):
+        up = os.path.dirname(path)
+        if up == path:
+            break
+        path = up
+    return path
+
+
+def output_folder(path: str | os.PathLike[str], field: str) -> str:
+    """A folder that may not exist yet and will be made (with its parents): ``path`` must be a folder
+    or not exist, and its nearest existing ancestor must be a folder this process can write in.
+    Returns ``path`` as a str; raises :class:`InputError` naming ``field``."""
+    p = os.fspath(path)
+    if not p:
+        raise InputError(field, "must name a folder")
+    base = _nearest_existing(os.path.abspath(p))
+    if not os.path.isdir(base):
+        what = "exists and is not a folder" if base == os.path.abspath(p) else "is a file, not a folder"
+        raise InputError(field, f"cannot make the folder {p}: {base} {what}")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise InputError(field, f"cannot write in {base} (permission denied)")
+    return p
+
+
+def output_file(path: str | os.PathLike[str], field: str) -> str:
+    """A file to be written (made or replaced): its folder must exist and be writable, and ``path``
+    must not be a folder. Returns ``path`` as a str; raises :class:`InputError` naming ``field``."""
+    p = os.fspath(path)
+    if not p:
+        raise InputError(field, "must name a file")
+    if os.path.isdir(p):
+        raise InputError(field, f"{p} is a folder; give a file name")
+    folder = os.path.dirname(os.path.abspath(p))
+    if not os.path.isdir(folder):
+        base = _nearest_existing(folder)
+        why = f"{base} is a file, not a folder" if os.path.lexists(base) and not os.path.isdir(base) \
+            else f"the folder {folder} does not exist"
+        raise InputError(field, f"cannot write {p}: {why}")
+    if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(p) and not os.access(p, os.W_OK)):
+        raise InputError(field, f"cannot write {p} (permission denied)")
+    return p

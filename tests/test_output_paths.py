@@ -1,0 +1,95 @@
+"""Every option that names an output is checked before anything is written: a file where a folder
+should be, a missing folder, a folder where a file should be → exit 2, one line naming the option,
+no traceback, nothing created (issue 16: ``fourbar run --out F/sub`` was a NotADirectoryError).
+
+Tests run as root, who may write anywhere, so "unwritable" is made with a regular file standing
+where a folder is needed."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main
+from pipeline.errors import InputError
+from pipeline.fourbar import FourBar
+from pipeline.paths import output_file, output_folder
+from pipeline.recording import analytic_trajectory, write_motion
+
+
+def _tree(root: Path) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*")}
+
+
+@pytest.fixture
+def place(tmp_path):
+    """A folder with a regular file ``F``, a four-bar, and a small MCAP log."""
+    (tmp_path / "F").write_text("x")
+    fb = FourBar.from_json({"ground": [[0.0, 0.0], [4.0, 0.5]], "coupler": [[-0.5, 0.3], [2.5, 1.0]],
+                            "crank": 1.0, "follower": 3.5})
+    (tmp_path / "fb.json").write_text(json.dumps(fb.to_json()))
+    traj = analytic_trajectory(fb, np.linspace(0.0, 1.0, 20), timestep=1e-3)
+    write_motion(tmp_path / "log.mcap", traj, fourbar=fb, targets=traj.coupler_pose[[0, 10, 19]],
+                 closest=traj.coupler_pose[[0, 10, 19]])
+    return tmp_path
+
+
+#: (argv with {bad} where the output path goes, the option the error line must name)
+CASES = [
+    (["run", "hsieh2017-9", "--out", "{bad}", "--starts", "1", "--quiet"], "out"),
+    (["batch", "hsieh2017-9", "--out", "{bad}", "--starts", "1", "--quiet"], "out"),
+    (["check", "hsieh2017-9", "--fourbar", "fb.json", "--simulate", "--mjcf", "{bad}"], "--mjcf"),
+    (["inspect", "log.mcap", "--plot", "{bad}"], "--plot"),
+    (["inspect", "log.mcap", "--recover", "{bad}"], "--recover"),
+    (["inspect", "log.mcap", "--recover", "ok.mcap", "--plot", "{bad}"], "--plot"),
+    (["bench", "closest", "--json", "{bad}"], "--json"),
+]
+#: Bad output paths (relative to the folder of :func:`place`): under a regular file, in a folder
+#: that does not exist (for a file option), a folder where a file is needed.
+BAD = {"under-a-file": "F/sub", "deep-under-a-file": "F/a/b.x", "missing-folder": "nowhere/x.out",
+       "a-folder": "."}
+
+
+@pytest.mark.parametrize("bad", sorted(BAD))
+@pytest.mark.parametrize("argv, option", CASES, ids=[c[0][0] + "-" + c[1] for c in CASES])
+def test_bad_output_path_is_exit_2_one_line_nothing_written(place, capsys, monkeypatch, argv, option, bad):
+    monkeypatch.chdir(place)
+    path = BAD[bad]
+    if argv[0] in ("run", "batch") and bad in ("missing-folder", "a-folder"):
+        pytest.skip("a folder option: a missing folder is made, an existing one receives the run")
+    before = _tree(place)
+    code = main([a.replace("{bad}", path) for a in argv])
+    cap = capsys.readouterr()
+    assert code == 2, cap.err
+    lines = cap.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"fourbar {argv[0]}: error: {option}"), lines
+    assert "Traceback" not in cap.err and cap.out == ""
+    assert _tree(place) == before, "nothing may be written on exit 2"
+    assert (place / "F").read_text() == "x"
+
+
+def test_the_issue_example_in_a_real_process(place):
+    """``fourbar run --out F/sub`` with F a regular file, as a user runs it."""
+    p = subprocess.run([sys.executable, "-m", "pipeline", "run", "--out", "F/sub", "--quiet"], cwd=place,
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "Traceback" not in p.stderr
+    assert p.stderr.startswith("fourbar run: error: out: cannot make the folder F/sub")
+    assert "is a file, not a folder" in p.stderr and len(p.stderr.splitlines()) == 1
+
+
+def test_path_checks(tmp_path):
+    (tmp_path / "F").write_text("x")
+    assert output_folder(tmp_path / "new" / "deeper", "out") == str(tmp_path / "new" / "deeper")
+    assert output_file(tmp_path / "F", "--plot") == str(tmp_path / "F")  # replacing a file is fine
+    for fn, p in ((output_folder, tmp_path / "F"), (output_folder, tmp_path / "F" / "x"),
+                  (output_folder, ""), (output_file, tmp_path), (output_file, tmp_path / "F" / "x"),
+                  (output_file, tmp_path / "no" / "x"), (output_file, "")):
+        with pytest.raises(InputError):
+            fn(p, "opt")
+    assert not os.path.exists(tmp_path / "new")
