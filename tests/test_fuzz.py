@@ -1,0 +1,138 @@
+"""Every input path fuzzed (issue 16): task files (JSON and TOML), four-bar files and report.json,
+MCAP logs, and the options of every command. The property (``pipeline.bench.fuzzing``): exit status 0,
+1 or 2; no traceback; with ``--json`` strict JSON on stdout; nothing written on exit 2.
+
+The CI profile (``fourbar-fuzz-ci``: fixed seed, :data:`~pipeline.bench.fuzzing.CI_EXAMPLES` inputs per
+path) is selected by default; ``FOURBAR_FUZZ_PROFILE=fourbar-fuzz-bench`` runs the long one here too
+(``fourbar bench fuzz`` is the usual way). Each bug the fuzzing found is kept below as a regression
+example.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+
+import pytest
+
+fz = pytest.importorskip("pipeline.bench.fuzzing", exc_type=ImportError)  # needs hypothesis (dev extra)
+from hypothesis import given  # noqa: E402
+from hypothesis import settings as hsettings  # noqa: E402
+
+PROFILE = os.environ.get("FOURBAR_FUZZ_PROFILE", fz.CI_PROFILE)
+
+
+@pytest.fixture
+def sandbox(tmp_path):
+    return str(tmp_path)
+
+
+# --- regressions: each bug the fuzzing found -----------------------------------------------------------
+def _fourbar(**over):
+    return json.dumps({**fz.GOOD_FOURBAR, **over}).encode()
+
+
+def _log(messages: dict[str, list[bytes]] | None = None, metadata: dict[str, dict[str, str]] | None = None
+         ) -> bytes:
+    """An intact MCAP file: topic → message payloads (one channel each), and metadata records."""
+    import io
+
+    from mcap.writer import Writer
+
+    buf = io.BytesIO()
+    w = Writer(buf)
+    w.start(profile="", library="test")
+    for topic, payloads in (messages or {"/other": []}).items():
+        cid = w.register_channel(topic, "json", 0)
+        for k, data in enumerate(payloads):
+            w.add_message(cid, log_time=k, data=data, publish_time=k)
+    for name, values in (metadata or {}).items():
+        w.add_metadata(name, values)
+    w.finish()
+    return buf.getvalue()
+
+
+def _state(**over) -> bytes:
+    d = {"timestamp": {"sec": 0, "nsec": 0}, "step": 1, "time": 0.0, "crank_angle": 0.1,
+         "joint_angles": {"crank": 0.1, "coupler": 0.2, "follower": 0.3},
+         "coupler_pose": {"x": 1.0, "y": 2.0, "theta": 0.3}, "gap": 0.0, **over}
+    return json.dumps(d).encode()
+
+
+def _case(argv: str, **files: bytes | str | dict) -> fz.Case:
+    """A case from a command line and its files (``fb_json=`` names ``fb.json``; dicts as JSON)."""
+    def data(v):
+        return json.dumps(v).encode() if isinstance(v, dict) else v.encode() if isinstance(v, str) else v
+
+    return fz.Case(tuple(argv.split()), tuple((k.replace("_", "."), data(v)) for k, v in files.items()))
+
+
+HUGE = 10**400  # an integer beyond any float
+#: name → (case, the exit status it must give)
+REGRESSIONS = {
+    # a four-bar that does not assemble: check --json raised 'Out of range float values' (NaN)
+    "check-json-not-assembled": (_case("check hsieh2017-9 --fourbar fb.json --json",
+                                       fb_json=_fourbar(ground=[[0, 0], [100, 0]])), 1),
+    # a micrometre four-bar: MuJoCo cannot compile the coupler ("inertia must have positive
+    # odd records in a well-formed log: a step beyond int64, a time beyond any float, a message
+    # nested deeper than the JSON parser's recursion limit, target poses of strings, a metric of
+}
+
+
+@pytest.mark.parametrize("name", sorted(REGRESSIONS))
+def test_regression(name, sandbox):
+    case, code = REGRESSIONS[name]
+    res = fz.run_case(case, sandbox)
+    assert not res.problems, res.problems[0]
+    assert res.code == code, (res.stdout[-300:], res.stderr[-300:])
+    if res.code == 2 and "damaged file" not in res.stderr:
+        assert res.stderr.count("\n") == 1 and ": error: " in res.stderr  # one line naming the field
+
+
+def test_regression_inputs_break_the_promise_on_the_old_code(sandbox, monkeypatch):
+    """The harness sees a traceback, a non-strict JSON output and a file left after exit 2 (so the
+    property can fail)."""
+    import pipeline.cli as cli
+
+    def crash(argv):
+        raise ZeroDivisionError("boom")
+
+    def nan_json(argv):
+        print(json.dumps({"x": float("nan")}))
+        return 1
+
+    def leave_file(argv):
+        open("left.txt", "w").close()
+        return 2
+
+    kinds = []
+    for fake in (crash, nan_json, leave_file):
+        monkeypatch.setattr(cli, "main", fake)
+        res = fz.run_case(fz.Case(("check", "x", "--json")), sandbox)
+        kinds.append(res.problems[0].split(":")[0] if res.problems else None)
+    assert kinds == [fz.TRACEBACK, fz.NOT_STRICT, fz.FILES_LEFT]
+
+
+def test_commands_not_built_yet_are_skipped_with_a_reason(sandbox):
+    res = fz.run_case(fz.Case(("no-such-command-yet", "x")), sandbox)
+    assert res.skipped and "not in this build" in res.skipped and res.code is None
+
+
+def test_every_command_of_the_build_has_a_generator():
+    assert fz.known_commands() <= set(fz.COMMANDS), "add the new command to fuzzing.COMMANDS"
+
+
+@hsettings(hsettings.get_profile(PROFILE))
+@given(fz.task_docs())
+def test_the_toml_writer_reads_back(doc):
+    """The fuzzing's TOML writer against the standard library's reader (what it writes is TOML)."""
+    def no_none(x):
+        if isinstance(x, dict):
+            return {str(k): no_none(v) for k, v in x.items() if v is not None}
+        if isinstance(x, list):
+            return [no_none(v) for v in x if v is not None]
+        return x
+
+    back = tomllib.loads(fz.toml_text(doc))
+    assert json.dumps(back, sort_keys=True) == json.dumps(no_none(doc), sort_keys=True)
