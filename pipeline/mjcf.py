@@ -224,9 +224,17 @@ def build_mjcf(
     return ET.tostring(root, encoding="unicode") + "\n"
 
 
+class ModelError(ValueError):
+    """MuJoCo cannot compile the model (e.g. a degenerate four-bar: coincident pins give a body without
+    positive inertia). The message is MuJoCo's, which names the element and line."""
+
+
 def compile_model(xml: str) -> mujoco.MjModel:
-    """Compile MJCF text (MuJoCo's error names the element and line)."""
-    return mujoco.MjModel.from_xml_string(xml)
+    """Compile MJCF text; :class:`ModelError` (MuJoCo's error names the element and line)."""
+    try:
+        return mujoco.MjModel.from_xml_string(xml)
+    except ValueError as e:
+        raise ModelError(str(e)) from None
 
 
 def write_mjcf(path: str | os.PathLike[str], xml: str) -> None:

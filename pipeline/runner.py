@@ -270,11 +270,12 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         verification = _simulate(fb, task, closest, path("mjcf"), log)
         simulation = verification.to_json()
         timings["simulation"] = time.perf_counter() - t
-        t = time.perf_counter()
-        _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
-                settings)
-        timings["recording"] = time.perf_counter() - t
-        log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
+        if verification.trajectory is not None:  # None: MuJoCo could not model it (the verdict says)
+            t = time.perf_counter()
+            _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
+                    settings)
+            timings["recording"] = time.perf_counter() - t
+            log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
     # 5. figures and animation
     t = time.perf_counter()

@@ -55,7 +55,7 @@ from .fourbar import (
     sigma_of,
 )
 from .metric import Metric
-from .mjcf import build_mjcf, write_mjcf
+from .mjcf import ModelError, build_mjcf, write_mjcf
 from .se2 import Array
 from .simulate import DEAD_POINT_STOP, DEFAULT_STEPS, crank_stops, simulate
 from .trajectory import Trajectory
@@ -267,8 +267,14 @@ def verify(
     xml = build_mjcf(fourbar, phi0, sig0, feature_points=metric.points)
     if mjcf_path is not None:
         write_mjcf(mjcf_path, xml)
-    traj = simulate(fourbar, phi0, sig0, steps=steps, xml=xml, stop=stop, dwell=END_DWELL,
-                    progress=progress)
+    try:
+        traj = simulate(fourbar, phi0, sig0, steps=steps, xml=xml, stop=stop, dwell=END_DWELL,
+                        progress=progress)
+    except ModelError as e:  # a degenerate four-bar MuJoCo cannot model: nothing was simulated
+        why = " ".join(str(e).split())[:300]
+        return Verification("inconclusive", f"MuJoCo cannot build a model of this four-bar ({why})",
+                            [], 0.0, 0, False, {"model": False, "problems": [why]}, 0.0, {}, analytic_json,
+                            [])
     full = crank_turns_fully(fourbar)
 
     sig, circ, branch = simulated_labels(fourbar, traj)

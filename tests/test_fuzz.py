@@ -75,6 +75,12 @@ REGRESSIONS = {
     "check-json-not-assembled": (_case("check hsieh2017-9 --fourbar fb.json --json",
                                        fb_json=_fourbar(ground=[[0, 0], [100, 0]])), 1),
     # a micrometre four-bar: MuJoCo cannot compile the coupler ("inertia must have positive
+    # eigenvalues"), a ValueError out of mujoco.MjModel.from_xml_string
+    "simulate-micro-four-bar": (_case("check hsieh2017-9 --fourbar fb.json --simulate --json", fb_json={
+        "ground": [[-3.333333333333333e-07, -2.2e-06], [1.8999999999999998e-06, 5.70614869911445e-121]],
+        "coupler": [[3.6966521158324706e-170, -3.9626317258775764e-07],
+                    [8.137215733414384e-07, 1.0283191110399316e-06]],
+        "crank": 1.9448273212299774e-06, "follower": 3.6546665794233826e-06}), 1),
     # odd records in a well-formed log: a step beyond int64, a time beyond any float, a message
     # nested deeper than the JSON parser's recursion limit, target poses of strings, a metric of
 }
@@ -90,7 +96,7 @@ def test_regression(name, sandbox):
         assert res.stderr.count("\n") == 1 and ": error: " in res.stderr  # one line naming the field
 
 
-def test_regression_inputs_break_the_promise_on_the_old_code(sandbox, monkeypatch):
+def test_the_harness_sees_each_broken_promise(sandbox, monkeypatch):
     """The harness sees a traceback, a non-strict JSON output and a file left after exit 2 (so the
     property can fail)."""
     import pipeline.cli as cli
