@@ -159,6 +159,8 @@ class FourBar:
 def _point_pair(value: Any, field: str) -> Array:
     try:
         arr = np.asarray(value, dtype=float)
+    except OverflowError:  # an integer beyond any float
+        raise InputError(field, f"coordinates must be at most {MAX_MAGNITUDE:g} in magnitude") from None
     except (TypeError, ValueError):
         raise InputError(field, "must be two [x, y] points of numbers") from None
     if arr.shape != (2, 2) or _is_bool_like(value):
@@ -173,6 +175,8 @@ def _point_pair(value: Any, field: str) -> Array:
 def _length(value: Any, field: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(field, "must be a positive number")
+    if isinstance(value, int) and abs(value) > MAX_MAGNITUDE:  # also one beyond any float
+        raise InputError(field, f"must be at most {MAX_MAGNITUDE:g}")
     v = float(value)
     if not math.isfinite(v) or v <= 0:
         raise InputError(field, "must be a positive finite number")

@@ -51,6 +51,8 @@ class Metric:
         """
         try:
             m = np.asarray(points, dtype=float)
+        except OverflowError:  # an integer beyond any float
+            raise InputError("feature_points", "must be finite numbers (no NaN or infinity)") from None
         except (TypeError, ValueError):
             raise InputError("feature_points", "must be a list of [x, y] pairs of numbers") from None
         if m.ndim != 2 or m.shape[1] != 2:
@@ -64,6 +66,8 @@ class Metric:
         else:
             try:
                 w = np.asarray(weights, dtype=float).reshape(-1)
+            except OverflowError:  # an integer beyond any float
+                raise InputError("feature_weights", "must be finite and ≥ 0") from None
             except (TypeError, ValueError):
                 raise InputError("feature_weights", "must be a list of numbers") from None
             if w.shape != (len(m),):

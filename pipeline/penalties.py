@@ -100,9 +100,14 @@ TRANSMISSION_TOL_DEG = 1e-6
 
 def _check_number(v: Any, fld: str, lo: float | None = None, hi: float | None = None,
                   strict_lo: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise InputError(fld, "must be a finite number")
-    x = float(v)
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond any float
+        x = math.inf
+    if not math.isfinite(x):
+        raise InputError(fld, "must be a finite number")
     if lo is not None and (x < lo or (strict_lo and x <= lo)):
         raise InputError(fld, f"must be {'>' if strict_lo else '≥'} {lo:g}")
     if hi is not None and x > hi:

@@ -197,6 +197,8 @@ def _numbers(value: Any, fld: str, width: int) -> Array:
         for v in row:
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise InputError(f"{fld}[{i}]", f"must hold numbers only, not {v!r}"[:120])
+            if isinstance(v, int) and abs(v) > MAX_MAGNITUDE:  # also one beyond any float
+                raise InputError(f"{fld}[{i}]", f"values must be at most {MAX_MAGNITUDE:g} in magnitude")
             if not math.isfinite(float(v)):
                 raise InputError(f"{fld}[{i}]", "must be finite numbers (no NaN or infinity)")
             if abs(float(v)) > MAX_MAGNITUDE:

@@ -81,6 +81,16 @@ REGRESSIONS = {
         "coupler": [[3.6966521158324706e-170, -3.9626317258775764e-07],
                     [8.137215733414384e-07, 1.0283191110399316e-06]],
         "crank": 1.9448273212299774e-06, "follower": 3.6546665794233826e-06}), 1),
+    # integers beyond any float: OverflowError in float(v)
+    "fourbar-huge-int": (_case("check hsieh2017-9 --fourbar fb.json", fb_json=_fourbar(crank=HUGE)), 2),
+    "fourbar-huge-int-point": (_case("check hsieh2017-9 --fourbar fb.toml", fb_toml=fz.toml_text(
+        {**fz.GOOD_FOURBAR, "coupler": [[HUGE, 0], [1, 1]]})), 2),
+    "task-huge-int": (_case("check t.json --fourbar fourbar.json", fourbar_json=_fourbar(),
+                            t_json={"poses": [[HUGE, 0, 0], [1, 0, 0], [0, 1, 0]]}), 2),
+    "penalty-huge-int": (_case("run t.json --out out --starts 1", t_json={
+        **fz.BASE_TASK, "penalties": {"transmission": {"min_deg": HUGE}}}), 2),
+    "weights-huge-int": (_case("check t.json --fourbar fourbar.json", fourbar_json=_fourbar(), t_json={
+        **fz.BASE_TASK, "feature_points": [[0, 0], [1, 0], [0, 1]], "feature_weights": [1, HUGE, 1]}), 2),
     # odd records in a well-formed log: a step beyond int64, a time beyond any float, a message
     # nested deeper than the JSON parser's recursion limit, target poses of strings, a metric of
 }
