@@ -350,7 +350,7 @@ def check_index(path: Path, contents: Contents) -> tuple[dict[str, Any] | None, 
             count = sum(1 for _ in r.iter_messages(log_time_order=False))
             n_meta = sum(1 for _ in r.iter_metadata())
             n_att = sum(1 for _ in r.iter_attachments())
-    except READ_ERRORS as e:
+    except (*READ_ERRORS, OSError) as e:  # OSError: a file too short to seek to its footer
         msg = str(e).splitlines()[0][:160] if str(e) else ""
         return None, [f"the summary/index cannot be used ({type(e).__name__}{': ' + msg if msg else ''})"]
     if st is not None and st.message_count != count:

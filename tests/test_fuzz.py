@@ -91,6 +91,8 @@ REGRESSIONS = {
         **fz.BASE_TASK, "penalties": {"transmission": {"min_deg": HUGE}}}), 2),
     "weights-huge-int": (_case("check t.json --fourbar fourbar.json", fourbar_json=_fourbar(), t_json={
         **fz.BASE_TASK, "feature_points": [[0, 0], [1, 0], [0, 1]], "feature_weights": [1, HUGE, 1]}), 2),
+    # a file shorter than the MCAP footer: OSError (EINVAL) seeking before the start
+    "inspect-tiny-file": (_case("inspect log.mcap --json", log_mcap=fz.MCAP_MAGIC + b"\x01"), 2),
     # odd records in a well-formed log: a step beyond int64, a time beyond any float, a message
     # nested deeper than the JSON parser's recursion limit, target poses of strings, a metric of
 }
