@@ -411,6 +411,10 @@ class StateSeries:
     bad: int
 
 
+#: The range of a step number (``int64`` arrays); a logged step outside it is a bad message.
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+
+
 def _no_constants(name: str) -> Any:
     raise ValueError(f"{name} is not valid JSON")
 
@@ -423,10 +427,13 @@ def state_series(c: Contents) -> StateSeries:
         try:
             d = json.loads(data, parse_constant=_no_constants)
             ja, cp = d["joint_angles"], d["coupler_pose"]
-            rows.append((int(d["step"]), int(log_ns), float(d["time"]), float(d["crank_angle"]),
+            step = int(d["step"])
+            if not INT64_MIN <= step <= INT64_MAX:
+                raise OverflowError(f"step {step} is not a 64-bit integer")
+            rows.append((step, int(log_ns), float(d["time"]), float(d["crank_angle"]),
                          float(ja["crank"]), float(ja["coupler"]), float(ja["follower"]),
                          float(cp["x"]), float(cp["y"]), float(cp["theta"]), float(d["gap"])))
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, OverflowError, RecursionError):
             bad += 1
     a = np.array(rows, dtype=object).reshape(-1, 11)
     f = a[:, 2:].astype(float)
@@ -437,7 +444,7 @@ def state_series(c: Contents) -> StateSeries:
 def _json_field(meta: dict[str, dict[str, str]], record: str, key: str) -> Any:
     try:
         return json.loads(meta[record][key], parse_constant=_no_constants)
-    except (KeyError, ValueError, TypeError):
+    except (KeyError, ValueError, TypeError, RecursionError):
         return None
 
 
@@ -449,9 +456,9 @@ def _poses_from_message(c: Contents, topic: str) -> Array | None:
         d = json.loads(msgs[0][4], parse_constant=_no_constants)
         out = [[p["position"]["x"], p["position"]["y"],
                 2.0 * math.atan2(p["orientation"]["z"], p["orientation"]["w"])] for p in d["poses"]]
-    except (ValueError, KeyError, TypeError):
+        a = np.array(out, dtype=float).reshape(-1, 3)
+    except (ValueError, KeyError, TypeError, OverflowError, RecursionError):
         return None
-    a = np.array(out, dtype=float).reshape(-1, 3)
     a[:, 2] = wrap(a[:, 2])
     return a
 
@@ -459,7 +466,7 @@ def _poses_from_message(c: Contents, topic: str) -> Array | None:
 def _poses_array(v: Any) -> Array | None:
     try:
         a = np.asarray(v, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         return None
     return a if a.ndim == 2 and a.shape[1] == 3 else None
 
@@ -483,7 +490,10 @@ def motion_summary(c: Contents) -> Motion | None:
         closest = _poses_from_message(c, TOPIC_CLOSEST)
     reached = _json_field(meta, "fourbar.targets", "reached")
     G = _json_field(meta, "fourbar.targets", "metric_G")
-    G = np.asarray(G, dtype=float) if G is not None and np.shape(G) == (3, 3) else None
+    try:
+        G = np.asarray(G, dtype=float) if G is not None and np.shape(G) == (3, 3) else None
+    except (TypeError, ValueError, OverflowError):  # a recorded metric of the wrong kind: not used
+        G = None
 
     checks = []
     if len(targets):

@@ -95,6 +95,12 @@ REGRESSIONS = {
     "inspect-tiny-file": (_case("inspect log.mcap --json", log_mcap=fz.MCAP_MAGIC + b"\x01"), 2),
     # odd records in a well-formed log: a step beyond int64, a time beyond any float, a message
     # nested deeper than the JSON parser's recursion limit, target poses of strings, a metric of
+    # strings: OverflowError, RecursionError and ValueError out of the motion summary
+    "inspect-odd-state-and-targets": (_case("inspect log.mcap --json", log_mcap=_log(
+        {"/fourbar/state": [_state(step=10**30), _state(time=HUGE), b"[" * 100_000, _state(step=2)],
+         "/fourbar/targets": [json.dumps({"poses": [{"position": {"x": "a", "y": 0},
+                                                     "orientation": {"z": 0, "w": 1}}]}).encode()]},
+        {"fourbar.targets": {"metric_G": json.dumps([["a"] * 3] * 3), "closest": "[" * 100_000}})), 0),
 }
 
 
