@@ -93,6 +93,9 @@ REGRESSIONS = {
         **fz.BASE_TASK, "feature_points": [[0, 0], [1, 0], [0, 1]], "feature_weights": [1, HUGE, 1]}), 2),
     # a file shorter than the MCAP footer: OSError (EINVAL) seeking before the start
     "inspect-tiny-file": (_case("inspect log.mcap --json", log_mcap=fz.MCAP_MAGIC + b"\x01"), 2),
+    # --plot refused (an intact log without state messages) after --recover had written its file
+    "inspect-plot-refused-after-recover": (_case("inspect log.mcap --recover rec.mcap --plot p.png",
+                                                 log_mcap=_log()), 2),
     # odd records in a well-formed log: a step beyond int64, a time beyond any float, a message
     # nested deeper than the JSON parser's recursion limit, target poses of strings, a metric of
     # strings: OverflowError, RecursionError and ValueError out of the motion summary

@@ -38,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
     rep, contents = inspect_mcap(args.file)
     out: dict[str, Any] = rep.to_json()
     notes = []
+    if args.plot and rep.motion is None and rep.intact:  # before --recover writes anything
+        raise InputError("--plot", "the file holds no /fourbar/state messages to plot")
     if args.recover:
         try:
             n = recover(contents, args.recover)
@@ -46,8 +48,6 @@ def run(args: argparse.Namespace) -> int:
         out["recovered"] = {"path": args.recover, "messages": n}
         notes.append(f"recovered {n} messages to {args.recover}")
     if args.plot:
-        if rep.motion is None and rep.intact:
-            raise InputError("--plot", "the file holds no /fourbar/state messages to plot")
         if rep.motion is None:
             notes.append("no plot: no /fourbar/state message could be read")
         else:
