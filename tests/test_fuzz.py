@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import tomllib
 
 import pytest
@@ -26,6 +28,18 @@ PROFILE = os.environ.get("FOURBAR_FUZZ_PROFILE", fz.CI_PROFILE)
 @pytest.fixture
 def sandbox(tmp_path):
     return str(tmp_path)
+
+
+@pytest.mark.parametrize("path", sorted(fz.PATHS))
+def test_every_generated_input_keeps_the_promises(path, tmp_path):
+    seen: list[fz.Result] = []
+    fz.explore(path, hsettings.get_profile(PROFILE).max_examples, seen.append, profile=PROFILE,
+               sandbox=str(tmp_path), raise_on_problem=True)
+    ran = [r for r in seen if not r.skipped]
+    assert ran, "every case was skipped"
+    assert {r.code for r in ran} <= {0, 1, 2}
+    if path != "mcap":  # the generators reach past validation, not only bad input
+        assert any(r.code in (0, 1) for r in ran), f"{path}: no input was accepted"
 
 
 # --- regressions: each bug the fuzzing found -----------------------------------------------------------
@@ -163,3 +177,64 @@ def test_the_toml_writer_reads_back(doc):
 
     back = tomllib.loads(fz.toml_text(doc))
     assert json.dumps(back, sort_keys=True) == json.dumps(no_none(doc), sort_keys=True)
+
+
+# --- a few real processes -------------------------------------------------------------------------------
+def _process(argv, cwd):
+    return subprocess.run([sys.executable, "-m", "pipeline", *argv], cwd=cwd, capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_real_process_check_of_a_four_bar_that_does_not_assemble(tmp_path):
+    (tmp_path / "fb.json").write_bytes(_fourbar(ground=[[0, 0], [100, 0]]))
+    p = _process(["check", "hsieh2017-9", "--fourbar", "fb.json", "--json"], tmp_path)
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    out = fz.strict_loads(p.stdout)
+    assert out["assembly"]["assembled"] is False and "never meet" in out["assembly"]["reason"]
+
+
+def test_real_process_run_with_one_start_is_strict_and_complete(tmp_path):
+    (tmp_path / "t.json").write_text(json.dumps(fz.BASE_TASK))
+    p = _process(["run", "t.json", "--starts", "1", "--json", "--quiet", "--executor", "serial",
+                  "--out", "o"], tmp_path)
+    assert p.returncode in (0, 1) and "Traceback" not in p.stderr
+    report = fz.strict_loads(p.stdout)
+    (run_dir,) = (tmp_path / "o").iterdir()
+    assert fz.strict_loads((run_dir / "report.json").read_text()) == report
+    assert report["assembly"]["assembled"] is True
+
+
+def test_real_process_inspect_of_a_truncated_log(tmp_path):
+    (tmp_path / "log.mcap").write_bytes(fz.real_log()[: len(fz.real_log()) // 2])
+    p = _process(["inspect", "log.mcap", "--json"], tmp_path)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "damaged file" in p.stderr
+    assert fz.strict_loads(p.stdout)["intact"] is False
+
+
+# --- fourbar bench fuzz ---------------------------------------------------------------------------------
+def test_bench_fuzz_reports_inputs_and_zero_problems_per_path(capsys, monkeypatch, tmp_path):
+    monkeypatch.setenv("FOURBAR_FUZZ_EXAMPLES", "8")
+    monkeypatch.chdir(tmp_path)
+    from pipeline.cli import main
+
+    assert main(["bench", "fuzz", "--json", "-"]) == 0
+    lines = {x["name"]: x for x in fz.strict_loads(capsys.readouterr().out)["benchmarks"]["fuzz"]["lines"]}
+    for path in fz.PATHS:
+        assert lines[f"fuzz {path}: inputs tried"]["project"] == 8
+        assert all(lines[f"fuzz {path}: {k}"]["project"] == 0 for k in fz.PROBLEM_KINDS)
+
+
+def test_bench_fuzz_without_hypothesis_says_it_needs_the_dev_extra(capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "hypothesis", None)  # import hypothesis → ModuleNotFoundError
+    monkeypatch.delitem(sys.modules, "pipeline.bench.fuzzing")
+    from pipeline.cli import main
+
+    assert main(["bench", "fuzz"]) == 2
+    err = capsys.readouterr().err
+    assert "needs hypothesis" in err and ".[dev]" in err and "Traceback" not in err
+
+
+def test_bench_fuzz_is_not_in_the_default_set():
+    from pipeline.bench import BENCHMARKS, ON_REQUEST
+
+    assert "fuzz" in ON_REQUEST and "fuzz" not in BENCHMARKS

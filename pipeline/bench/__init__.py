@@ -13,6 +13,8 @@ from typing import Any
 
 #: Benchmark modules by name, in the order ``fourbar bench all`` runs them.
 BENCHMARKS = ("closest", "synth", "sim", "mcap", "scaling")
+#: Benchmarks run only when named (they take minutes): ``fourbar bench fuzz``.
+ON_REQUEST = ("fuzz",)
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ records written with the ``mcap`` library), and the options of every command of 
 **Extending.** A new task field is one line in :data:`TASK_FIELDS`; a new command one line in
 :data:`COMMANDS` (its options and values) and, if it loads a task or a four-bar, one line in
 :data:`TASK_COMMANDS` / :data:`FOURBAR_COMMANDS`. A command the parser does not know yet (a branch not
-merged) is skipped with the reason (:func:`missing_command`).
+merged) is left out of the generated inputs, and listed with the reason (:func:`unavailable`).
 
 **Speed.** Work that only follows validation is cut off by :data:`STOPS`: for ``run`` and ``batch``
 the executor (so no synthesis starts in the loop), for ``bench`` the benchmarks, for ``view`` the web
@@ -154,6 +154,16 @@ def missing_command(argv: Sequence[str]) -> str:
     if argv and not argv[0].startswith("-") and argv[0] not in known_commands():
         return f"fourbar {argv[0]} is not in this build (an open issue's command)"
     return ""
+
+
+def available(argvs: Sequence[Sequence[str]]) -> list[Sequence[str]]:
+    """The command lines of ``argvs`` whose command this build has (see :func:`missing_command`)."""
+    return [a for a in argvs if not missing_command(a)]
+
+
+def unavailable() -> dict[str, str]:
+    """Commands of :data:`COMMANDS` not in this build, with the reason they are skipped."""
+    return {n: missing_command([n]) for n in COMMANDS if missing_command([n])}
 
 
 def _snapshot(root: str) -> dict[str, tuple[int, int]]:
@@ -572,7 +582,7 @@ COMMANDS: dict[str, Command] = {
 def command_lines(draw: Any) -> Case:
     """A command of :data:`COMMANDS` with a random selection of its options (values in and out of
     range), now and then a stray token, in the folder of :func:`standard_files`."""
-    name = draw(st.sampled_from(sorted(COMMANDS)))
+    name = draw(st.sampled_from([a[0] for a in available([[n] for n in sorted(COMMANDS)])]))
     cmd = COMMANDS[name]
     argv = [name, *(draw(s) for s in cmd.positional)]
     for opt in draw(st.lists(st.sampled_from(sorted(cmd.options)), max_size=4, unique=True)):
@@ -617,7 +627,7 @@ def task_cases(draw: Any, toml: bool = False) -> Case:
             "utf-8", "surrogatepass")
     else:
         name, data = "t.json", json_bytes(doc)
-    argv = _fill(draw(st.sampled_from(TASK_COMMANDS)), task=name)
+    argv = _fill(draw(st.sampled_from(available(TASK_COMMANDS))), task=name)
     return Case(argv, (("fourbar.json", json_bytes(GOOD_FOURBAR)), (name, data)))
 
 
@@ -632,7 +642,7 @@ def fourbar_cases(draw: Any) -> Case:
     name = {"report": "report.json", "toml": "fb.toml"}.get(form, "fb.json")
     data = toml_text(doc).encode("utf-8", "surrogatepass") if form == "toml" else json_bytes(doc)
     template = FOURBAR_SIMULATE if draw(st.integers(0, RARE - 1)) == 0 else \
-        draw(st.sampled_from(FOURBAR_COMMANDS))
+        draw(st.sampled_from(available(FOURBAR_COMMANDS)))
     return Case(_fill(template, fourbar=name), (("task.json", json_bytes(BASE_TASK)), (name, data)))
 
 

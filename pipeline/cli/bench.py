@@ -19,7 +19,7 @@ import time
 from datetime import UTC, datetime
 from typing import Any
 
-from ..bench import BENCHMARKS, BenchLine
+from ..bench import BENCHMARKS, ON_REQUEST, BenchLine
 from ..errors import InputError
 from ..paths import output_file
 from ..report import dumps, write_json
@@ -29,10 +29,12 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "bench",
         help="run the benchmarks (project against a named baseline, with ratios)",
-        description="Run benchmarks: " + ", ".join(BENCHMARKS) + " (default: all). Each line gives "
+        description="Run benchmarks: " + ", ".join(BENCHMARKS) + " (default: all; also, only when "
+        "named: " + ", ".join(ON_REQUEST) + "). Each line gives "
         "the project's number, the baseline's and their ratio (baseline / project).",
     )
-    p.add_argument("names", nargs="*", metavar="NAME", help=f"benchmarks to run: {', '.join(BENCHMARKS)}")
+    p.add_argument("names", nargs="*", metavar="NAME",
+                   help=f"benchmarks to run: {', '.join(BENCHMARKS + ON_REQUEST)}")
     p.add_argument("--quick", action="store_true", help="fewer repetitions and sizes (a smoke run)")
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON to FILE ('-' for stdout)")
     return p
@@ -68,8 +70,9 @@ def format_lines(lines: list[BenchLine]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     names = args.names or list(BENCHMARKS)
     for n in names:
-        if n not in BENCHMARKS and n != "all":
-            raise InputError("NAME", f"unknown benchmark {n!r}; choose from {', '.join(BENCHMARKS)}")
+        if n not in BENCHMARKS and n not in ON_REQUEST and n != "all":
+            raise InputError("NAME", f"unknown benchmark {n!r}; choose from "
+                             f"{', '.join(BENCHMARKS + ON_REQUEST)}")
     if "all" in names:
         names = list(BENCHMARKS)
     names = list(dict.fromkeys(names))
@@ -96,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
                 raise mod
             lines: list[BenchLine] = mod.run(quick=args.quick,
                                              progress=lambda s: print(f"  {s}", file=log, flush=True))
+        except InputError:  # e.g. the fuzz bench without hypothesis: bad input, exit 2
+            raise
         except Exception as e:  # noqa: BLE001 - one broken benchmark must not hide the others
             print(f"[{n}] failed: {type(e).__name__}: {e}", file=log, flush=True)
             out["benchmarks"][n] = {"available": True, "error": f"{type(e).__name__}: {e}"}
