@@ -298,7 +298,7 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         "defects": analysis["defects"] if analysis else None,
         "folding": analysis["folding"] if analysis else None,
         "analysis": {k: v for k, v in analysis.items() if k not in ("closest", "defects", "folding",
-                                                                     "grashof", "lengths")}
+                                                                     "grashof", "lengths", "assembly")}
         if analysis else None,
         "simulation": simulation,
         "synthesis": _synthesis_summary(result, n_starts, seed, settings),

@@ -202,6 +202,7 @@ def test_real_process_run_with_one_start_is_strict_and_complete(tmp_path):
     (run_dir,) = (tmp_path / "o").iterdir()
     assert fz.strict_loads((run_dir / "report.json").read_text()) == report
     assert report["assembly"]["assembled"] is True
+    assert "assembly" not in report["analysis"], "stored once, at the top level"
 
 
 def test_real_process_inspect_of_a_truncated_log(tmp_path):
