@@ -67,10 +67,11 @@ def test_any_value_is_written_strictly_and_finite_values_survive(obj):
 
 def test_no_module_writes_json_except_through_the_strict_writer():
     """``json.dump``/``json.dumps`` are called in ``pipeline/report.py`` only: everything else goes
-    through :func:`pipeline.report.dumps` / :func:`pipeline.report.write_json`."""
+    through :func:`pipeline.report.dumps` / :func:`pipeline.report.write_json`. (The fuzzing writes
+    *inputs*, NaN tokens on purpose, never an output.)"""
     offenders = []
     for path in sorted(PACKAGE.rglob("*.py")):
-        if path == PACKAGE / "report.py":
+        if path in (PACKAGE / "report.py", PACKAGE / "bench" / "fuzzing.py"):
             continue
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if (isinstance(node, ast.Attribute) and node.attr in ("dump", "dumps")
