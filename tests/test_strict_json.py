@@ -69,12 +69,20 @@ def test_no_module_writes_json_except_through_the_strict_writer():
     """``json.dump``/``json.dumps`` are called in ``pipeline/report.py`` only: everything else goes
     through :func:`pipeline.report.dumps` / :func:`pipeline.report.write_json`. (The fuzzing writes
     *inputs*, NaN tokens on purpose, never an output.)"""
+    def json_calls(tree: ast.AST) -> set[int]:
+        return {id(n) for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr in ("dump", "dumps")
+                and isinstance(n.value, ast.Name) and n.value.id == "json"}
+
     offenders = []
     for path in sorted(PACKAGE.rglob("*.py")):
         if path in (PACKAGE / "report.py", PACKAGE / "bench" / "fuzzing.py"):
             continue
-        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
-            if (isinstance(node, ast.Attribute) and node.attr in ("dump", "dumps")
-                    and isinstance(node.value, ast.Name) and node.value.id == "json"):
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        in_messages = set()  # json.dumps inside an InputError(...): the text of an error message
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "InputError":
+                in_messages |= json_calls(node)
+        for node in ast.walk(tree):
+            if id(node) in json_calls(tree) - in_messages:
                 offenders.append(f"{path.relative_to(PACKAGE)}:{node.lineno}")
     assert not offenders, offenders
