@@ -566,7 +566,8 @@ COMMANDS: dict[str, Command] = {
                    {"--out": out_paths, "--starts": int_texts, "--seed": int_texts, "--no-penalties": None,
                     "--json": None, "--quiet": None, **_executor}),
     "check": Command([st.one_of(in_files, st.just("hsieh2017-9"))],
-                     {"--fourbar": in_files, "--json": None, "--simulate": None, "--mjcf": out_paths}),
+                     {"--fourbar": in_files, "--json": None, "--simulate": None, "--mjcf": out_paths,
+                      "--dynamics": None}),  # --dynamics: issue 15 (until merged, argparse refuses it)
     "inspect": Command([in_files], {"--json": None, "--plot": out_paths, "--recover": out_paths}),
     "batch": Command([in_files, in_files], {"--out": out_paths, "--starts": int_texts, "--seed": int_texts,
                                             "--json": None, "--quiet": None, "--no-penalties": None,
