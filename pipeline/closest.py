@@ -61,12 +61,14 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike
 
-from .fourbar import FourBar, loops
+from .fourbar import FourBar, Loop, configuration, loops
 from .metric import Metric
-from .se2 import Array
+from .se2 import Array, to_affine
 
 #: Samples per circuit in the coarse search.
 DEFAULT_SAMPLES = 384
+#: Samples per circuit of the dense fallback for targets the kernel leaves without a finite pose.
+FALLBACK_SAMPLES = 20_000
 #: Lowest discrete local minima refined per target.
 DEFAULT_CANDIDATES = 3
 #: Newton iterations at most (quadratic convergence from a sample; it stops early when converged).
@@ -171,7 +173,34 @@ def closest_poses(
             q, warm_pose, warm_angle, coarse, _unit_circle(samples), candidates, iterations,
             pose, rows, circuit)
     phi, sigma, dist = rows[0], rows[1], rows[2]  # (indexing is faster than unpacking)
+    bad = ~np.isfinite(dist)
+    if np.any(bad):  # a degenerate motion (e.g. the crank pin through B0): the densest samples decide
+        _fallback(fourbar, lp, q, metric, np.nonzero(bad)[0], pose, phi, sigma, circuit, dist)
     return ClosestPoses(pose=pose, crank_angle=phi, sigma=sigma, circuit=circuit, distance=dist)
+
+
+def _fallback(fourbar: FourBar, lp: list[Loop], q: Array, metric: Metric, idx: Array, pose: Array, phi: Array,
+              sigma: Array, circuit: Array, dist: Array) -> None:
+    """The nearest of ``FALLBACK_SAMPLES`` assembled samples per circuit, for the targets ``idx`` that
+    the kernel left without a finite closest pose (every candidate NaN: a folded four-bar whose crank
+    pin passes through B0, where the dyad divides by zero). Fills the output rows in place."""
+    u = np.arange(FALLBACK_SAMPLES) / FALLBACK_SAMPLES
+    Yq = metric.coords(to_affine(q[idx])).reshape(len(idx), 6)
+    for k, lo in enumerate(lp):
+        ph, sg = lo.crank(u)
+        cfg = configuration(fourbar, ph, sg)
+        ok = cfg.valid & np.all(np.isfinite(cfg.pose), axis=1)
+        if not np.any(ok):
+            continue
+        Y = metric.coords(to_affine(cfg.pose[ok])).reshape(-1, 6)
+        D2 = np.sum((Yq[:, None, :] - Y[None]) ** 2, axis=-1)
+        j = np.argmin(D2, axis=1)
+        d = np.sqrt(D2[np.arange(len(idx)), j])
+        for target, dj, jj in zip(idx, d, j, strict=True):
+            if not dj < dist[target]:
+                continue
+            pose[target] = cfg.pose[ok][jj]
+            phi[target], sigma[target], circuit[target], dist[target] = ph[ok][jj], sg[ok][jj], k, dj
 
 
 # --- the kernel -----------------------------------------------------------------------------------

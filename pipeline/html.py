@@ -30,7 +30,6 @@ closest poses' crank angles on the first target's circuit. Both keys may be abse
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -45,7 +44,7 @@ from .animation import frame_indices
 from .closest import closest_poses
 from .fourbar import DEAD_POINT_TOL, FourBar, circuit_of, configuration, loops, pins_of_pose, sigma_of
 from .plots import CURVE_SAMPLES, RESIDUAL_FLOOR, outline
-from .report import finite_or_null
+from .report import dumps
 from .se2 import Array, apply, wrap
 from .task import Task
 from .trajectory import Trajectory
@@ -581,7 +580,7 @@ def _motion_caption(view: Mapping[str, Any]) -> str:
 def embedded_json(obj: Any) -> str:
     """Strict JSON text that is safe inside a ``<script>`` element: ``<``, ``>`` and ``&`` are
     written as ``\\u`` escapes, so no text of the data can close the element or open a comment."""
-    text = json.dumps(finite_or_null(obj), allow_nan=False, ensure_ascii=False, separators=(",", ":"))
+    text = dumps(obj, compact=True)
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 

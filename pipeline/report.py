@@ -29,8 +29,8 @@ STATUSES = (STATUS_OK, STATUS_DEFECT, STATUS_INCONCLUSIVE, STATUS_FAILED)
 
 #: Top-level keys of a report, in the order they are written.
 REPORT_KEYS = ("schema", "version", "status", "exit_code", "reasons", "task", "fourbar", "lengths",
-               "grashof", "errors", "closest", "defects", "drivable", "driver", "folding", "analysis",
-               "simulation", "synthesis", "published", "timings", "files")
+               "grashof", "errors", "assembly", "closest", "defects", "drivable", "driver", "folding",
+               "analysis", "simulation", "synthesis", "published", "timings", "files")
 
 #: Top-level keys written only when the run has them (after ``simulation``): ``dynamics`` for a task
 #: with a ``dynamics`` block.
@@ -90,9 +90,23 @@ def finite_or_null(obj: Any) -> Any:
     return obj
 
 
-def dumps(obj: Any) -> str:
-    """Strict JSON text (no NaN or Infinity tokens; raises ``ValueError`` if one slipped through)."""
-    return json.dumps(obj, indent=1, allow_nan=False, ensure_ascii=False)
+#: Separators of compact JSON (MCAP messages and metadata values).
+COMPACT_SEPARATORS = (",", ":")
+
+
+def dumps(obj: Any, *, compact: bool = False) -> str:
+    """The one strict JSON writer of the package: every ``--json`` output and every JSON file or
+    JSON-encoded record goes through it.
+
+    ``obj`` is made plain JSON (:func:`to_jsonable`), every non-finite float becomes ``null``
+    (:func:`finite_or_null`: a caller for whom a non-finite number matters records the reason next to
+    it, as :func:`assemble` does), and ``allow_nan=False`` is the final guard. Indented by one space,
+    or ``compact`` (no spaces). Non-ASCII text is kept as UTF-8.
+    """
+    plain = finite_or_null(to_jsonable(obj))
+    if compact:
+        return json.dumps(plain, separators=COMPACT_SEPARATORS, allow_nan=False, ensure_ascii=False)
+    return json.dumps(plain, indent=1, allow_nan=False, ensure_ascii=False)
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
@@ -106,18 +120,20 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
 
 def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
                    simulation: Mapping[str, Any] | None, trouble: list[str],
-                   drivable: Mapping[str, Any] | None = None) -> tuple[str, list[str]]:
+                   drivable: Mapping[str, Any] | None = None, assembly: str = "") -> tuple[str, list[str]]:
     """The run's status and the reasons behind it.
 
     ``verified`` needs: a four-bar that assembles, finite numbers everywhere, no circuit, branch or
     order defect, the closest poses on one drivable arc (when ``drivable`` is given: the report's
-    ``drivable`` object), and a simulation verdict of ``verified``. Otherwise the first failing condition
-    decides: ``failed`` (numerical trouble), ``defect`` (a defect found by the analysis or confirmed by
+    ``drivable`` object), and a simulation verdict of ``verified``. Otherwise the first failing
+    condition decides: ``failed`` (the four-bar does not assemble, ``assembly`` saying where and why, or
+    numerical trouble), ``defect`` (a defect found by the analysis or confirmed by
     the simulation), or ``inconclusive`` (the simulation could not decide).
     """
     reasons: list[str] = []
     if not assembled:
-        reasons.append("the synthesized four-bar does not assemble")
+        reasons.append(f"the synthesized four-bar {assembly}" if assembly
+                       else "the synthesized four-bar does not assemble")
     reasons += [f"non-finite value at {p}" for p in trouble]
     if reasons:
         return STATUS_FAILED, reasons
@@ -139,6 +155,15 @@ def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
     return STATUS_OK, []
 
 
+def _assembly_text(asm: Mapping[str, Any]) -> str:
+    """``"does not assemble at targets 0–8: <reason>"`` from a report's ``assembly`` (or "")."""
+    if not asm or asm.get("assembled") is not False:
+        return ""
+    from .circuits import assembly_text
+
+    return assembly_text(asm.get("targets") or [], asm.get("reason") or "")
+
+
 def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     """The report from its parts (any subset of :data:`REPORT_KEYS`; ``status``, ``exit_code`` and
     ``reasons`` are derived here).
@@ -151,9 +176,11 @@ def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     body["schema"] = REPORT_SCHEMA
     # a run that could not simulate or analyse has null there: that is a reason, not trouble
     trouble = non_finite({k: body[k] for k in ("fourbar", "errors", "closest", "simulation")})
-    status, reasons = overall_status(assembled=bool(parts.get("assembled", True)),
-                                     defects=body.get("defects"), simulation=body.get("simulation"),
-                                     trouble=trouble, drivable=body.get("drivable"))
+    asm = body.get("assembly") or {}
+    assembled = bool(parts.get("assembled", True)) and asm.get("assembled", True) is not False
+    status, reasons = overall_status(assembled=assembled, defects=body.get("defects"),
+                                     simulation=body.get("simulation"), trouble=trouble,
+                                     drivable=body.get("drivable"), assembly=_assembly_text(asm))
     body = finite_or_null(body)
     body["status"] = status
     body["exit_code"] = 0 if status == STATUS_OK else 1

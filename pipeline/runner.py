@@ -34,6 +34,7 @@ from .drivable import arc_closest, pivot_fits
 from .errors import InputError
 from .executors import Executor
 from .fourbar import FourBar, grashof
+from .paths import output_folder
 from .penalties import PenaltySettings, default_settings
 from .report import assemble, finite_or_null, write_json
 from .synthesis import StartLine
@@ -110,25 +111,7 @@ def check_options(out: str | os.PathLike[str], starts: int | None, seed: int) ->
         raise InputError("starts", f"must be a whole number from 1 to {MAX_STARTS}, not {starts!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError("seed", f"must be a whole number ≥ 0, not {seed!r}")
-    out = os.fspath(out)
-    if not out:
-        raise InputError("out", "must name a folder")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError("out", f"{out} exists and is not a folder")
-    parent = os.path.dirname(os.path.abspath(out))
-    probe = out if os.path.isdir(out) else _existing_ancestor(parent)
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise InputError("out", f"cannot write in {probe}")
-    return out
-
-
-def _existing_ancestor(path: str) -> str:
-    while not os.path.isdir(path):
-        up = os.path.dirname(path)
-        if up == path:
-            break
-        path = up
-    return path
+    return output_folder(out, "out")
 
 
 def safe_name(name: str) -> str:
@@ -285,6 +268,9 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     else:  # numerical trouble: reported as the status "failed", never raised
         closest = result.closest
     assembled = bool(closest.assembled and fb.is_finite())
+    assembly = (circuits.assembly(fb, closest) if fb.is_finite() else
+                circuits.Assembly(False, False, tuple(range(len(task.poses))),
+                                  "the synthesized four-bar has non-finite parameters"))
     analysis = circuits.analyse(fb, task, closest, mu_min=mu_min).to_json() if assembled else None
     errors = synthesis.pose_errors(task.poses, closest).to_json()
     timings["analysis"] = time.perf_counter() - t
@@ -303,11 +289,12 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
             t = time.perf_counter()
             dyn = _dynamics(fb, task, closest, tmp, log, mu_min)
             timings["dynamics"] = time.perf_counter() - t
-        t = time.perf_counter()
-        _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
-                settings, None if isinstance(dyn, dict) else dyn)
-        timings["recording"] = time.perf_counter() - t
-        log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
+        if verification.trajectory is not None:  # None: MuJoCo could not model it (the verdict says)
+            t = time.perf_counter()
+            _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
+                    settings, None if isinstance(dyn, dict) else dyn)
+            timings["recording"] = time.perf_counter() - t
+            log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
     # 5. figures and animation
     t = time.perf_counter()
@@ -325,6 +312,7 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         "lengths": fb.lengths,
         "grashof": str(grashof(fb)),
         "errors": errors,
+        "assembly": assembly.to_json(),
         "closest": analysis["closest"] if analysis else None,
         "defects": analysis["defects"] if analysis else None,
         "drivable": analysis["drivable"] if analysis else {"drivable": False,
@@ -332,7 +320,8 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         "driver": _driver(fb, task, analysis, mu_min),
         "folding": analysis["folding"] if analysis else None,
         "analysis": {k: v for k, v in analysis.items() if k not in ("closest", "defects", "folding",
-                                                                     "grashof", "lengths", "drivable")}
+                                                                     "grashof", "lengths", "drivable",
+                                                                     "assembly")}
         if analysis else None,
         "simulation": simulation,
         "dynamics": None if task.dynamics is None else _dynamics_json(dyn),
@@ -504,8 +493,11 @@ def _published(task: Task) -> dict[str, Any] | None:
     if fb is None:
         return None
     cp = closest_poses(fb, task.poses, task.metric)
+    from .circuits import assembly
+
     out: dict[str, Any] = {"fourbar": fb.to_json(), "grashof": str(grashof(fb)),
-                           "errors": pose_errors(task.poses, cp).to_json() if cp.assembled else None}
+                           "errors": pose_errors(task.poses, cp).to_json() if cp.assembled else None,
+                           "assembly": assembly(fb, cp).to_json()}
     if cp.assembled:
         from . import circuits
 

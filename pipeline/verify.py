@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from .circuits import cyclically_ordered, defects, loop_parameter
+from .circuits import assembly, cyclically_ordered, defects, loop_parameter
 from .closest import ClosestPoses, closest_poses
 from .fourbar import (
     FourBar,
@@ -55,7 +55,7 @@ from .fourbar import (
     sigma_of,
 )
 from .metric import Metric
-from .mjcf import build_mjcf, write_mjcf
+from .mjcf import ModelError, build_mjcf, write_mjcf
 from .se2 import Array
 from .simulate import DEAD_POINT_STOP, DEFAULT_STEPS, crank_stops, simulate
 from .trajectory import Trajectory
@@ -241,6 +241,17 @@ def verify(
     if closest is None:
         closest = closest_poses(fourbar, poses, metric)
     analytic = defects(fourbar, closest, ordered)
+    asm = assembly(fourbar, closest)
+    n = len(poses)
+    size_m = math.sqrt(metric.mass) * fourbar.size  # a length in metric units
+    if not asm.assembled or not fourbar.is_finite():
+        # nothing to simulate; the analytic labels cannot be judged either (never from NaN)
+        analytic_json: dict[str, Any] = {
+            "grashof": str(grashof(fourbar)), "circuit": [None] * n, "branches": [[]] * n,
+            "defects": {"circuit": None, "branch": None, "order": None},
+            "verdict": "not assembled", "assembly": asm.to_json()}
+        return Verification("inconclusive", f"the four-bar {asm.describe()}; nothing to simulate",
+                            [], 0.0, 0, False, {"assembles": False}, 0.0, {}, analytic_json, [])
     analytic_json = {
         "grashof": str(grashof(fourbar)),
         "circuit": [int(c) for c in analytic.circuit],
@@ -249,11 +260,6 @@ def verify(
                     "order": analytic.order_defect},
         "verdict": "defect" if analytic.any else "verified",
     }
-    n = len(poses)
-    size_m = math.sqrt(metric.mass) * fourbar.size  # a length in metric units
-    if not loops(fourbar) or not closest.assembled or not fourbar.is_finite():
-        return Verification("inconclusive", "the four-bar does not assemble; nothing to simulate",
-                            [], 0.0, 0, False, {"assembles": False}, 0.0, {}, analytic_json, [])
 
     phi0, sig0, circ0 = _start(fourbar, closest, [len(b) == 2 for b in analytic.branches], stop)
     if progress is not None:
@@ -261,8 +267,14 @@ def verify(
     xml = build_mjcf(fourbar, phi0, sig0, feature_points=metric.points)
     if mjcf_path is not None:
         write_mjcf(mjcf_path, xml)
-    traj = simulate(fourbar, phi0, sig0, steps=steps, xml=xml, stop=stop, dwell=END_DWELL,
-                    progress=progress)
+    try:
+        traj = simulate(fourbar, phi0, sig0, steps=steps, xml=xml, stop=stop, dwell=END_DWELL,
+                        progress=progress)
+    except ModelError as e:  # a degenerate four-bar MuJoCo cannot model: nothing was simulated
+        why = " ".join(str(e).split())[:300]
+        return Verification("inconclusive", f"MuJoCo cannot build a model of this four-bar ({why})",
+                            [], 0.0, 0, False, {"model": False, "problems": [why]}, 0.0, {}, analytic_json,
+                            [])
     full = crank_turns_fully(fourbar)
 
     sig, circ, branch = simulated_labels(fourbar, traj)

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import math
 import os
 import platform
@@ -20,19 +19,22 @@ import time
 from datetime import UTC, datetime
 from typing import Any
 
-from ..bench import BENCHMARKS, BenchLine
+from ..bench import BENCHMARKS, ON_REQUEST, BenchLine
 from ..errors import InputError
-from ..report import finite_or_null
+from ..paths import output_file
+from ..report import dumps, write_json
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "bench",
         help="run the benchmarks (project against a named baseline, with ratios)",
-        description="Run benchmarks: " + ", ".join(BENCHMARKS) + " (default: all). Each line gives "
+        description="Run benchmarks: " + ", ".join(BENCHMARKS) + " (default: all; also, only when "
+        "named: " + ", ".join(ON_REQUEST) + "). Each line gives "
         "the project's number, the baseline's and their ratio (baseline / project).",
     )
-    p.add_argument("names", nargs="*", metavar="NAME", help=f"benchmarks to run: {', '.join(BENCHMARKS)}")
+    p.add_argument("names", nargs="*", metavar="NAME",
+                   help=f"benchmarks to run: {', '.join(BENCHMARKS + ON_REQUEST)}")
     p.add_argument("--quick", action="store_true", help="fewer repetitions and sizes (a smoke run)")
     p.add_argument("--json", metavar="FILE", help="also write the numbers as JSON to FILE ('-' for stdout)")
     return p
@@ -68,15 +70,14 @@ def format_lines(lines: list[BenchLine]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     names = args.names or list(BENCHMARKS)
     for n in names:
-        if n not in BENCHMARKS and n != "all":
-            raise InputError("NAME", f"unknown benchmark {n!r}; choose from {', '.join(BENCHMARKS)}")
+        if n not in BENCHMARKS and n not in ON_REQUEST and n != "all":
+            raise InputError("NAME", f"unknown benchmark {n!r}; choose from "
+                             f"{', '.join(BENCHMARKS + ON_REQUEST)}")
     if "all" in names:
         names = list(BENCHMARKS)
     names = list(dict.fromkeys(names))
     if args.json and args.json != "-":
-        folder = os.path.dirname(os.path.abspath(args.json))
-        if not os.path.isdir(folder) or os.path.isdir(args.json):
-            raise InputError("--json", f"cannot write {args.json}: give a file in an existing folder")
+        output_file(args.json, "--json")
     out: dict[str, Any] = {"machine": machine(), "quick": bool(args.quick), "benchmarks": {}}
     to_stdout = args.json == "-"
     log = sys.stderr if to_stdout else sys.stdout
@@ -98,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
                 raise mod
             lines: list[BenchLine] = mod.run(quick=args.quick,
                                              progress=lambda s: print(f"  {s}", file=log, flush=True))
+        except InputError:  # e.g. the fuzz bench without hypothesis: bad input, exit 2
+            raise
         except Exception as e:  # noqa: BLE001 - one broken benchmark must not hide the others
             print(f"[{n}] failed: {type(e).__name__}: {e}", file=log, flush=True)
             out["benchmarks"][n] = {"available": True, "error": f"{type(e).__name__}: {e}"}
@@ -109,10 +112,8 @@ def run(args: argparse.Namespace) -> int:
         out["benchmarks"][n] = {"available": True, "seconds": round(seconds, 3),
                                 "lines": [x.to_json() for x in lines]}
     if args.json:
-        text = json.dumps(finite_or_null(out), indent=1, allow_nan=False, ensure_ascii=False)
         if to_stdout:
-            print(text)
+            print(dumps(out))
         else:
-            with open(args.json, "w", encoding="utf-8") as fh:
-                fh.write(text + "\n")
+            write_json(args.json, out)
     return status

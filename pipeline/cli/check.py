@@ -16,17 +16,18 @@ otherwise, 2 for bad input.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from typing import Any
 
 import numpy as np
 
-from ..circuits import analyse, defects
+from ..circuits import analyse, assembly_text, defects
 from ..closest import closest_poses
 from ..drivable import arc_closest, driven, pivot_fits
 from ..errors import InputError
+from ..paths import output_file
 from ..penalties import default_settings
+from ..report import dumps
 from ..task import builtin_task_path, load_fourbar, load_task
 
 
@@ -89,6 +90,8 @@ def _dynamics(fourbar: Any, task: Any, closest: Any, mu_min: float) -> dict[str,
 def run(args: argparse.Namespace) -> int:
     if args.mjcf and not args.simulate:
         raise InputError("--mjcf", "only makes sense with --simulate")
+    if args.mjcf:
+        output_file(args.mjcf, "--mjcf")
     task = load_task(_task_path(args.task))
     given = load_fourbar(args.fourbar)
     settings = default_settings(task.penalties)
@@ -126,11 +129,11 @@ def run(args: argparse.Namespace) -> int:
         out["dynamics"] = _dynamics(fb, task, on_arc.closest if on_arc is not None else a.closest, mu_min)
     # drivable: the crank meets the targets on one drivable arc (the poses a run reports)
     drivable = on_arc is not None
-    ok = (not a.defects.any and drivable
+    ok = (a.assembled and not a.defects.any and drivable
           and (not args.simulate or bool(out["simulation"].get("verified"))))
     ok = ok and (not args.dynamics or out["dynamics"].get("status") == "ok")
     if args.json:
-        print(json.dumps(out, indent=1, allow_nan=False))
+        print(dumps(out))
     else:
         print(summary(out, task.name))
     return 0 if ok else 1
@@ -152,6 +155,12 @@ def _f(x: Any, fmt: str = ".4g") -> str:
     return "—" if x is None else format(x, fmt)
 
 
+def _assembly_line(asm: dict[str, Any] | None) -> str:
+    """``"assembles at every target"`` or ``"does not assemble at targets 0–8: <reason>"``."""
+    asm = asm or {}
+    return assembly_text(asm.get("targets") or [], asm.get("reason") or "")
+
+
 def summary(out: dict[str, Any], name: str) -> str:
     """A readable table of an analysis (``Analysis.to_json()`` plus an optional ``simulation``)."""
     L = out["lengths"]
@@ -162,12 +171,16 @@ def summary(out: dict[str, Any], name: str) -> str:
         f"four-bar: {out['grashof']}, {out['circuits']} circuit(s), crank "
         f"{'turns fully' if out['crank_turns_fully'] else 'rocks'}; lengths ground {L['ground']:.4g}, "
         f"crank {L['crank']:.4g}, coupler {L['coupler']:.4g}, follower {L['follower']:.4g}",
-        f"folding margins C1 {fo['C1']:.3g}, C2 {fo['C2']:.3g}, C3 {fo['C3']:.3g}",
+        f"assembly: {_assembly_line(out.get('assembly'))}",
+        f"folding margins C1 {_f(fo['C1'], '.3g')}, C2 {_f(fo['C2'], '.3g')}, C3 {_f(fo['C3'], '.3g')}",
         "",
         f"{'#':>3} {'distance':>10} {'pos err':>10} {'ang err°':>9} {'crank°':>8} {'σ':>3} {'circ':>4} "
         f"{'branch':>6} {'μ°':>7}",
     ]
     for j, r in enumerate(out["closest"]):
+        if r["circuit"] is None:
+            lines.append(f"{j:>3} {'—':>10} (no closest pose: the four-bar does not assemble here)")
+            continue
         br = "dead" if r["branch"] is None else str(r["branch"])
         sig = "0" if r["sigma"] == 0 else ("+" if (r["sigma"] or 0) > 0 else "−")
         lines.append(f"{j:>3} {_f(r['distance'], '10.4g')} {_f(r['position_error'], '10.4g')} "
@@ -179,8 +192,9 @@ def summary(out: dict[str, Any], name: str) -> str:
         f"RMS: metric distance {_f(rms['distance'])}, position {_f(rms['position'])}; max angle error "
         f"{_f(out['max_angle_error_deg'], '.3f')}°; transmission angle "
         f"{_f(out['transmission']['min_deg'], '.1f')}°–{_f(out['transmission']['max_deg'], '.1f')}°",
-        "defects: " + ", ".join(f"{k} {'YES' if d[k] else 'no'}" for k in ("circuit", "branch", "order"))
-        + ("" if d["ordered"] else " (unordered task)"),
+        ("defects: " + ", ".join(f"{k} {'YES' if d[k] else 'no'}" for k in ("circuit", "branch", "order"))
+         + ("" if d["ordered"] else " (unordered task)")) if d["circuit"] is not None
+        else "defects: not judged (the four-bar does not assemble at every target)",
         "targets by circuit: " + "; ".join(f"{k}: {v}" for k, v in d["targets_by_circuit"].items()),
     ]
     drv = out.get("drivable") or {}

@@ -13,7 +13,6 @@ Exit status 0 when at least one four-bar exists, 1 when none, 2 for bad input.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -126,7 +125,7 @@ def summary(task: Task, ex: ExactSynthesis) -> str:
                      + (f"DEFECTIVE ({', '.join(bad)} defect)" if bad else "no defect")
                      + f"; {drive} [ground[0]: {dr.reasons[0]}; ground[1]: {dr.reasons[1]}]; residual "
                      f"(metric RMS, all targets) {s.residual:.3g}{other}")
-        lines.append(f"     {json.dumps(s.fourbar.to_json(), allow_nan=False)}")
+        lines.append(f"     {dumps(s.fourbar.to_json(), compact=True)}")
     if not ex.solutions:
         lines.append("  none: fewer than two real revolute dyads")
     return "\n".join(lines)

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
 
 from ..errors import InputError
+from ..paths import output_file
+from ..report import dumps
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -31,9 +32,14 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from ..inspection import format_report, inspect_mcap, plot_motion, recover
 
+    for option, path in (("--recover", args.recover), ("--plot", args.plot)):
+        if path is not None:  # checked before anything is written
+            output_file(path, option)
     rep, contents = inspect_mcap(args.file)
     out: dict[str, Any] = rep.to_json()
     notes = []
+    if args.plot and rep.motion is None and rep.intact:  # before --recover writes anything
+        raise InputError("--plot", "the file holds no /fourbar/state messages to plot")
     if args.recover:
         try:
             n = recover(contents, args.recover)
@@ -42,8 +48,6 @@ def run(args: argparse.Namespace) -> int:
         out["recovered"] = {"path": args.recover, "messages": n}
         notes.append(f"recovered {n} messages to {args.recover}")
     if args.plot:
-        if rep.motion is None and rep.intact:
-            raise InputError("--plot", "the file holds no /fourbar/state messages to plot")
         if rep.motion is None:
             notes.append("no plot: no /fourbar/state message could be read")
         else:
@@ -54,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
             out["plot"] = args.plot
             notes.append(f"plot written to {args.plot}")
     if args.json:
-        print(json.dumps(out, indent=1, allow_nan=False, default=str))
+        print(dumps(out))
     else:
         print(format_report(rep))
         for n_ in notes:
