@@ -31,7 +31,7 @@ from pipeline.task import builtin_task_path, load_task, task_from_json
 
 CORPUS = os.path.join(os.path.dirname(__file__), "data", "drivable_corpus.json")
 #: Share of the stored corpus that the default synthesis must solve exactly and drivably.
-CORPUS_RATE = 0.8
+CORPUS_RATE = 0.95
 #: Exact: position RMS within this fraction of the size.
 EXACT = 1e-6
 

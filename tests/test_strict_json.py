@@ -82,7 +82,8 @@ def test_no_module_writes_json_except_through_the_strict_writer():
         for node in ast.walk(tree):
             if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "InputError":
                 in_messages |= json_calls(node)
+        writes = json_calls(tree) - in_messages
         for node in ast.walk(tree):
-            if id(node) in json_calls(tree) - in_messages:
+            if id(node) in writes:
                 offenders.append(f"{path.relative_to(PACKAGE)}:{node.lineno}")
     assert not offenders, offenders
