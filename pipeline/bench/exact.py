@@ -9,7 +9,8 @@ is ``n`` poses (``N_POSES``, 5 to 20) spread evenly in crank angle over a stretc
 ``NEAR_SPAN_DEG`` (poses a few degrees of crank motion apart in all). Ordered tasks, default metric.
 
 **Recovered**: :func:`pipeline.synthesize` with its defaults (8 starts, seed 0, the task's penalty
-settings, i.e. the library default: folding only) ends with every closest pose within
+settings, i.e. the library default: drivable arcs with the transmission angle within [30°, 150°],
+:data:`pipeline.penalties.DEFAULT_PENALTIES`) ends with every closest pose within
 ``RECOVER_TOL`` of the size of the generating four-bar in position and ``RECOVER_TOL`` rad in angle.
 Also measured with :meth:`pipeline.penalties.PenaltySettings.off`.
 
@@ -218,7 +219,7 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     lines = [
         BenchLine(f"exact tasks recovered to {RECOVER_TOL:g} of the size, synthesize defaults", "%",
                   share(rows), note=f"{n} tasks ({len(near_rows)} near-degenerate: {share(near_rows):.0f}% "
-                  f"of those); {by_kind}; library default penalties (folding) — target ≥ 99%"),
+                  f"of those); {by_kind}; library default (drivable arcs, μ in [30°, 150°]) — target ≥ 99%"),
         BenchLine("exact tasks recovered, PenaltySettings.off()", "%", share(rows, True),
                   note=f"near-degenerate {share(near_rows, True):.0f}%; {by_kind_off}"),
         BenchLine("synthesize time per exact task (defaults, 8 starts, serial)", "s",
