@@ -60,9 +60,11 @@ from numpy.typing import ArrayLike
 
 from .circuits import Analysis, analyse
 from .closest import closest_poses
+from .drivable import PIVOTS, drivability_by_pivot, swapped
 from .errors import InputError
 from .fourbar import FourBar, Grashof, grashof
 from .metric import Metric
+from .penalties import default_settings
 from .se2 import Array, apply, wrap
 from .task import Task
 
@@ -92,9 +94,6 @@ DISTINCT_TOL = 1e-7
 #: The (s, t) plane is turned by this fixed angle before eliminating t, so that two intersection
 #: points rarely share an s (a double root of the eliminant) for a special reason such as symmetry.
 _GENERIC_TURN = 0.5170937
-#: Drivability, until issue 11's drivable arc (SPEC §6) replaces it: transmission angle within
-#: ``[MIN_TRANSMISSION_DEG, 180° − MIN_TRANSMISSION_DEG]`` at the closest poses.
-MIN_TRANSMISSION_DEG = 30.0
 
 
 @dataclass(frozen=True)
@@ -534,36 +533,29 @@ class Drivability:
         return next((k for k in (0, 1) if self.by_pivot[k]), None)
 
 
-def swapped(fb: FourBar) -> FourBar:
-    """The same motion driven at the other ground pivot: ground and coupler pivots reversed, crank
-    and follower swapped."""
-    return FourBar(ground=fb.ground[::-1], coupler=fb.coupler[::-1], crank=fb.follower, follower=fb.crank)
-
-
-def _drivable_one(a: Analysis, min_deg: float) -> tuple[bool, str]:
-    d = a.defects
-    bad = [k for k, v in (("circuit", d.circuit_defect), ("branch", d.branch_defect),
-                          ("order", d.order_defect)) if v]
-    if bad:
-        return False, f"{', '.join(bad)} defect"
-    mu = np.degrees(a.transmission)
-    if not np.all(np.isfinite(mu)) or mu.min() < min_deg or mu.max() > 180.0 - min_deg:
-        return False, (f"transmission angle {np.nanmin(mu):.1f}°–{np.nanmax(mu):.1f}° outside "
-                       f"[{min_deg:g}°, {180 - min_deg:g}°]")
-    return True, f"no defect, transmission angle {mu.min():.1f}°–{mu.max():.1f}°"
-
-
 def _drivable(fourbar: FourBar, task: Task, analysis: Analysis | None = None,
-              min_deg: float = MIN_TRANSMISSION_DEG) -> tuple[bool, int | None, Drivability]:
-    """Drivability of ``fourbar`` for ``task`` with either ground pivot driven (the placeholder for
-    issue 11's drivable arc, SPEC §6): with pivot k driven (k = 1: :func:`swapped`) it is drivable
-    when the closest poses have no circuit, branch or order defect and the transmission angle is
-    within ``[min_deg, 180° − min_deg]`` at every one. Returns ``(drivable, driver, details)``."""
+              min_deg: float | None = None) -> tuple[bool, int | None, Drivability]:
+    """Drivability of ``fourbar`` for ``task`` with either ground pivot driven (SPEC §6, the
+    whole-range rule of :func:`pipeline.drivable.judge`): with pivot k driven (k = 1:
+    :func:`pipeline.drivable.swapped`) it is drivable when the closest poses lie on one drivable arc,
+    the transmission angle within ``[min_deg, 180° − min_deg]`` everywhere between the first and the
+    last target (default: the task's bound, :func:`pipeline.penalties.default_settings`, 30° unless it
+    says otherwise), in order for an ordered task. Returns ``(drivable, driver, details)``."""
     a0 = analysis if analysis is not None else analyse(fourbar, task)
-    a1 = analyse(swapped(fourbar), task)
-    r = [_drivable_one(a, min_deg) for a in (a0, a1)]
+    mu = (math.radians(min_deg) if min_deg is not None
+          else default_settings(task.penalties).transmission_bound)
+    if not a0.closest.assembled:
+        why = "the four-bar does not assemble at every target"
+        return False, None, Drivability(by_pivot=(False, False), reasons=(why, why))
+    by = drivability_by_pivot(fourbar, a0.closest.pose, mu, bool(task.ordered))
+    r = [(by[p].drivable, by[p].reason or _range_text(by[p])) for p in PIVOTS]
     dr = Drivability(by_pivot=(r[0][0], r[1][0]), reasons=(r[0][1], r[1][1]))
     return dr.drivable, dr.driver, dr
+
+
+def _range_text(dv: Any) -> str:
+    lo, hi = (math.degrees(x) for x in dv.transmission)
+    return f"one drivable arc, transmission angle {lo:.1f}°–{hi:.1f}° over the working range"
 
 
 @dataclass(frozen=True, eq=False)
