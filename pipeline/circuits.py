@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
-from .drivable import PIVOTS, Drivability, drivability_by_pivot
+from .drivable import Drivability, crank_labels, judge
 from .fourbar import (
     FourBar,
     Grashof,
@@ -315,7 +315,7 @@ class Analysis:
     n_circuits: int
     crank_turns_fully: bool
     mu_min: float = 0.0  # the transmission bound of the drivability judgement (radians)
-    drivability: dict[str, Drivability] | None = None  # by driven pivot ("A0": as given, "B0")
+    drivability: Drivability | None = None  # of the closest poses, the crank at A0
     assembly: Assembly | None = None  # None: computed from ``closest`` (see :func:`assembly`)
 
     def __post_init__(self) -> None:
@@ -411,16 +411,11 @@ class Analysis:
     def drivable_json(self) -> dict[str, Any] | None:
         """The ``drivable`` object: the judgement with the crank at A0 (:func:`pipeline.drivable.judge`:
         ``drivable``, ``reason``, ``arc``, ``working_range_deg``, ``direction``,
-        ``transmission_over_range_deg``, ``min_transmission_deg``), ``driver`` (``"A0"``) and
-        ``other_pivot``: the same with the crank at B0 (``pivot``, ``drivable``, ``reason``,
-        ``working_range_deg``)."""
+        ``transmission_over_range_deg``, ``min_transmission_deg``) and ``driver`` (``"A0"``). ``fourbar
+        run`` and ``fourbar check`` add ``other_pivot`` (:func:`pipeline.drivable.fit_summary`)."""
         if self.drivability is None:
             return None
-        here, there = (self.drivability[p] for p in PIVOTS)
-        other = there.to_json()
-        return {**here.to_json(), "driver": "A0",
-                "other_pivot": {"pivot": "B0", **{k: other[k] for k in ("drivable", "reason",
-                                                                        "working_range_deg")}}}
+        return {**self.drivability.to_json(), "driver": "A0"}
 
 
 def _num(x: Any) -> float | None:
@@ -432,12 +427,12 @@ def analyse(fourbar: FourBar, task: Any, closest: ClosestPoses | None = None, mu
             ) -> Analysis:
     """The full analysis of ``fourbar`` against ``task`` (a :class:`pipeline.task.Task`): Grashof type,
     closest poses (computed globally unless given), defects, transmission angles, folding margins, and
-    whether the closest poses lie on one drivable arc with transmission bound ``mu_min`` (radians)
-    with either ground pivot driven (:func:`pipeline.drivable.drivability_by_pivot`)."""
+    whether the closest poses lie on one drivable arc with transmission bound ``mu_min`` (radians),
+    the crank at A0 (:func:`pipeline.drivable.judge`)."""
     if closest is None:
         closest = closest_poses(fourbar, task.poses, task.metric)
     d = defects(fourbar, closest, bool(task.ordered))
-    drv = (drivability_by_pivot(fourbar, closest.pose, mu_min, bool(task.ordered))
+    drv = (judge(fourbar, *crank_labels(fourbar, closest.pose), mu_min, bool(task.ordered))
            if closest.assembled else None)
     lp = loops(fourbar)
     return Analysis(

@@ -592,19 +592,19 @@ def best_pivot(by_pivot: dict[str, Drivability], driver: str = "either") -> str:
     return min(PIVOTS, key=lambda p: (not by_pivot[p].drivable, -_margin(by_pivot[p])))
 
 
-def pivot_fits(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, ordered: bool
-               ) -> dict[str, dict[str, Any]]:
-    """For each ground pivot of ``fb`` driven (``"A0"``, ``"B0"``): whether the targets can be met
-    on one drivable arc at all (``drivable``) and, if so, the metric RMS of the best such assignment
-    (``metric_rms``, :func:`arc_closest`) and its working range."""
-    out: dict[str, dict[str, Any]] = {}
-    for pivot in PIVOTS:
-        ac = arc_closest(fb, targets, metric, mu_min, ordered, driver=pivot)
-        if ac is None:
-            out[pivot] = {"pivot": pivot, "drivable": False, "metric_rms": None, "working_range_deg": None,
-                          "reason": _no_arc_reason(mu_min)}
-        else:
-            out[pivot] = {"pivot": pivot, "drivable": True,
-                          "metric_rms": float(np.sqrt(np.mean(ac.closest.distance ** 2))),
-                          "working_range_deg": ac.drivability.to_json()["working_range_deg"], "reason": ""}
-    return out
+def fit_summary(ac: ArcPoses | None, pivot: str, mu_min: float) -> dict[str, Any]:
+    """What driving ``pivot`` gives (``ac``: :func:`arc_closest` with that driver, None if it has no
+    drivable arc): ``pivot``, ``drivable``, ``metric_rms`` of the best assignment on one drivable arc,
+    its ``working_range_deg``, and the ``reason`` when there is none."""
+    if ac is None:
+        return {"pivot": pivot, "drivable": False, "metric_rms": None, "working_range_deg": None,
+                "reason": _no_arc_reason(mu_min)}
+    return {"pivot": pivot, "drivable": True, "metric_rms": float(np.sqrt(np.mean(ac.closest.distance ** 2))),
+            "working_range_deg": ac.drivability.to_json()["working_range_deg"], "reason": ""}
+
+
+def pivot_fits(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, ordered: bool,
+               pivots: tuple[str, ...] = PIVOTS) -> dict[str, dict[str, Any]]:
+    """:func:`fit_summary` of each of ``pivots`` of ``fb`` driven (``"A0"``, ``"B0"``)."""
+    return {p: fit_summary(arc_closest(fb, targets, metric, mu_min, ordered, driver=p), p, mu_min)
+            for p in pivots}

@@ -301,6 +301,11 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     _figures(tmp, task, fb, closest, result, verification, assembled, log)
     timings["figures"] = time.perf_counter() - t
 
+    # the other pivot (B0 of the reported four-bar): its best drivable arc, for the report
+    other = (pivot_fits(fb, task.poses, task.metric, mu_min, task.ordered, ("B0",))["B0"]
+             if analysis is not None else None)
+    drivable = ({**analysis["drivable"], "other_pivot": other} if analysis and analysis["drivable"]
+                else {"drivable": False, "reason": "the four-bar does not assemble"})
     published = _published(task)
     timings["total"] = time.perf_counter() - t0
     parts: dict[str, Any] = {
@@ -315,9 +320,8 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         "assembly": assembly.to_json(),
         "closest": analysis["closest"] if analysis else None,
         "defects": analysis["defects"] if analysis else None,
-        "drivable": analysis["drivable"] if analysis else {"drivable": False,
-                                                            "reason": "the four-bar does not assemble"},
-        "driver": _driver(fb, task, analysis, mu_min),
+        "drivable": drivable,
+        "driver": _driver(fb, task, other),
         "folding": analysis["folding"] if analysis else None,
         "analysis": {k: v for k, v in analysis.items() if k not in ("closest", "defects", "folding",
                                                                      "grashof", "lengths", "drivable",
@@ -345,18 +349,14 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     return report
 
 
-def _driver(fb: FourBar, task: Task, analysis: dict[str, Any] | None, mu_min: float) -> dict[str, Any]:
+def _driver(fb: FourBar, task: Task, other: dict[str, Any] | None) -> dict[str, Any]:
     """Which ground pivot carries the crank: always A0 (``fourbar.ground[0]``) of the reported
     four-bar (the synthesis swaps the dyads when the other pivot is the better one to drive), where it
-    is, whether the task pinned it, and whether driving the other pivot would be drivable too."""
-    fits = (pivot_fits(fb, task.poses, task.metric, mu_min, task.ordered)
-            if analysis is not None and fb.is_finite() else {})
-    other = fits.get("B0") or {}
-    if analysis is not None and analysis.get("drivable"):
-        analysis["drivable"]["other_pivot"] = other
+    is, whether the task pinned it, and whether driving the other pivot (``other``, its
+    :func:`pipeline.drivable.fit_summary`) would be drivable too."""
     return {"pivot": "A0", "position": fb.ground[0].tolist(), "other_position": fb.ground[1].tolist(),
             "pinned": task.driver != "either", "task_driver": task.driver,
-            "other_pivot_drivable": other.get("drivable")}
+            "other_pivot_drivable": (other or {}).get("drivable")}
 
 
 def _import_drawing() -> None:

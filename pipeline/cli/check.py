@@ -23,7 +23,7 @@ import numpy as np
 
 from ..circuits import analyse, assembly_text, defects
 from ..closest import closest_poses
-from ..drivable import arc_closest, driven, pivot_fits
+from ..drivable import PIVOTS, arc_closest, driven, fit_summary
 from ..errors import InputError
 from ..paths import output_file
 from ..penalties import default_settings
@@ -96,26 +96,28 @@ def run(args: argparse.Namespace) -> int:
     given = load_fourbar(args.fourbar)
     settings = default_settings(task.penalties)
     mu_min = settings.transmission_bound
-    # the driven pivot: the task's, or the better one (defect-free and drivable at the global closest
-    # poses first, then the better drivable arc)
-    fits = pivot_fits(given, task.poses, task.metric, mu_min, task.ordered)
-    closest = closest_poses(given, task.poses, task.metric)
+    # per pivot: the four-bar driven there, its global closest poses and its best drivable arc
+    drive = {p: driven(given, p) for p in PIVOTS}
+    glob = {p: closest_poses(drive[p], task.poses, task.metric) for p in PIVOTS}
+    arc = {p: arc_closest(drive[p], task.poses, task.metric, mu_min, task.ordered, driver="A0")
+           for p in PIVOTS}
+    fits = {p: fit_summary(arc[p], p, mu_min) for p in PIVOTS}
+    # the driven pivot: the task's, or the better one (defect-free at the global closest poses first,
+    # then drivable, then the better drivable arc)
     pivot = "A0"
     if task.driver != "either":
         pivot = task.driver
-    elif closest.assembled:
+    elif glob["A0"].assembled:
         def key(p: str) -> tuple[bool, bool, float]:
-            f = driven(given, p)
-            d = defects(f, closest_poses(f, task.poses, task.metric), task.ordered)
             rms = fits[p]["metric_rms"]
-            return (d.any, not fits[p]["drivable"], rms if rms is not None else float("inf"))
-        pivot = min(("A0", "B0"), key=key)
-    fb = driven(given, pivot)
-    a = analyse(fb, task, closest if pivot == "A0" else None, mu_min=mu_min)
+            return (defects(drive[p], glob[p], task.ordered).any, not fits[p]["drivable"],
+                    rms if rms is not None else float("inf"))
+        pivot = min(PIVOTS, key=key)
+    fb, on_arc = drive[pivot], arc[pivot]
+    a = analyse(fb, task, glob[pivot], mu_min=mu_min)
     out = a.to_json()
     drv = out.get("drivable") or {}
     other = "B0" if pivot == "A0" else "A0"
-    on_arc = arc_closest(fb, task.poses, task.metric, mu_min, task.ordered, driver="A0")
     if drv:
         drv["other_pivot"] = fits[other]
         drv["on_arc"] = _on_arc(task, on_arc) if on_arc is not None else None
