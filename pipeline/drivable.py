@@ -278,6 +278,12 @@ class ArcPoses:
     cost: float
     drivability: Drivability
 
+    def held(self) -> tuple[Array, list[str]]:
+        """The targets held at an end of the arc (indices) and the equation that bounds each end
+        (:attr:`Arc.lo_end` or :attr:`Arc.hi_end`, for :func:`end_constraint`)."""
+        idx = np.nonzero(self.at_end)[0]
+        return idx, [self.arc.lo_end if self.at_end[j] < 0 else self.arc.hi_end for j in idx]
+
 
 def _poses_at(fb: FourBar, phi: Array, sigma: float, metric: Metric) -> tuple[Array, Array]:
     cfg = configuration(fb, phi, sigma)

@@ -458,31 +458,27 @@ def evolve(
 
     arc_mode = settings.drivable
     mu_min = settings.transmission_bound
-    no_ends = np.zeros(len(q), dtype=np.int64)
-
     def locate(f: FourBar, warm: ClosestPoses | None, drv: str
-               ) -> tuple[FourBar, ClosestPoses, Array, ArcPoses | None] | None:
+               ) -> tuple[FourBar, ClosestPoses, ArcPoses | None] | None:
         """The closest poses of ``f`` (on one drivable arc in arc mode, where ``f`` comes back
-        driven at the chosen pivot), their end flags and the arc; None if there are none."""
+        driven at the chosen pivot, with the arc assignment); None if there are none."""
         if arc_mode:
             ac = arc_closest(f, q, metric, mu_min, ordered, driver=drv)
-            return None if ac is None else (ac.fourbar, ac.closest, ac.at_end, ac)
+            return None if ac is None else (ac.fourbar, ac.closest, ac)
         c = (closest_poses(f, q, metric) if warm is None
              else closest_poses(f, q, metric, warm_start=warm, global_search=global_search))
-        return (f, c, no_ends, None) if c.assembled else None
+        return (f, c, None) if c.assembled else None
 
-    def pose_rows(f: FourBar, c: ClosestPoses, ends: Array, ac: ArcPoses | None
-                  ) -> tuple[Array, Array, Array]:
+    def pose_rows(f: FourBar, c: ClosestPoses, ac: ArcPoses | None) -> tuple[Array, Array, Array]:
         """The pose rows ``A (R, 10)``, ``b (R,)`` and the target of each row ``(R,)``: eq. (3)'s
         five normal rows per target, six full rows for a target held at an end of its arc."""
         X = to_affine(c.pose)
         A5, b5, _ = _rows(f, X, Yq, L, Linv_T)
         n = len(q)
-        if ac is None or not np.any(ends):
+        if ac is None or not np.any(ac.at_end):
             return A5.reshape(-1, 10), b5.reshape(-1), np.repeat(np.arange(n), 5)
-        held = np.nonzero(ends)[0]
-        inner = np.nonzero(ends == 0)[0]
-        kinds = [ac.arc.lo_end if e < 0 else ac.arc.hi_end for e in ends[held]]
+        held, kinds = ac.held()
+        inner = np.nonzero(ac.at_end == 0)[0]
         A6, b6 = end_rows(f, X[held], kinds, Yq[held], L, Linv_T, mu_min)
         return (np.concatenate([A5[inner].reshape(-1, 10), A6.reshape(-1, 10)]),
                 np.concatenate([b5[inner].reshape(-1), b6.reshape(-1)]),
@@ -499,7 +495,7 @@ def evolve(
         cl = closest_poses(fb, q, metric)
         why = "the start has no drivable arc" if arc_mode and cl.assembled else "the start does not assemble"
         return finish(fb, cl, Status.DIVERGED, why)
-    fb, cl, ends, arc = got
+    fb, cl, arc = got
     derr = derivative_error(fb, cl, q, metric, scale) if check_derivatives else None
     res = _rms(cl.distance)
     pen = penalty_rows(fb, cl, settings, dscale, metric=metric)
@@ -513,7 +509,7 @@ def evolve(
         if res <= tolerance * dscale and not pen.names:
             status, msg = Status.CONVERGED, "the residual vanished"
             break
-        A, b, row_target = pose_rows(fb, cl, ends, arc)
+        A, b, row_target = pose_rows(fb, cl, arc)
         A_all = np.concatenate([A, pen.A])
         b_all = np.concatenate([b, pen.b])
         if not (np.all(np.isfinite(A_all)) and np.all(np.isfinite(b_all))):
@@ -543,7 +539,7 @@ def evolve(
         if _valid(trial, limit):
             got = locate(trial, cl, follow)
             if got is not None:
-                trial, cl_t, ends_t, arc_t = got
+                trial, cl_t, arc_t = got
                 broke = False
                 pen_t = penalty_rows(trial, cl_t, settings, dscale, metric=metric)
                 merit_t = _merit(cl_t, pen_t)
@@ -564,7 +560,7 @@ def evolve(
             elif ratio > GROW_RATIO:
                 mu = mu / DAMPING_FACTOR if mu > MIN_DAMPING else 0.0
             fb, cl, pen, merit, res = trial, cl_t, pen_t, merit_t, _rms(cl_t.distance)
-            ends, arc = ends_t, arc_t
+            arc = arc_t
             if h == 1.0 and mu == 0.0 and decrease < DECREASE_TOL:
                 status, msg = Status.CONVERGED, "stationary: a full step no longer lowers the residual"
                 break
@@ -666,9 +662,8 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
         X = to_affine(ac.closest.pose)
         A5, _, Q = _rows(fb, X, Yq, L, Linv_T)
         J = -np.einsum("nik,nkl->nil", Q, A5)  # (n, 6, 10): the normal part of −∂p/∂s
-        held = np.nonzero(ac.at_end)[0]
+        held, kinds = ac.held()
         if len(held):
-            kinds = [ac.arc.lo_end if e < 0 else ac.arc.hi_end for e in ac.at_end[held]]
             A6, _ = end_rows(fb, X[held], kinds, Yq[held], L, Linv_T, mu_min)
             J[held] = -A6
         return J.reshape(-1, 10)
