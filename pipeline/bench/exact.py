@@ -23,6 +23,7 @@ exact dyads many starts find.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,7 +32,7 @@ from functools import partial
 import numpy as np
 
 from ..burmester import burmester
-from ..circuits import transmission_angles
+from ..drivable import arcs
 from ..fourbar import FourBar, Grashof, configuration, grashof, loops
 from ..penalties import PenaltySettings
 from ..starts import fit_dyads
@@ -90,34 +91,16 @@ def random_fourbar(rng: np.random.Generator, kind: Grashof) -> FourBar:
 def drivable_arc(fb: FourBar, rng: np.random.Generator, span_deg: float
                  ) -> tuple[np.ndarray, np.ndarray] | None:
     """Crank angles and signs of a stretch of ``span_deg`` of crank motion on one drivable arc of
-    ``fb`` (module doc), dense (``(k,)`` each), or None if the four-bar has none that long."""
-    lp = loops(fb)[int(rng.integers(len(loops(fb))))]
-    u = (np.arange(ARC_SAMPLES) + 0.5) / ARC_SAMPLES
-    if lp.kind == "rock":
-        u = u * 0.5 if rng.uniform() < 0.5 else 0.5 + 0.5 * u  # one branch: σ fixed, no dead point
-    phi, sig = lp.crank(u)
-    mu = np.degrees(transmission_angles(fb, phi, sig))
-    ok = (mu >= ARC_MU_DEG) & (mu <= 180.0 - ARC_MU_DEG)
-    if lp.kind == "full":  # start the scan where it fails, so a run does not wrap around
-        bad = np.nonzero(~ok)[0]
-        shift = int(bad[0]) if len(bad) else 0
-        phi, sig, ok = np.roll(phi, -shift), np.roll(sig, -shift), np.roll(ok, -shift)
-    runs, start = [], None
-    for i, good in enumerate(np.append(ok, False)):
-        if good and start is None:
-            start = i
-        elif not good and start is not None:
-            runs.append((start, i))
-            start = None
-    dphi = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(phi)))))
-    for s, e in sorted(runs, key=lambda r: -(r[1] - r[0])):
-        cum = np.concatenate([[0.0], np.cumsum(dphi[s:e - 1])])
-        if cum[-1] < span_deg:
-            continue
-        i0 = int(rng.integers(0, int(np.searchsorted(cum, cum[-1] - span_deg)) + 1))
-        i1 = int(np.searchsorted(cum, cum[i0] + span_deg))
-        return phi[s + i0:s + i1 + 1], sig[s + i0:s + i1 + 1]
-    return None
+    ``fb`` (:func:`pipeline.drivable.arcs` with μ_min = ``ARC_MU_DEG``), dense (``(ARC_SAMPLES,)``
+    each), drawn at random among the arcs long enough; None if the four-bar has none that long."""
+    span = math.radians(span_deg)
+    long_enough = [a for a in arcs(fb, math.radians(ARC_MU_DEG)) if a.hi - a.lo >= span]
+    if not long_enough:
+        return None
+    a = long_enough[int(rng.integers(len(long_enough)))]
+    start = a.lo + rng.uniform(0.0, (a.hi - a.lo) - span)
+    phi = start + span * np.arange(ARC_SAMPLES) / (ARC_SAMPLES - 1)
+    return phi, np.full(ARC_SAMPLES, a.sigma)
 
 
 def exact_task(rng: np.random.Generator, kind: Grashof, near: bool) -> tuple[Task, FourBar]:
