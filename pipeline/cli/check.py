@@ -16,7 +16,6 @@ otherwise, 2 for bad input.
 from __future__ import annotations
 
 import argparse
-import os
 from typing import Any
 
 import numpy as np
@@ -28,7 +27,8 @@ from ..errors import InputError
 from ..paths import output_file
 from ..penalties import default_settings
 from ..report import dumps
-from ..task import builtin_task_path, load_fourbar, load_task
+from ..task import load_fourbar, load_task
+from .run import task_path
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -37,7 +37,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="analyse a given four-bar against a task: closest poses, circuits, branches, defects",
         description="Analyse FOURBAR against TASK: Grashof type, closest pose per target (circuit, "
         "branch, crank and transmission angle), circuit/branch/order defects, folding margins C1-C3. "
-        "Exit status 0: no defect; 1: a defect (or the simulation does not verify); 2: bad input.",
+        "Exit status 0: no defect and a drivable arc for the task (and, with --simulate, verified); "
+        "1: otherwise; 2: bad input.",
     )
     p.add_argument("task", metavar="TASK", help="a task file (JSON or TOML) or a built-in task name")
     p.add_argument("--fourbar", metavar="FOURBAR.json", required=True,
@@ -50,15 +51,6 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                    help="also drive the crank at the task's speed in MuJoCo and report the torque and pin "
                    "loads (the task's dynamics block; its defaults if it has none)")
     return p
-
-
-def _task_path(arg: str) -> str:
-    if os.path.lexists(arg) or os.sep in arg or arg.endswith((".json", ".toml")):
-        return arg
-    try:
-        return builtin_task_path(arg)
-    except InputError as e:
-        raise InputError("task", f"{arg} is neither a file nor a built-in task ({e})") from None
 
 
 def _simulate(fourbar: Any, task: Any, closest: Any, mjcf: str | None) -> dict[str, Any]:
@@ -92,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--mjcf", "only makes sense with --simulate")
     if args.mjcf:
         output_file(args.mjcf, "--mjcf")
-    task = load_task(_task_path(args.task))
+    task = load_task(task_path(args.task))
     given = load_fourbar(args.fourbar)
     settings = default_settings(task.penalties)
     mu_min = settings.transmission_bound

@@ -23,7 +23,7 @@ from ..burmester import ExactSynthesis, exact_fourbars, most_spread
 from ..errors import InputError
 from ..report import dumps, finite_or_null
 from ..task import Task, load_task
-from .check import _task_path
+from .run import task_path
 
 #: File names written by ``--out``.
 JSON_NAME = "exact.json"
@@ -74,7 +74,7 @@ def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    task = load_task(_task_path(args.task))
+    task = load_task(task_path(args.task))
     n = len(task.poses)
     if n < 5:
         raise InputError("poses", f"has {n}; exact synthesis (Burmester) needs at least five poses")
