@@ -113,7 +113,7 @@ _NO_POSE = np.zeros((0, 3))
 _NO_ANGLE = np.zeros(0)
 
 
-def _metric_constants(metric: Metric) -> tuple[float, float, complex]:
+def metric_constants(metric: Metric) -> tuple[float, float, complex]:
     """``(M, J, c̄)``: mass, polar moment and barycenter (as x + iy) of the feature points."""
     got = _METRIC_CACHE.get(metric)
     if got is None:
@@ -157,7 +157,7 @@ def closest_poses(
     lp = loops(fourbar)
     if not lp or len(q) == 0:
         return _empty(len(q))
-    M, J, cbar = _metric_constants(metric)
+    M, J, cbar = metric_constants(metric)
     if warm_start is not None and len(warm_start.crank_angle) == len(q):
         warm_pose = np.array(warm_start.pose, dtype=float, order="C")
         warm_angle = np.array(warm_start.crank_angle, dtype=float, order="C")

@@ -8,9 +8,10 @@ disk (``__pycache__`` next to their modules, or ``NUMBA_CACHE_DIR``); a later pr
 fraction of a second. Left to themselves, the worker processes of a multi-start would all find the
 cache empty after an install and compile the same kernels at once, each on its own core.
 :func:`warm_up` calls every kernel once, through the code that uses it, on a small four-bar, so the
-parent process fills the cache first (and then the workers only load it). It runs once per process;
-it reports through ``progress`` whether it had to compile (a first run after an install or a change
-of the kernels' source) and how long that took.
+parent process fills the cache first; it runs once per process and reports through ``progress``
+whether it had to compile (a first run after an install or a change of the kernels' source) and how
+long that took. :func:`prepare_workers` then forks the workers from the parent, kernels loaded (or,
+with other threads running, from a fork server that loads them from the cache once for all of them).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from .se2 import to_affine
 #: The kernels that :func:`warm_up` prepares (the ones called from Python; they compile their callees).
 KERNELS: tuple[Any, ...] = (
     closest._kernel, evolution._gradients_kernel, evolution._rows_kernel, penalties._following_kernel,
-    penalties._folding_kernel, penalties._rows_kernel, drivable._arc_kernel,
+    penalties._folding_kernel, penalties._rows_kernel, drivable._arcs_closest_kernel,
 )
 #: A crank-rocker with its targets: every penalty group has active rows at its closest poses.
 _FOURBAR = FourBar(ground=np.array([[0.0, 0.0], [1.0, 0.0]]), coupler=np.array([[0.0, 0.0], [0.8, 0.3]]),
@@ -96,19 +97,15 @@ def warm_up(progress: Callable[[str], None] | None = None) -> float:
 
 
 def prepare_workers(executor: Executor) -> None:
-    """Start a process executor's workers now, forked from a server that loaded the kernels (from the
-    cache :func:`warm_up` filled) once for all of them; other executors start on first use."""
+    """Start a process executor's workers now with the kernels loaded: forked from this process once
+    :func:`warm_up` has run here (and no other thread runs; they start at once), otherwise forked
+    from a server that loads them (from the cache :func:`warm_up` filled) once for all of them.
+    Other executors start on first use."""
     if isinstance(executor, ProcessExecutor):
+        executor.fork = _done is not None
         if WORKER_PRELOAD not in executor.preload:
             executor.preload = (*executor.preload, WORKER_PRELOAD)
         executor.start()
-
-
-def workers_first(executor: Executor) -> bool:
-    """Whether a run on ``executor`` may start its workers before this process has its kernels (they
-    then load them while this process prepares the work): worker processes do the work, and every
-    kernel has a current cache entry (nothing to compile, so nothing can be compiled twice at once)."""
-    return isinstance(executor, ProcessExecutor) and _done is None and cached()
 
 
 def _metric() -> Metric:

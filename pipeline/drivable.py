@@ -35,25 +35,27 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike
 
-from .closest import ClosestPoses
-from .fourbar import FourBar, configuration, crank_interval_cosines, pins_of_pose, sigma_of
+from .closest import ClosestPoses, metric_constants
+from .fourbar import FourBar, crank_interval_cosines, pins_of_pose, sigma_of
 from .metric import Metric
-from .se2 import Array, to_affine, wrap
+from .se2 import Array, wrap
 
 #: Samples of an arc (crank angles, ends included) in the coarse search of :func:`arc_closest`.
 ARC_SAMPLES = 256
 #: Newton iterations of the bounded refinement of each target's crank angle.
 REFINE_ITERATIONS = 10
-#: Central-difference step (radians) of the crank-angle derivatives of a pose in the refinement.
-ANGLE_STEP = 1e-5
-#: Smallest difference step (radians): the step follows the Newton step down to this.
-MIN_ANGLE_STEP = 1e-8
+#: The refinement has converged when a Newton step is shorter than this (radians).
+ANGLE_TOL = 1e-13
+#: Longest step (radians) of the refinement, and its step where the distance is not convex.
+MAX_NEWTON_STEP = 0.2
+NONCONVEX_STEP = 0.05
 #: A refined crank angle within this (radians) of an end of its arc is at that end.
 END_TOL = 1e-12
 #: Crank-angle slack (radians) when judging whether a configuration lies on an arc (rounding only).
@@ -111,38 +113,72 @@ class Arc:
                 "closed": self.closed, "ends": [self.lo_end, self.hi_end]}
 
 
-def _e2_bounds(fb: FourBar, mu_min: float) -> tuple[float, float]:
-    h, r2 = fb.coupler_length, fb.follower
-    c = math.cos(mu_min)
-    return h * h + r2 * r2 - 2.0 * h * r2 * c, h * h + r2 * r2 + 2.0 * h * r2 * c
+#: The equation bounding an arc's end, by the code :func:`_arcs_kernel` gives it (:attr:`Arc.lo_end`).
+END_KINDS = ("", "min", "max", "dead")
+#: Columns of an arc row of the kernels: lo, hi, sigma, closed, lo_end and hi_end codes (END_KINDS).
+ARC_COLUMNS = 6
 
 
 def arcs(fb: FourBar, mu_min: float = 0.0) -> list[Arc]:
     """The drivable arcs of ``fb`` driven at A0 with transmission bound ``mu_min`` (radians; module
     doc): up to four (two intervals × two assembly signs); empty if μ never lies within bounds."""
-    if not fb.is_finite() or fb.ground_length <= 0 or fb.coupler_length <= 0:
-        return []
-    gamma, _, _ = crank_interval_cosines(fb)
-    g, r1 = fb.ground_length, fb.crank
-    e_lo, e_hi = _e2_bounds(fb, mu_min)
+    rows = np.empty((4, ARC_COLUMNS))
+    m = _arcs_kernel(fb.params, float(mu_min), rows)
+    return [_arc_of(r) for r in rows[:m]]
+
+
+def _arc_of(row: Array) -> Arc:
+    lo, hi, sigma, closed, ke, kh = row.tolist()
+    return Arc(lo, hi, sigma, bool(closed), END_KINDS[int(ke)], END_KINDS[int(kh)])
+
+
+@njit(cache=True, error_model="numpy")
+def _arcs_kernel(s: Array, mu_min: float, out: Array) -> int:
+    """:func:`arcs` of the four-bar of shape parameters ``s (10,)``: fills rows of ``out (4, 6)``
+    (:data:`ARC_COLUMNS`) and returns how many."""
+    for v in s:
+        if not math.isfinite(v):
+            return 0
+    r1, r2 = s[4], s[9]
+    g = math.hypot(s[7] - s[2], s[8] - s[3])
+    h = math.hypot(s[5] - s[0], s[6] - s[1])
+    if r1 <= 0.0 or r2 <= 0.0 or g <= 0.0 or h <= 0.0:
+        return 0
+    gamma = math.atan2(s[8] - s[3], s[7] - s[2])
+    c = math.cos(mu_min)
+    e_lo, e_hi = h * h + r2 * r2 - 2.0 * h * r2 * c, h * h + r2 * r2 + 2.0 * h * r2 * c
     c_lo = (g * g + r1 * r1 - e_hi) / (2.0 * g * r1)  # cos(φ − γ) = c_lo: e² = E_hi, μ = π − μ_min
     c_hi = (g * g + r1 * r1 - e_lo) / (2.0 * g * r1)  # cos(φ − γ) = c_hi: e² = E_lo, μ = μ_min
-    lo_kind, hi_kind = ("dead", "dead") if mu_min <= 0.0 else ("min", "max")  # at c_hi, at c_lo
+    lo_kind, hi_kind = (3.0, 3.0) if mu_min <= 0.0 else (1.0, 2.0)  # at c_hi, at c_lo
     if c_lo > 1.0 or c_hi < -1.0 or c_lo > c_hi:
-        return []
+        return 0
+    m = 0
     if c_lo <= -1.0 and c_hi >= 1.0:
-        return [Arc(gamma, gamma + 2.0 * math.pi, s, True) for s in (1.0, -1.0)]
+        for sg in (1.0, -1.0):
+            out[m, 0], out[m, 1], out[m, 2], out[m, 3], out[m, 4], out[m, 5] = (
+                gamma, gamma + 2.0 * math.pi, sg, 1.0, 0.0, 0.0)
+            m += 1
+        return m
     a_hi = math.pi if c_lo <= -1.0 else math.acos(c_lo)  # |φ − γ| ≤ a_hi
     a_lo = 0.0 if c_hi >= 1.0 else math.acos(c_hi)  # |φ − γ| ≥ a_lo
-    pieces: list[tuple[float, float, str, str]]
+    pieces = np.empty((2, 4))
+    n_pieces = 1
     if a_hi >= math.pi:  # one interval about γ + π, bounded by μ = μ_min at both ends
-        pieces = [(gamma + a_lo, gamma + 2.0 * math.pi - a_lo, lo_kind, lo_kind)]
+        pieces[0, 0], pieces[0, 1], pieces[0, 2], pieces[0, 3] = (
+            gamma + a_lo, gamma + 2.0 * math.pi - a_lo, lo_kind, lo_kind)
     elif a_lo <= 0.0:  # one interval about γ, bounded by μ = π − μ_min at both ends
-        pieces = [(gamma - a_hi, gamma + a_hi, hi_kind, hi_kind)]
+        pieces[0, 0], pieces[0, 1], pieces[0, 2], pieces[0, 3] = gamma - a_hi, gamma + a_hi, hi_kind, hi_kind
     else:
-        pieces = [(gamma + a_lo, gamma + a_hi, lo_kind, hi_kind),
-                  (gamma - a_hi, gamma - a_lo, hi_kind, lo_kind)]
-    return [Arc(lo, hi, s, False, ke, kh) for lo, hi, ke, kh in pieces if hi > lo for s in (1.0, -1.0)]
+        pieces[0, 0], pieces[0, 1], pieces[0, 2], pieces[0, 3] = gamma + a_lo, gamma + a_hi, lo_kind, hi_kind
+        pieces[1, 0], pieces[1, 1], pieces[1, 2], pieces[1, 3] = gamma - a_hi, gamma - a_lo, hi_kind, lo_kind
+        n_pieces = 2
+    for i in range(n_pieces):
+        if pieces[i, 1] > pieces[i, 0]:
+            for sg in (1.0, -1.0):
+                out[m, 0], out[m, 1], out[m, 2], out[m, 3], out[m, 4], out[m, 5] = (
+                    pieces[i, 0], pieces[i, 1], sg, 0.0, pieces[i, 2], pieces[i, 3])
+                m += 1
+    return m
 
 
 def transmission_extremes(fb: FourBar, lo: float, hi: float) -> tuple[float, float]:
@@ -268,7 +304,8 @@ class ArcPoses:
     pivot of the four-bar given to :func:`arc_closest` that is). ``closest`` as from
     :func:`pipeline.closest.closest_poses` (``circuit`` is the arc's index in :func:`arcs`),
     ``at_end (n,)``: −1 at the arc's ``lo`` end, +1 at its ``hi`` end, 0 inside; ``cost`` the sum
-    of squared metric distances."""
+    of squared metric distances; ``mu_min`` (radians) and ``ordered`` as given to
+    :func:`arc_closest`, ``phi (n,)`` the crank angles unwrapped along the arc."""
 
     fourbar: FourBar
     pivot: str
@@ -276,18 +313,22 @@ class ArcPoses:
     closest: ClosestPoses
     at_end: Array
     cost: float
-    drivability: Drivability
+    mu_min: float
+    ordered: bool
+    phi: Array
+
+    @cached_property
+    def drivability(self) -> Drivability:
+        """The assignment as :func:`judge` reports it: drivable, its working range and μ over it."""
+        (a, b), direction = _working_range_of(self.arc, self.phi, self.ordered)
+        return Drivability(True, self.mu_min, self.arc, (a, b), direction,
+                           transmission_extremes(self.fourbar, min(a, b), max(a, b)))
 
     def held(self) -> tuple[Array, list[str]]:
         """The targets held at an end of the arc (indices) and the equation that bounds each end
         (:attr:`Arc.lo_end` or :attr:`Arc.hi_end`, for :func:`end_constraint`)."""
         idx = np.nonzero(self.at_end)[0]
         return idx, [self.arc.lo_end if self.at_end[j] < 0 else self.arc.hi_end for j in idx]
-
-
-def _poses_at(fb: FourBar, phi: Array, sigma: float, metric: Metric) -> tuple[Array, Array]:
-    cfg = configuration(fb, phi, sigma)
-    return cfg.pose, metric.coords(to_affine(cfg.pose)).reshape(*np.shape(phi), 6)
 
 
 def _working_range_of(arc: Arc, phi: Array, ordered: bool) -> tuple[tuple[float, float], int]:
@@ -299,35 +340,26 @@ def arc_closest(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, 
                 driver: str = "either", samples: int = ARC_SAMPLES) -> ArcPoses | None:
     """The closest poses of ``fb`` to ``targets (n, 3)`` on one drivable arc (module doc), with the
     crank at ``driver`` (``"A0"``, ``"B0"`` or ``"either"``: both tried, the better wins). Returns
-    None when no driven pivot has a drivable arc with bound ``mu_min`` (radians)."""
-    q = np.array(targets, dtype=float, order="C").reshape(-1, 3)
+    None when no driven pivot has a drivable arc with bound ``mu_min`` (radians).
+
+    This is the evolution's inner loop (one call per iteration and trial), so it is one kernel call
+    (:func:`_arcs_closest_kernel`: the arcs of each pivot, the assignment on each, the poses of the
+    best); the working range (:attr:`ArcPoses.drivability`) is worked out only when asked for."""
+    q = np.ascontiguousarray(targets, dtype=float).reshape(-1, 3)
     n = len(q)
-    M, J = metric.mass, metric.polar_moment
-    c = metric.barycenter
-    cbar = complex(c[0], c[1])
-    best: tuple[float, FourBar, str, int, Arc, Array, Array] | None = None
-    phi, f, at_end = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
-    for pivot in (PIVOTS if driver == "either" else (driver,)):
-        fd = driven(fb, pivot)
-        (ax, ay), (bx, by) = fd.ground.tolist()
-        (cx, cy), (dx, dy) = fd.coupler.tolist()
-        for k, arc in enumerate(arcs(fd, mu_min)):
-            cost = _arc_kernel(complex(ax, ay), complex(bx, by), complex(cx, cy), complex(dx, dy), fd.crank,
-                               fd.follower, M, J, cbar, arc.lo, arc.hi, arc.sigma, arc.closed, q, ordered,
-                               samples, CLOSED_CUTS, REFINE_ITERATIONS, ANGLE_STEP, END_TOL, phi, f, at_end)
-            if np.isfinite(cost) and (best is None or cost < best[0]):
-                best = (cost, fd, pivot, k, arc, phi.copy(), at_end.copy())
-    if best is None:
+    M, J, cbar = metric_constants(metric)
+    first, last = (0, 1) if driver == "either" else ((1, 1) if driver == "B0" else (0, 0))
+    phi, f, ends = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
+    pose, row = np.empty((n, 3)), np.empty(ARC_COLUMNS)
+    p, k, cost = _arcs_closest_kernel(fb.params, first, last, float(mu_min), M, J, cbar, q, ordered, samples,
+                                      CLOSED_CUTS, REFINE_ITERATIONS, END_TOL, phi, f, ends, pose, row)
+    if p < 0:
         return None
-    cost, fd, pivot, k, arc, phi, ends = best
-    pose, Y = _poses_at(fd, phi, arc.sigma, metric)
-    Yq = metric.coords(to_affine(q)).reshape(-1, 6)
-    dist = np.sqrt(np.sum((Yq - Y) ** 2, axis=1))
+    arc = _arc_of(row)
+    dist = np.sqrt(np.maximum(f, 0.0))
     cl = ClosestPoses(pose=pose, crank_angle=wrap(phi), sigma=np.full(n, arc.sigma), circuit=np.full(n, k),
                       distance=dist)
-    (a, b), direction = _working_range_of(arc, phi, ordered)
-    dv = Drivability(True, mu_min, arc, (a, b), direction, transmission_extremes(fd, min(a, b), max(a, b)))
-    return ArcPoses(fd, pivot, arc, cl, ends, float(np.sum(dist**2)), dv)
+    return ArcPoses(driven(fb, PIVOTS[p]), PIVOTS[p], arc, cl, ends, cost, float(mu_min), ordered, phi)
 
 
 # --- the kernel ------------------------------------------------------------------------------------
@@ -349,54 +381,88 @@ def _frame(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: floa
 
 @njit(cache=True, error_model="numpy")
 def _sq_dist(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
-             cbar: complex, sigma: float, phi: float, cq: complex, rq: complex) -> float:
-    """Squared metric distance ``M |c − c_q|² + J |e^{iθ} − e^{iθ_q}|²`` from the configuration at
-    crank angle ``phi`` and sign ``sigma`` to a target (barycenter image ``cq``, rotation ``rq``)."""
-    c, rot = _frame(A0, B0, a, b, r1, r2, cbar, sigma, phi)
-    dc = c - cq
-    dr = rot - rq
-    return M * (dc.real * dc.real + dc.imag * dc.imag) + J * (dr.real * dr.real + dr.imag * dr.imag)
+             cbar: complex, sigma: float, phi: float, cq: complex, rq: complex) -> tuple[float, float, float]:
+    """Squared metric distance ``f = M |c − c_q|² + J |e^{iθ} − e^{iθ_q}|²`` from the configuration at
+    crank angle ``phi`` and sign ``sigma`` to a target (barycenter image ``cq``, rotation ``rq``), and
+    its first and second derivatives in ``phi`` along the motion.
+
+    As in :func:`_frame`: ``A = A0 + ρ1 e^{iφ}``, ``v = B0 − A``, ``B − A = v z`` with
+    ``z = x + iσy``, ``x = (h² − ρ2² + |v|²) / 2|v|²``, ``y = √(h²/|v|² − x²)``; the rotation is
+    ``(B − A) k1`` and the barycenter ``A + (B − A) k2`` (``k1 = conj(b − a)/h²``, ``k2 = k1 (c̄ − a)``),
+    so every derivative follows from those of ``A`` (``A' = i(A − A0)``, ``A'' = A0 − A``) and of
+    ``|v|²`` by the chain rule. Where ``y = 0`` (a dead point: μ = 0 or π) the derivatives are not
+    finite."""
+    u = complex(math.cos(phi), math.sin(phi))
+    A = A0 + r1 * u
+    v = B0 - A
+    v1 = -1j * r1 * u  # −A'
+    v2 = r1 * u  # −A''
+    e2 = v.real * v.real + v.imag * v.imag
+    e21 = 2.0 * (v.real * v1.real + v.imag * v1.imag)
+    e22 = 2.0 * (v1.real * v1.real + v1.imag * v1.imag + v.real * v2.real + v.imag * v2.imag)
+    ba = b - a
+    hh = ba.real * ba.real + ba.imag * ba.imag
+    kk = hh - r2 * r2
+    x = 0.5 * (kk + e2) / e2
+    inv = 1.0 / e2
+    q1 = e21 * inv * inv  # −(1/|v|²)'
+    q2 = e22 * inv * inv - 2.0 * e21 * e21 * inv * inv * inv  # −(1/|v|²)''
+    x1 = -0.5 * kk * q1
+    x2 = -0.5 * kk * q2
+    yy = hh * inv - x * x
+    y = math.sqrt(max(yy, 0.0))
+    yy1 = -hh * q1 - 2.0 * x * x1
+    yy2 = -hh * q2 - 2.0 * (x1 * x1 + x * x2)
+    y1 = 0.5 * yy1 / y
+    y2 = 0.5 * (yy2 - 2.0 * y1 * y1) / y
+    z = complex(x, sigma * y)
+    z1 = complex(x1, sigma * y1)
+    z2 = complex(x2, sigma * y2)
+    w = v * z
+    w1 = v1 * z + v * z1
+    w2 = v2 * z + 2.0 * v1 * z1 + v * z2
+    k1 = ba.conjugate() / hh
+    k2 = k1 * (cbar - a)
+    dr = w * k1 - rq
+    r1d, r2d = w1 * k1, w2 * k1
+    dc = A + w * k2 - cq
+    c1 = -v1 + w1 * k2
+    c2 = -v2 + w2 * k2
+    f = M * (dc.real * dc.real + dc.imag * dc.imag) + J * (dr.real * dr.real + dr.imag * dr.imag)
+    f1 = 2.0 * (M * (dc.real * c1.real + dc.imag * c1.imag) + J * (dr.real * r1d.real + dr.imag * r1d.imag))
+    f2 = 2.0 * (M * (c1.real * c1.real + c1.imag * c1.imag + dc.real * c2.real + dc.imag * c2.imag)
+                + J * (r1d.real * r1d.real + r1d.imag * r1d.imag + dr.real * r2d.real + dr.imag * r2d.imag))
+    return f, f1, f2
 
 
 @njit(cache=True, error_model="numpy")
 def _refine_one(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
                 cbar: complex, sigma: float, cq: complex, rq: complex, phi: float, lo: float, hi: float,
-                iterations: int, step: float) -> tuple[float, float]:
-    """Newton's method (central differences) on one target's squared distance along the arc, in
-    ``[lo, hi]``; only improvements are kept. Returns the crank angle and the squared distance."""
-    f = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, phi, cq, rq)
-    h = step
+                iterations: int) -> tuple[float, float]:
+    """Newton's method (analytic derivatives, :func:`_sq_dist`) on one target's squared distance
+    along the arc, in ``[lo, hi]``; only steps that do not raise it are kept (a step that does is
+    tried at a quarter of its length once). Returns the crank angle and the squared distance."""
+    f, g, c = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, phi, cq, rq)
     for _ in range(iterations):
-        pl, ph = max(phi - h, lo), min(phi + h, hi)
-        if ph <= pl:
-            break
-        mid = 0.5 * (pl + ph)
-        w = ph - pl
-        fl = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, pl, cq, rq)
-        fh = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, ph, cq, rq)
-        fm = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, mid, cq, rq)
-        g = (fh - fl) / w
-        c = 4.0 * (fh - 2.0 * fm + fl) / (w * w)
-        if c > 0.0:
+        if not math.isfinite(g):  # at a dead point (an end of an arc with μ_min = 0): step inwards
+            g = 1.0 if phi >= hi else -1.0
+            c = 0.0
+        if c > 0.0 and math.isfinite(c):
             d = -g / c
         else:  # not convex here: a short step downhill
-            d = -math.copysign(0.05, g)
-        d = min(max(d, -0.2), 0.2)
-        trial = min(max(mid + d, lo), hi)
-        ft = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
-        if not ft < f:
-            trial = min(max(mid + 0.25 * d, lo), hi)  # one shorter try
-            ft = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
-            if not ft < f:
-                if h <= MIN_ANGLE_STEP:
-                    break
-                h = max(1e-2 * h, MIN_ANGLE_STEP)  # the difference step's truncation may be the cause
-                continue
-        converged = abs(trial - phi) < 1e-13
-        # the difference step follows the Newton step down (its truncation error, ∝ h², would
-        # otherwise stop the iteration about 1e-11 rad from the minimum)
-        h = max(min(step, abs(trial - phi)), MIN_ANGLE_STEP)
-        phi, f = trial, ft
+            d = -math.copysign(NONCONVEX_STEP, g)
+        d = min(max(d, -MAX_NEWTON_STEP), MAX_NEWTON_STEP)
+        trial = min(max(phi + d, lo), hi)
+        if trial == phi:
+            break
+        ft, gt, ct = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
+        if not ft <= f:
+            trial = min(max(phi + 0.25 * d, lo), hi)  # one shorter try
+            ft, gt, ct = _sq_dist(A0, B0, a, b, r1, r2, M, J, cbar, sigma, trial, cq, rq)
+            if not ft <= f:
+                break
+        converged = abs(trial - phi) < ANGLE_TOL
+        phi, f, g, c = trial, ft, gt, ct
         if converged:
             break
     return phi, f
@@ -405,7 +471,7 @@ def _refine_one(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
 @njit(cache=True, error_model="numpy")
 def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
                 cbar: complex, lo: float, hi: float, sigma: float, closed: bool, q: Array, ordered: bool,
-                K: int, cuts: int, iterations: int, step: float, end_tol: float, phi_out: Array, f_out: Array,
+                K: int, cuts: int, iterations: int, end_tol: float, phi_out: Array, f_out: Array,
                 at_end: Array) -> float:
     """The best poses on one arc (:func:`arc_closest`): fills the crank angles ``phi_out (n,)``
     (unwrapped, monotone along the arc for an ordered task), squared distances ``f_out (n,)`` and end
@@ -507,7 +573,7 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
                     else:
                         lb = max(lb, phi_out[j + 1])
             p, fv = _refine_one(A0, B0, a, b, r1, r2, M, J, cbar, sigma, cq[j], rq[j], phi_out[j], lb, ub,
-                                iterations, step)
+                                iterations)
             phi_out[j], f_out[j] = p, fv
     for j in range(n):
         total += f_out[j]
@@ -518,6 +584,52 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
             elif phi_out[j] >= hi - end_tol:
                 at_end[j] = 1
     return total
+
+
+@njit(cache=True, error_model="numpy")
+def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: float, J: float, cbar: complex,
+                         q: Array, ordered: bool, K: int, cuts: int, iterations: int, end_tol: float,
+                         phi_out: Array, f_out: Array, at_end: Array, pose_out: Array, arc_out: Array
+                         ) -> tuple[int, int, float]:
+    """:func:`arc_closest` of the four-bar of shape parameters ``s (10,)`` driven at the pivots
+    ``first … last`` (0: A0, 1: B0, the dyads swapped): :func:`_arc_kernel` on every arc of each, the
+    first of least total squared distance kept. Fills its outputs, the coupler poses
+    ``pose_out (n, 3)`` and its row ``arc_out (6,)``; returns ``(pivot, arc index, total)``, pivot
+    −1 when no arc gives a finite total."""
+    n = q.shape[0]
+    rows = np.empty((4, ARC_COLUMNS))
+    sp = np.empty(10)
+    kept = np.empty(10)
+    phi = np.empty(n)
+    f = np.empty(n)
+    ends = np.empty(n, dtype=np.int64)
+    best, pb, kb = np.inf, -1, -1
+    for p in range(first, last + 1):
+        for i in range(10):
+            sp[i] = s[i] if p == 0 else s[(i + 5) % 10]
+        A0, B0 = complex(sp[2], sp[3]), complex(sp[7], sp[8])
+        a, b = complex(sp[0], sp[1]), complex(sp[5], sp[6])
+        for k in range(_arcs_kernel(sp, mu_min, rows)):
+            lo, hi, sigma, closed = rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3] != 0.0
+            cost = _arc_kernel(A0, B0, a, b, sp[4], sp[9], M, J, cbar, lo, hi, sigma, closed, q, ordered, K,
+                               cuts, iterations, end_tol, phi, f, ends)
+            if math.isfinite(cost) and cost < best:
+                best, pb, kb = cost, p, k
+                phi_out[:] = phi
+                f_out[:] = f
+                at_end[:] = ends
+                arc_out[:] = rows[k]
+                kept[:] = sp
+    if pb >= 0:
+        A0, B0 = complex(kept[2], kept[3]), complex(kept[7], kept[8])
+        a, b = complex(kept[0], kept[1]), complex(kept[5], kept[6])
+        for j in range(n):
+            _, rot = _frame(A0, B0, a, b, kept[4], kept[9], cbar, arc_out[2], phi_out[j])
+            t = A0 + kept[4] * complex(math.cos(phi_out[j]), math.sin(phi_out[j])) - rot * a
+            pose_out[j, 0] = t.real
+            pose_out[j, 1] = t.imag
+            pose_out[j, 2] = math.atan2(rot.imag, rot.real)
+    return pb, kb, best
 
 
 # --- the equation that bounds an arc's end -----------------------------------------------------------

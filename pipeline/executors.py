@@ -56,6 +56,9 @@ PARENT_POLL_S = 1.0
 CONNECT_TIMEOUT_S = 10.0
 #: How local processes are started: a fork server is safe next to threads (a Dask client, a GUI).
 START_METHOD = "forkserver"
+#: Where the platform has it, a pool may instead fork this process itself (:attr:`ProcessExecutor.fork`):
+#: the workers start at once with everything it has loaded; used only while no other thread runs.
+FORK = "fork"
 DASK_HINT = "install with pip install -e '.[dask]'"
 #: Environment of worker processes: one BLAS thread each (the parallelism is across processes; the
 #: small least-squares systems of the evolution run many times slower on threads fighting over the
@@ -209,6 +212,12 @@ def _worker_environment() -> Iterator[None]:
             os.environ.pop(k, None)
 
 
+def fork_is_safe() -> bool:
+    """Whether this process may fork its workers: the platform has fork and no other thread runs
+    (a thread holding a lock at the fork would leave it held for ever in the child)."""
+    return FORK in multiprocessing.get_all_start_methods() and threading.active_count() == 1
+
+
 class ProcessExecutor(_Base):
     """Local worker processes, one per core by default; the pool lives until :meth:`close`."""
 
@@ -224,17 +233,25 @@ class ProcessExecutor(_Base):
         #: has them (and whatever their import loaded) at no cost of its own. Only the first pool of a
         #: process starts the fork server, so only the preload set before then counts.
         self.preload = tuple(preload)
+        #: Start the workers by forking this process when no other thread runs in it (at the time a
+        #: pool is made; otherwise, and where fork does not exist, through the fork server).
+        self.fork = False
+        self._forked = False  # whether the last pool made forks this process
         self._pool: ProcessPoolExecutor | None = None
 
     def start(self) -> None:
-        """Start the pool now (the fork server begins its preload while this process goes on); it
-        starts on first use otherwise."""
-        self._shared_pool()
+        """Start the pool now (the fork server begins its preload while this process goes on; forked
+        workers are made at once, before any thread of the pool's); it starts on first use otherwise."""
+        pool = self._shared_pool()
+        if self._forked:
+            pool.submit(int)  # the first submission forks the workers
 
     def _new_pool(self, n: int) -> ProcessPoolExecutor:
-        ctx = multiprocessing.get_context(START_METHOD)
+        method = FORK if self.fork and fork_is_safe() else START_METHOD
+        self._forked = method == FORK
+        ctx = multiprocessing.get_context(method)
         with _worker_environment():
-            if START_METHOD == "forkserver":
+            if method == "forkserver":
                 from multiprocessing import forkserver
 
                 if self.preload:

@@ -75,6 +75,11 @@ class FourBar:
             object.__setattr__(self, name, arr)
         object.__setattr__(self, "crank", float(self.crank))
         object.__setattr__(self, "follower", float(self.follower))
+        (xi1, eta1), (xi2, eta2) = self.ground.tolist()
+        (a1, b1), (a2, b2) = self.coupler.tolist()
+        s = np.array([a1, b1, xi1, eta1, self.crank, a2, b2, xi2, eta2, self.follower])
+        s.setflags(write=False)
+        object.__setattr__(self, "_params", s)  # read in every iteration of the evolution
 
     # --- construction ----------------------------------------------------------------------------
     @staticmethod
@@ -118,10 +123,8 @@ class FourBar:
 
     @property
     def params(self) -> Array:
-        """The ten shape parameters ``(10,)`` in the seed paper's order."""
-        (xi1, eta1), (xi2, eta2) = self.ground
-        (a1, b1), (a2, b2) = self.coupler
-        return np.array([a1, b1, xi1, eta1, self.crank, a2, b2, xi2, eta2, self.follower])
+        """The ten shape parameters ``(10,)`` in the seed paper's order (read-only)."""
+        return self._params  # type: ignore[attr-defined, no-any-return]
 
     # --- derived lengths -------------------------------------------------------------------------
     @property

@@ -236,11 +236,10 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
     write_json(path("task"), task.to_json())
 
-    # 0. the compiled kernels, compiled or loaded here before any worker process starts (with a cache
-    # to load them from and worker processes, the synthesis starts the workers first)
+    # 0. the compiled kernels, compiled or loaded here before any worker process starts (the workers
+    # are then forked with them loaded)
     t = time.perf_counter()
-    if executor is None or not compiled.workers_first(executor):
-        compiled.warm_up(log)
+    compiled.warm_up(log)
     timings["compile"] = time.perf_counter() - t
 
     # 1. multi-start evolution

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
-from .compiled import prepare_workers, warm_up, workers_first
+from .compiled import prepare_workers, warm_up
 from .drivable import arc_closest, arcs, best_pivot, drivability_by_pivot, driven, swapped
 from .errors import InputError
 from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve, polish
@@ -107,6 +107,8 @@ class Candidate:
     seconds: float
     #: When it ended (``time.time()`` in the process that ran it; for progress displays).
     finished: float = 0.0
+    #: Four-bars without a drivable arc turned away before this start was drawn (:func:`draw_start`).
+    rejected: int = 0
 
     @property
     def fourbar(self) -> FourBar:
@@ -169,9 +171,7 @@ class SynthesisResult:
 class _Job:
     """One start's work: everything it needs, picklable."""
 
-    index: int
-    start: Array
-    generated: bool
+    plan: StartPlan
     targets: Array
     metric: Metric
     settings: PenaltySettings
@@ -186,12 +186,12 @@ class _Job:
 def _run_start(job: _Job) -> Candidate:
     """Evolve one start (module level, so process and Dask executors can pickle it)."""
     t = time.perf_counter()
-    start = FourBar.from_params(job.start)
+    start, generated, rejected = draw_start(job.plan, job.targets, job.scale)
     kw: dict[str, Any] = {"scale": job.scale, "max_iterations": job.max_iterations,
                           "tolerance": job.tolerance, "check_derivatives": job.check_derivatives,
                           "ordered": job.ordered, "driver": job.driver}
     first: EvolutionResult | None = None
-    if job.settings.drivable and job.index % ROWS_FIRST_EVERY == ROWS_FIRST_EVERY - 1:
+    if job.settings.drivable and job.plan.index % ROWS_FIRST_EVERY == ROWS_FIRST_EVERY - 1:
         first = evolve(start, job.targets, job.metric, penalties=job.settings.rows_mode(), **kw)
         if first.status != Status.DIVERGED and first.fourbar.is_finite():
             start = first.fourbar
@@ -205,8 +205,8 @@ def _run_start(job: _Job) -> Candidate:
     errs = pose_errors(job.targets, res.closest)
     ok = bool(res.closest.assembled and res.status != Status.DIVERGED
               and feasible(res.fourbar, res.closest, job.settings, job.ordered))
-    return Candidate(index=job.index, start=start, generated=job.generated, result=res, errors=errs,
-                     feasible=ok, seconds=time.perf_counter() - t, finished=time.time())
+    return Candidate(index=job.plan.index, start=start, generated=generated, result=res, errors=errs,
+                     feasible=ok, seconds=time.perf_counter() - t, finished=time.time(), rejected=rejected)
 
 
 def _drive_better_pivot(res: EvolutionResult, job: _Job) -> EvolutionResult:
@@ -245,6 +245,67 @@ def _exact_count(task: Task, starts: int) -> int:
     return max(1, starts // (4 if len(task.poses) <= EXPLORE_ALL_POSES else 2))
 
 
+@dataclass(frozen=True, eq=False)
+class StartPlan:
+    """How one start of a multi-start is drawn (:func:`draw_start`), picklable, so that a worker
+    process draws its own start: ``exact`` the shape parameters ``(10,)`` of an exact five-pose
+    four-bar to use if it has a drivable arc, ``initial`` those of the user's four-bar (``index`` 0:
+    itself, later: a perturbation of it), otherwise a generated start (``explore``: an exploring one)
+    from the generator of ``seed``; ``mu_min`` (radians) in drivable mode, ``pivots`` that may drive."""
+
+    index: int
+    seed: np.random.SeedSequence
+    exact: Array | None = None
+    initial: Array | None = None
+    explore: bool = False
+    mu_min: float | None = None
+    pivots: tuple[str, ...] = ("A0", "B0")
+
+
+def plan_starts(task: Task, starts: int, seed: int, initial: FourBar | None = None,
+                mu_min: float | None = None) -> list[StartPlan]:
+    """The plans of :func:`make_starts` (its doc), one seed each; only the exact dyads are computed
+    here (they are drawn jointly, from ``seed``)."""
+    seeds = np.random.SeedSequence(seed).spawn(starts)
+    pivots = ("A0", "B0") if task.driver == "either" else (task.driver,)
+    exact = [] if initial is not None else exact_starts(  # ≥ 5 poses: from exact five-pose dyads
+        task.poses, task.metric, task.scale, np.random.default_rng([seed, EXACT_STREAM]),
+        _exact_count(task, starts))
+    plans = []
+    for k, ss in enumerate(seeds):
+        explore = mu_min is not None and (k % 4 in EXPLORING or len(task.poses) <= EXPLORE_ALL_POSES)
+        plans.append(StartPlan(index=k, seed=ss, exact=exact[k].params if k < len(exact) else None,
+                               initial=initial.params if initial is not None else None, explore=explore,
+                               mu_min=mu_min, pivots=pivots))
+    return plans
+
+
+def draw_start(plan: StartPlan, poses: ArrayLike, scale: float) -> tuple[FourBar, bool, int]:
+    """The start of ``plan`` for targets ``poses (n, 3)`` of length scale ``scale``: ``(four-bar,
+    generated, rejected)``, ``rejected`` counting the four-bars turned away for want of a drivable
+    arc (:func:`make_starts`)."""
+    rng = np.random.default_rng(plan.seed)
+    if plan.initial is not None:
+        init = FourBar.from_params(plan.initial)
+        return (init, False, 0) if plan.index == 0 else (perturbed_start(init, rng), False, 0)
+
+    def has_arc(fb: FourBar) -> bool:
+        return plan.mu_min is None or any(arcs(driven(fb, p), plan.mu_min) for p in plan.pivots)
+
+    if plan.exact is not None:
+        fb = FourBar.from_params(plan.exact)
+        if has_arc(fb):
+            return fb, True, 0
+    rejected = int(plan.exact is not None)
+    fb = generated_start(poses, scale, rng, plan.explore)
+    for _ in range(MAX_REDRAWS if plan.mu_min is not None else 0):
+        if has_arc(fb):
+            break
+        rejected += 1
+        fb = generated_start(poses, scale, rng, plan.explore)
+    return fb, True, rejected
+
+
 def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = None,
                 mu_min: float | None = None, rejected: list[int] | None = None) -> list[tuple[FourBar, bool]]:
     """The starts of a multi-start: ``(four-bar, generated)`` pairs, one seed each.
@@ -259,40 +320,13 @@ def make_starts(task: Task, starts: int, seed: int, initial: FourBar | None = No
     start counts only if it has a drivable arc (:func:`pipeline.drivable.arcs`, at the task's
     driver): an exact start without one gives way to a generated start, a generated one is redrawn
     from the same seed's generator, up to ``MAX_REDRAWS`` times; ``rejected`` (a list) receives the
-    count of starts turned away.
+    count of starts turned away. :func:`synthesize` draws the same starts, each in the process that
+    evolves it (:func:`plan_starts`, :func:`draw_start`).
     """
-    seeds = np.random.SeedSequence(seed).spawn(starts)
-    out: list[tuple[FourBar, bool]] = []
-    pivots = ("A0", "B0") if task.driver == "either" else (task.driver,)
-    n_rejected = 0
-
-    def has_arc(fb: FourBar) -> bool:
-        return mu_min is None or any(arcs(driven(fb, p), mu_min) for p in pivots)
-
-    exact = [] if initial is not None else exact_starts(  # ≥ 5 poses: from exact five-pose dyads
-        task.poses, task.metric, task.scale, np.random.default_rng([seed, EXACT_STREAM]),
-        _exact_count(task, starts))
-    for k, ss in enumerate(seeds):
-        rng = np.random.default_rng(ss)
-        if initial is None and k < len(exact) and has_arc(exact[k]):
-            out.append((exact[k], True))
-        elif initial is None:
-            n_rejected += k < len(exact)
-            explore = mu_min is not None and (k % 4 in EXPLORING or len(task.poses) <= EXPLORE_ALL_POSES)
-            fb = generated_start(task.poses, task.scale, rng, explore)
-            for _ in range(MAX_REDRAWS if mu_min is not None else 0):
-                if has_arc(fb):
-                    break
-                n_rejected += 1
-                fb = generated_start(task.poses, task.scale, rng, explore)
-            out.append((fb, True))
-        elif k == 0:
-            out.append((initial, False))
-        else:
-            out.append((perturbed_start(initial, rng), False))
+    drawn = [draw_start(p, task.poses, task.scale) for p in plan_starts(task, starts, seed, initial, mu_min)]
     if rejected is not None:
-        rejected.append(n_rejected)
-    return out
+        rejected.append(sum(r for _, _, r in drawn))
+    return [(fb, gen) for fb, gen, _ in drawn]
 
 
 def synthesize(
@@ -331,23 +365,21 @@ def synthesize(
     # the kernels: compiled (or loaded) here before any worker process starts; but with a cache to
     # load them from and workers to do the work, the workers' server starts at once and loads them
     # while this process draws the starts and then loads its own
-    early = workers_first(executor)
-    t_compile = 0.0 if early else warm_up(progress)
-    prepare_workers(executor)  # (they start while the starts are drawn)
+    # the kernels: compiled (or loaded) here before any worker process starts, so that they are
+    # compiled once and the workers fork with them loaded (:func:`pipeline.compiled.prepare_workers`)
+    t_compile = warm_up(progress)
+    prepare_workers(executor)
     t0 = time.perf_counter()
-    rejected: list[int] = []
-    drawn = make_starts(task, starts, seed, initial,
-                        settings.transmission_bound if settings.drivable else None, rejected)
+    mu_min = settings.transmission_bound if settings.drivable else None
+    plans = plan_starts(task, starts, seed, initial, mu_min)
     t_starts = time.perf_counter() - t0
     if progress is not None:
-        progress(f"{len(drawn)} starts drawn in {t_starts:.3f} s; evolving on {executor.name}")
-    jobs = [_Job(index=k, start=fb.params, generated=gen, targets=task.poses, metric=task.metric,
-                 settings=settings, scale=task.scale, ordered=task.ordered,
-                 max_iterations=max_iterations, tolerance=float(tolerance),
+        progress(f"{len(plans)} starts planned in {t_starts:.3f} s (each drawn by the process that evolves "
+                 f"it); evolving on {executor.name}")
+    jobs = [_Job(plan=plan, targets=task.poses, metric=task.metric, settings=settings, scale=task.scale,
+                 ordered=task.ordered, max_iterations=max_iterations, tolerance=float(tolerance),
                  check_derivatives=check_derivatives, driver=task.driver)
-            for k, (fb, gen) in enumerate(drawn)]
-    if early:
-        t_compile = warm_up(progress)
+            for plan in plans]
     t1 = time.perf_counter()
     outcomes = executor.run(_run_start, jobs, on_done=_reporter(progress, len(jobs)) if progress else None)
     t_evolve = time.perf_counter() - t1
@@ -377,7 +409,7 @@ def synthesize(
                "total": time.perf_counter() - t0,
                "per_start": [c.seconds for c in results],
                "iterations": [c.result.iterations for c in results], "lost_starts": lost,
-               "rejected_starts": rejected[0]}
+               "rejected_starts": sum(c.rejected for c in results)}
     return SynthesisResult(fourbar=top.fourbar, closest=top.closest, errors=top.errors, status=top.status,
                            history=top.history, feasible=top.feasible, candidates=tuple(best),
                            all=tuple(results), timings=timings)

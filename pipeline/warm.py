@@ -1,5 +1,6 @@
-"""Imported by the fork server of the local worker processes (:func:`pipeline.compiled.prepare_workers`):
-loads the compiled kernels once there, so every worker forked from it starts with them loaded."""
+"""Imported by the fork server of the local worker processes when they cannot be forked from the main
+process (:func:`pipeline.compiled.prepare_workers`): loads the compiled kernels once there, so every
+worker forked from it starts with them loaded."""
 
 from __future__ import annotations
 

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from pipeline.circuits import transmission_angles
-from pipeline.closest import closest_poses
+from pipeline.closest import closest_poses, metric_constants
 from pipeline.drivable import (
+    _sq_dist,
     arc_closest,
     arcs,
     crank_labels,
@@ -155,6 +156,59 @@ def test_poses_on_an_arc_are_their_own_closest_poses_to_rounding():
         got = arc_closest(fb, q, Metric.default_for(q), mu0, True)
         assert np.max(got.closest.distance) < 1e-12 * fb.size
         done += 1
+
+
+def test_the_refinements_derivatives_match_central_differences():
+    """The analytic first and second crank-angle derivatives of the squared distance along an arc
+    (the kernel's Newton refinement) against central differences, on random four-bars and targets."""
+    rng = np.random.default_rng(8)
+    metric = Metric.from_points(np.array([[0.0, 0.0], [0.4, 0.1], [0.1, 0.5]]))
+    M, J, cbar = metric_constants(metric)
+    checked, h = 0, 1e-4
+    while checked < 200:
+        fb = _random_fourbar(rng)
+        found = [a for a in arcs(fb, math.radians(10.0)) if not a.closed]
+        if not found:
+            continue
+        a = found[0]
+        phi = rng.uniform(a.lo + 0.05 * (a.hi - a.lo), a.hi - 0.05 * (a.hi - a.lo))
+        pins = [complex(*p) for p in (*fb.ground.tolist(), *fb.coupler.tolist())]
+        q = rng.normal(size=3)
+        cq, rq = complex(q[0], q[1]) + complex(math.cos(q[2]), math.sin(q[2])) * cbar, complex(
+            math.cos(q[2]), math.sin(q[2]))
+
+        args = (*pins, fb.crank, fb.follower, M, J, cbar, a.sigma)
+
+        def f(x, k=0, args=args, cq=cq, rq=rq):
+            return _sq_dist(*args, x, cq, rq)[k]
+
+        f0, f1, f2 = (f(phi, k) for k in range(3))
+        scale = abs(f0) + abs(f1) + abs(f2) + 1.0
+        assert abs(f1 - (f(phi + h) - f(phi - h)) / (2 * h)) < 1e-6 * scale
+        assert abs(f2 - (f(phi + h) - 2 * f0 + f(phi - h)) / h**2) < 1e-4 * scale
+        assert abs(f2 - (f(phi + h / 10, 1) - f(phi - h / 10, 1)) / (h / 5)) < 1e-6 * scale
+        # and the distance is the metric's, at the pose of the arc
+        pose = configuration(fb, phi, a.sigma).pose
+        assert abs(math.sqrt(f0) - metric.distance(pose, q)) < 1e-10 * (1.0 + math.sqrt(f0))
+        checked += 1
+
+
+def test_arc_closest_reports_the_configurations_of_its_crank_angles():
+    rng = np.random.default_rng(9)
+    done = 0
+    while done < 30:
+        fb = _random_fourbar(rng)
+        q = np.column_stack([rng.normal(size=(6, 2)), rng.uniform(-np.pi, np.pi, 6)])
+        for ordered in (False, True):
+            got = arc_closest(fb, q, Metric.default_for(q), math.radians(20.0), ordered)
+            if got is None:
+                continue
+            ref = configuration(got.fourbar, got.closest.crank_angle, got.arc.sigma).pose
+            assert np.allclose(got.closest.pose[:, :2], ref[:, :2], atol=1e-12 * fb.size)
+            assert np.allclose(np.angle(np.exp(1j * (got.closest.pose[:, 2] - ref[:, 2]))), 0.0, atol=1e-12)
+            d = Metric.default_for(q).distance(got.closest.pose, q)
+            assert np.allclose(got.closest.distance, d, rtol=1e-9, atol=1e-12 * fb.size)
+            done += 1
 
 
 def test_an_out_of_order_or_two_branch_set_is_not_drivable():

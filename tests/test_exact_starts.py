@@ -49,6 +49,26 @@ def test_exact_starts_need_five_poses_and_follow_the_seed():
     assert [s.params.tolist() for s, _ in starts] == [s.params.tolist() for s, _ in make_starts(task, 8, 0)]
 
 
+def test_the_workers_draw_the_starts_of_make_starts():
+    """Each start is drawn by the process that evolves it (its plan carries its seed): the same
+    four-bars as :func:`make_starts` draws in one process, and the same count of redraws."""
+    from pipeline.drivable import arcs
+    from pipeline.executors import ProcessExecutor
+    from pipeline.penalties import default_settings
+
+    task = load_task(builtin_task_path("hsieh2017-9"))
+    settings = default_settings({})
+    rejected: list[int] = []
+    drawn = make_starts(task, 6, 5, mu_min=settings.transmission_bound, rejected=rejected)
+    assert all(arcs(fb, settings.transmission_bound) or arcs(swapped(fb), settings.transmission_bound)
+               for fb, _ in drawn)
+    with ProcessExecutor(2) as ex:
+        res = synthesize(task, starts=6, seed=5, executor=ex, max_iterations=3)
+    # the rows-first starts (odd index) record the four-bar the arc phase began from
+    assert [c.start.params.tolist() for c in res.all[::2]] == [fb.params.tolist() for fb, _ in drawn[::2]]
+    assert res.timings["rejected_starts"] == rejected[0]
+
+
 def test_a_near_degenerate_exact_task_is_recovered_by_the_multi_start():
     """Nine poses within 4° of crank motion (the evolution alone used to stall near a slider-like
     dyad here): the exact starts bring the multi-start to the exact four-bar."""

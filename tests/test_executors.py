@@ -232,3 +232,51 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path):
     while any(alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(alive(w) for w in workers)
+
+
+def _pid(_: int) -> int:
+    return os.getpid()
+
+
+FORKED = """
+import os
+from pipeline.executors import ProcessExecutor, fork_is_safe
+
+def pid(_):
+    return os.getppid()
+
+if __name__ == "__main__":
+    assert fork_is_safe()
+    with ProcessExecutor(workers=2) as ex:
+        ex.fork = True
+        ex.start()
+        print(ex._forked, set(ex.map(pid, range(4))) == {os.getpid()})
+"""
+
+
+def test_workers_fork_this_process_only_while_no_other_thread_runs(tmp_path):
+    import subprocess
+    import sys
+    import threading
+
+    from pipeline.executors import fork_is_safe
+
+    script = tmp_path / "forked.py"
+    script.write_text(FORKED)
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["True", "True"]  # forked: the workers' parent is this process
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    try:
+        assert not fork_is_safe()
+        with ProcessExecutor(workers=2) as ex:
+            ex.fork = True
+            ex.start()
+            assert not ex._forked  # the fork server's children instead
+            assert [seeded_work(s) for s in SEEDS] == ex.map(seeded_work, SEEDS)
+            assert os.getpid() not in ex.map(_pid, range(4))
+    finally:
+        stop.set()
+        t.join()
