@@ -33,7 +33,8 @@ from .se2 import to_affine
 
 #: The kernels that :func:`warm_up` prepares (the ones called from Python; they compile their callees).
 KERNELS: tuple[Any, ...] = (
-    closest._kernel, evolution._gradients_kernel, evolution._rows_kernel, penalties._following_kernel,
+    closest._kernel, evolution._gradients_kernel, evolution._rows_kernel, evolution._end_rows_kernel,
+    penalties._following_kernel,
     penalties._folding_kernel, penalties._rows_kernel, drivable._arcs_closest_kernel,
 )
 #: A crank-rocker with its targets: every penalty group has active rows at its closest poses.
@@ -125,6 +126,8 @@ def _warm_rows() -> None:
     evolution.constraint_gradients(_FOURBAR, to_affine(cl.pose))
     penalties.penalty_rows(_FOURBAR, cl, penalties.PenaltySettings.from_json(_ALL_GROUPS), 1.0, metric=m)
     drivable.arc_closest(_FOURBAR, _TARGETS, m, 0.0, True)  # the drivable arcs' kernel
+    X = to_affine(cl.pose)
+    evolution.end_rows(_FOURBAR, X, ["min"] * len(X), m.coords(X), m.L, np.linalg.inv(m.L).T, 0.5)
 
 
 def _fake_closest() -> closest.ClosestPoses:

@@ -28,7 +28,8 @@ pose of the arc; an ordered task: the best assignment in order, by dynamic progr
 ``ARC_SAMPLES`` samples of the arc in either direction, O(n·K)); each pose is refined by Newton's method
 on the crank angle, bounded by the arc's ends; the arc of least total squared distance wins. A target
 whose best pose is an end of the arc is flagged (``at_end``): it moves with that end when the shape
-changes (:func:`end_constraint` gives the equation that bounds it, for the evolution's rows).
+changes (:func:`pipeline.evolution.end_constraint` gives the equation that bounds it, for the
+evolution's rows).
 """
 
 from __future__ import annotations
@@ -62,6 +63,9 @@ END_TOL = 1e-12
 ARC_TOL = 1e-9
 #: Slack (radians) on the transmission bound when judging given configurations (rounding only).
 MU_TOL = math.radians(1e-6)
+#: The coarse search steps the crank direction by rotation and recomputes it exactly every this many
+#: samples.
+RECENTRE = 32
 #: Cuts tried on a closed arc for an ordered assignment (the working range cannot wrap past a cut).
 CLOSED_CUTS = 16
 #: Pivot names: the crank is at A0 (``ground[0]``) or at B0 (``ground[1]``).
@@ -326,7 +330,7 @@ class ArcPoses:
 
     def held(self) -> tuple[Array, list[str]]:
         """The targets held at an end of the arc (indices) and the equation that bounds each end
-        (:attr:`Arc.lo_end` or :attr:`Arc.hi_end`, for :func:`end_constraint`)."""
+        (:attr:`Arc.lo_end` or :attr:`Arc.hi_end`, for :func:`pipeline.evolution.end_constraint`)."""
         idx = np.nonzero(self.at_end)[0]
         return idx, [self.arc.lo_end if self.at_end[j] < 0 else self.arc.hi_end for j in idx]
 
@@ -368,7 +372,14 @@ def _frame(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: floa
            sigma: float, phi: float) -> tuple[complex, complex]:
     """The configuration at crank angle ``phi`` and sign ``sigma``: the image of the feature points'
     barycenter and the rotation ``e^{iθ}`` (complex numbers)."""
-    A = A0 + r1 * complex(math.cos(phi), math.sin(phi))
+    return _frame_at(A0, B0, a, b, r1, r2, cbar, sigma, complex(math.cos(phi), math.sin(phi)))
+
+
+@njit(cache=True, error_model="numpy")
+def _frame_at(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, cbar: complex,
+              sigma: float, u: complex) -> tuple[complex, complex]:
+    """:func:`_frame` at the crank direction ``u = e^{iφ}``."""
+    A = A0 + r1 * u
     v = B0 - A
     e2 = v.real * v.real + v.imag * v.imag
     hh = (b - a).real ** 2 + (b - a).imag ** 2
@@ -485,8 +496,15 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
     span = hi - lo
     dphi = span / K if closed else span / (K - 1)
     D2 = np.empty((n, K))
+    # the crank pin's angle steps by dphi: e^{iφ} by rotation, recentred on the exact value every
+    # RECENTRE samples (the rounding of the coarse search stays below 1e-14)
+    step_rot = complex(math.cos(dphi), math.sin(dphi))
+    u = complex(math.cos(lo), math.sin(lo))
     for k in range(K):
-        c, rot = _frame(A0, B0, a, b, r1, r2, cbar, sigma, lo + k * dphi)
+        if k % RECENTRE == 0:
+            u = complex(math.cos(lo + k * dphi), math.sin(lo + k * dphi))
+        c, rot = _frame_at(A0, B0, a, b, r1, r2, cbar, sigma, u)
+        u *= step_rot
         for j in range(n):
             dc, dr = c - cq[j], rot - rq[j]
             D2[j, k] = (M * (dc.real * dc.real + dc.imag * dc.imag)
@@ -630,55 +648,6 @@ def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: floa
             pose_out[j, 1] = t.imag
             pose_out[j, 2] = math.atan2(rot.imag, rot.real)
     return pb, kb, best
-
-
-# --- the equation that bounds an arc's end -----------------------------------------------------------
-def end_constraint(fb: FourBar, X: ArrayLike, kind: str, mu_min: float) -> tuple[Array, Array]:
-    """The sixth constraint that fixes a configuration at an end of a drivable arc, for affine poses
-    ``X (m, 2, 3)`` of ``fb`` (driven at A0): its gradient with respect to ``X`` ``(m, 2, 3)`` and to
-    the shape parameters ``s`` ``(m, 10)``.
-
-    ``kind`` ``"min"``/``"max"``: ``F6 = |A − B0|² − (h² + ρ2² ∓ 2 h ρ2 cos μ_min)`` (μ = μ_min or
-    π − μ_min); ``"dead"``: ``F6 = (B0 − A) × (B − A)`` (A, B0 and B collinear: a crank dead point,
-    where the first form is stationary along the motion). ``A = X m1``, ``B = X m2`` with
-    ``m_i = [a_i, b_i, 1]``.
-    """
-    X = np.asarray(X, dtype=float)
-    s = fb.params
-    m1 = np.array([s[0], s[1], 1.0])
-    m2 = np.array([s[5], s[6], 1.0])
-    B0 = s[7:9]
-    R = X[:, :, :2]
-    A = X @ m1
-    B = X @ m2
-    m = len(X)
-    dX = np.zeros((m, 2, 3))
-    ds = np.zeros((m, 10))
-    if kind == "dead":
-        u, w = B0 - A, B - A
-        perp = lambda v: np.stack([v[:, 1], -v[:, 0]], axis=1)  # noqa: E731  ∂(v × b)/∂v
-        gA = perp(u - w)
-        gB = np.stack([-u[:, 1], u[:, 0]], axis=1)
-        gB0 = perp(w)
-        dX = gA[:, :, None] * m1[None, None, :] + gB[:, :, None] * m2[None, None, :]
-        ds[:, 0:2] = np.einsum("mk,mkl->ml", gA, R)
-        ds[:, 5:7] = np.einsum("mk,mkl->ml", gB, R)
-        ds[:, 7:9] = gB0
-        return dX, ds
-    sign = -1.0 if kind == "min" else 1.0
-    c = math.cos(mu_min)
-    h, r2 = fb.coupler_length, fb.follower
-    e = A - B0
-    dX = 2.0 * e[:, :, None] * m1[None, None, :]
-    ds[:, 0:2] = 2.0 * np.einsum("mk,mkl->ml", e, R)
-    ds[:, 7:9] = -2.0 * e
-    dE_dh = 2.0 * h + sign * 2.0 * r2 * c
-    dE_dr2 = 2.0 * r2 + sign * 2.0 * h * c
-    dh = np.array([s[0] - s[5], s[1] - s[6]]) / h  # ∂h/∂(a1, b1) = −∂h/∂(a2, b2)
-    ds[:, 0:2] -= dE_dh * dh
-    ds[:, 5:7] += dE_dh * dh
-    ds[:, 9] -= dE_dr2
-    return dX, ds
 
 
 # --- choosing the driven pivot ---------------------------------------------------------------------

@@ -65,7 +65,7 @@ from numba import njit
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
-from .drivable import ArcPoses, arc_closest, end_constraint
+from .drivable import END_KINDS, ArcPoses, arc_closest
 from .fourbar import FourBar, dyad_solve
 from .metric import Metric
 from .penalties import PenaltyRows, PenaltySettings, penalty_rows
@@ -206,30 +206,137 @@ def _rows(fourbar: FourBar, X: Array, Yq: Array, L: Array, Linv_T: Array) -> tup
     return A, b, Q
 
 
+def end_constraint(fb: FourBar, X: ArrayLike, kind: str, mu_min: float) -> tuple[Array, Array]:
+    """The sixth constraint that fixes a configuration at an end of a drivable arc, for affine poses
+    ``X (m, 2, 3)`` of ``fb`` (driven at A0): its gradient with respect to ``X`` ``(m, 2, 3)`` and to
+    the shape parameters ``s`` ``(m, 10)``.
+
+    ``kind`` ``"min"``/``"max"``: ``F6 = |A − B0|² − (h² + ρ2² ∓ 2 h ρ2 cos μ_min)`` (μ = μ_min or
+    π − μ_min); ``"dead"``: ``F6 = (B0 − A) × (B − A)`` (A, B0 and B collinear: a crank dead point,
+    where the first form is stationary along the motion). ``A = X m1``, ``B = X m2`` with
+    ``m_i = [a_i, b_i, 1]``. Compiled (:func:`end_gradient`, which the evolution's rows call too).
+    """
+    if kind not in END_KINDS[1:]:
+        raise ValueError(f"kind must be one of {END_KINDS[1:]}, not {kind!r}")
+    X = np.ascontiguousarray(X, dtype=float).reshape(-1, 2, 3)
+    dX, ds = np.empty((len(X), 2, 3)), np.empty((len(X), 10))
+    for j in range(len(X)):
+        end_gradient(fb.params, X[j], END_KINDS.index(kind), math.cos(mu_min), dX[j], ds[j])
+    return dX, ds
+
+
+@njit(cache=True, error_model="numpy")
+def end_gradient(s: Array, X: Array, code: int, cos_mu: float, gX: Array, gs: Array) -> None:
+    """:func:`end_constraint` at one affine pose ``X (2, 3)`` of the four-bar of shape parameters
+    ``s (10,)``; ``code`` the index of the end's kind in :data:`END_KINDS`, ``cos_mu = cos μ_min``.
+    Fills ``gX (2, 3)`` and ``gs (10,)``."""
+    gX[:] = 0.0
+    gs[:] = 0.0
+    m1 = (s[0], s[1], 1.0)
+    m2 = (s[5], s[6], 1.0)
+    ax = X[0, 0] * s[0] + X[0, 1] * s[1] + X[0, 2]
+    ay = X[1, 0] * s[0] + X[1, 1] * s[1] + X[1, 2]
+    if code == 3:  # dead point: (B0 − A) × (B − A)
+        bx = X[0, 0] * s[5] + X[0, 1] * s[6] + X[0, 2]
+        by = X[1, 0] * s[5] + X[1, 1] * s[6] + X[1, 2]
+        u0, u1 = s[7] - ax, s[8] - ay
+        w0, w1 = bx - ax, by - ay
+        gA = (u1 - w1, -(u0 - w0))  # ∂/∂A, with ∂(v × b)/∂v = (b_y, −b_x)
+        gB = (-u1, u0)
+        for r in range(2):
+            for c in range(3):
+                gX[r, c] = gA[r] * m1[c] + gB[r] * m2[c]
+        for col in range(2):
+            gs[col] = gA[0] * X[0, col] + gA[1] * X[1, col]
+            gs[5 + col] = gB[0] * X[0, col] + gB[1] * X[1, col]
+        gs[7], gs[8] = w1, -w0
+        return
+    sign = -1.0 if code == 1 else 1.0
+    e = (ax - s[7], ay - s[8])
+    for r in range(2):
+        for c in range(3):
+            gX[r, c] = 2.0 * e[r] * m1[c]
+    for col in range(2):
+        gs[col] = 2.0 * (e[0] * X[0, col] + e[1] * X[1, col])
+    gs[7], gs[8] = -2.0 * e[0], -2.0 * e[1]
+    dx, dy = s[0] - s[5], s[1] - s[6]
+    h, r2 = math.hypot(dx, dy), s[9]
+    de_dh = 2.0 * h + sign * 2.0 * r2 * cos_mu
+    de_dr2 = 2.0 * r2 + sign * 2.0 * h * cos_mu
+    gs[0] -= de_dh * dx / h  # ∂h/∂(a1, b1) = −∂h/∂(a2, b2)
+    gs[1] -= de_dh * dy / h
+    gs[5] += de_dh * dx / h
+    gs[6] += de_dh * dy / h
+    gs[9] -= de_dr2
+
+
 def end_rows(fourbar: FourBar, X: Array, kinds: list[str], Yq: Array, L: Array, Linv_T: Array,
              mu_min: float) -> tuple[Array, Array]:
     """Rows for targets matched at an end of their drivable arc (:mod:`pipeline.drivable`).
 
     There the closest pose cannot slide along the motion: it is the configuration fixed by the five
-    constraints and the sixth equation that bounds the arc (:func:`pipeline.drivable.end_constraint`,
+    constraints and the sixth equation that bounds the arc (:func:`end_constraint`,
     ``kinds`` per target). Differentiating all six, ``N6 ṗ = −F_s ṡ`` with ``N6 (6×6)`` their gradients
     in the metric's coordinates, so ``J = −N6⁻¹ F_s`` is the whole motion of the pose and the rows are
     ``J ṡ ≈ q − p`` in all six coordinates. ``X (m, 2, 3)`` closest poses, ``Yq (m, 6)`` targets.
-    Returns ``A (m, 6, 10)``, ``b (m, 6)``.
+    Returns ``A (m, 6, 10)``, ``b (m, 6)`` (not finite where ``N6`` is singular). Compiled:
+    :func:`_end_rows_kernel`.
     """
     m = len(X)
-    dX, Fs = constraint_gradients(fourbar, X)
-    dX6 = np.empty((m, 6, 2, 3))
-    Fs6 = np.empty((m, 6, 10))
-    dX6[:, :5], Fs6[:, :5] = dX, Fs
-    for kind in set(kinds):
-        sel = np.array([k == kind for k in kinds])
-        gX, gs = end_constraint(fourbar, X[sel], kind, mu_min)
-        dX6[sel, 5], Fs6[sel, 5] = gX, gs
-    N6 = (dX6 @ Linv_T).reshape(m, 6, 6)
-    A = -np.linalg.solve(N6, Fs6)
-    b = Yq - (X @ L).reshape(m, 6)
+    A, b = np.empty((m, 6, 10)), np.empty((m, 6))
+    codes = np.array([END_KINDS.index(k) for k in kinds], dtype=np.int64)
+    c = np.ascontiguousarray
+    _end_rows_kernel(fourbar.params, c(X, dtype=float), codes, c(Yq, dtype=float).reshape(m, 6),
+                     c(L, dtype=float), c(Linv_T, dtype=float), math.cos(mu_min), A, b)
     return A, b
+
+
+@njit(cache=True, error_model="numpy")
+def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv_T: Array, cos_mu: float,
+                     A: Array, b: Array) -> None:
+    """:func:`end_rows`: fills ``A (m, 6, 10)`` and ``b (m, 6)``; ``N6 A_j = −F_s`` is solved by
+    Gaussian elimination with partial pivoting."""
+    dX, Fs = np.empty((5, 2, 3)), np.empty((5, 10))
+    gX, gs = np.empty((2, 3)), np.empty(10)
+    N, F = np.empty((6, 6)), np.empty((6, 10))
+    for j in range(X.shape[0]):
+        _gradients_kernel(s, X[j], dX, Fs)
+        end_gradient(s, X[j], codes[j], cos_mu, gX, gs)
+        for i in range(6):  # N[i] = vec(∂F_i/∂X L⁻ᵀ): the gradient in Y = X L
+            for r in range(2):
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += (dX[i, r, k] if i < 5 else gX[r, k]) * Linv_T[k, c]
+                    N[i, 3 * r + c] = acc
+            for c in range(10):
+                F[i, c] = -(Fs[i, c] if i < 5 else gs[c])
+        for k in range(6):
+            p = k
+            for r in range(k + 1, 6):
+                if abs(N[r, k]) > abs(N[p, k]):
+                    p = r
+            if p != k:
+                for c in range(6):
+                    N[k, c], N[p, c] = N[p, c], N[k, c]
+                for c in range(10):
+                    F[k, c], F[p, c] = F[p, c], F[k, c]
+            for r in range(k + 1, 6):
+                f = N[r, k] / N[k, k]
+                for c in range(k, 6):
+                    N[r, c] -= f * N[k, c]
+                for c in range(10):
+                    F[r, c] -= f * F[k, c]
+        for k in range(5, -1, -1):
+            for c in range(10):
+                acc = F[k, c]
+                for i in range(k + 1, 6):
+                    acc -= N[k, i] * A[j, i, c]
+                A[j, k, c] = acc / N[k, k]
+        for r in range(2):
+            for c in range(3):
+                b[j, 3 * r + c] = Yq[j, 3 * r + c] - (X[j, r, 0] * L[0, c] + X[j, r, 1] * L[1, c]
+                                                      + X[j, r, 2] * L[2, c])
 
 
 @njit(cache=True, error_model="numpy")
