@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike
 from .closest import ClosestPoses, metric_constants
 from .fourbar import FourBar, crank_interval_cosines, pins_of_pose, sigma_of
 from .metric import Metric
-from .se2 import Array, wrap
+from .se2 import Array
 
 #: Samples of an arc (crank angles, ends included) in the coarse search of :func:`arc_closest`.
 ARC_SAMPLES = 256
@@ -353,17 +353,15 @@ def arc_closest(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, 
     n = len(q)
     M, J, cbar = metric_constants(metric)
     first, last = (0, 1) if driver == "either" else ((1, 1) if driver == "B0" else (0, 0))
-    phi, f, ends = np.empty(n), np.empty(n), np.empty(n, dtype=np.int64)
-    pose, row = np.empty((n, 3)), np.empty(ARC_COLUMNS)
+    out, ends, row = np.empty((n, 6)), np.empty(n, dtype=np.int64), np.empty(ARC_COLUMNS)
     p, k, cost = _arcs_closest_kernel(fb.params, first, last, float(mu_min), M, J, cbar, q, ordered, samples,
-                                      CLOSED_CUTS, REFINE_ITERATIONS, END_TOL, phi, f, ends, pose, row)
+                                      CLOSED_CUTS, REFINE_ITERATIONS, END_TOL, out, ends, row)
     if p < 0:
         return None
     arc = _arc_of(row)
-    dist = np.sqrt(np.maximum(f, 0.0))
-    cl = ClosestPoses(pose=pose, crank_angle=wrap(phi), sigma=np.full(n, arc.sigma), circuit=np.full(n, k),
-                      distance=dist)
-    return ArcPoses(driven(fb, PIVOTS[p]), PIVOTS[p], arc, cl, ends, cost, float(mu_min), ordered, phi)
+    cl = ClosestPoses(pose=out[:, 3:], crank_angle=out[:, 2], sigma=np.full(n, arc.sigma),
+                      circuit=np.full(n, k), distance=out[:, 1])
+    return ArcPoses(driven(fb, PIVOTS[p]), PIVOTS[p], arc, cl, ends, cost, float(mu_min), ordered, out[:, 0])
 
 
 # --- the kernel ------------------------------------------------------------------------------------
@@ -500,15 +498,19 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
     # RECENTRE samples (the rounding of the coarse search stays below 1e-14)
     step_rot = complex(math.cos(dphi), math.sin(dphi))
     u = complex(math.cos(lo), math.sin(lo))
+    cx, cy, rx, ry = np.empty(K), np.empty(K), np.empty(K), np.empty(K)
     for k in range(K):
         if k % RECENTRE == 0:
             u = complex(math.cos(lo + k * dphi), math.sin(lo + k * dphi))
         c, rot = _frame_at(A0, B0, a, b, r1, r2, cbar, sigma, u)
         u *= step_rot
-        for j in range(n):
-            dc, dr = c - cq[j], rot - rq[j]
-            D2[j, k] = (M * (dc.real * dc.real + dc.imag * dc.imag)
-                        + J * (dr.real * dr.real + dr.imag * dr.imag))
+        cx[k], cy[k], rx[k], ry[k] = c.real, c.imag, rot.real, rot.imag
+    for j in range(n):  # (contiguous in k, so that the loop vectorises)
+        qx, qy, tx, ty = cq[j].real, cq[j].imag, rq[j].real, rq[j].imag
+        row = D2[j]
+        for k in range(K):
+            dx, dy, ex, ey = cx[k] - qx, cy[k] - qy, rx[k] - tx, ry[k] - ty
+            row[k] = M * (dx * dx + dy * dy) + J * (ex * ex + ey * ey)
     d = 1
     blo = np.full(n, lo if not closed else -np.inf)
     bhi = np.full(n, hi if not closed else np.inf)
@@ -607,13 +609,13 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
 @njit(cache=True, error_model="numpy")
 def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: float, J: float, cbar: complex,
                          q: Array, ordered: bool, K: int, cuts: int, iterations: int, end_tol: float,
-                         phi_out: Array, f_out: Array, at_end: Array, pose_out: Array, arc_out: Array
-                         ) -> tuple[int, int, float]:
+                         out: Array, at_end: Array, arc_out: Array) -> tuple[int, int, float]:
     """:func:`arc_closest` of the four-bar of shape parameters ``s (10,)`` driven at the pivots
     ``first … last`` (0: A0, 1: B0, the dyads swapped): :func:`_arc_kernel` on every arc of each, the
-    first of least total squared distance kept. Fills its outputs, the coupler poses
-    ``pose_out (n, 3)`` and its row ``arc_out (6,)``; returns ``(pivot, arc index, total)``, pivot
-    −1 when no arc gives a finite total."""
+    first of least total squared distance kept. Fills, for it, ``out (n, 6)`` (per target: the
+    unwrapped crank angle, the distance, the crank angle wrapped to (−π, π], the coupler pose x, y, θ),
+    the end flags ``at_end (n,)`` and its row ``arc_out (6,)``; returns ``(pivot, arc index, total
+    squared distance)``, pivot −1 when no arc gives a finite total."""
     n = q.shape[0]
     rows = np.empty((4, ARC_COLUMNS))
     sp = np.empty(10)
@@ -633,8 +635,8 @@ def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: floa
                                cuts, iterations, end_tol, phi, f, ends)
             if math.isfinite(cost) and cost < best:
                 best, pb, kb = cost, p, k
-                phi_out[:] = phi
-                f_out[:] = f
+                out[:, 0] = phi
+                out[:, 1] = f
                 at_end[:] = ends
                 arc_out[:] = rows[k]
                 kept[:] = sp
@@ -642,11 +644,13 @@ def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: floa
         A0, B0 = complex(kept[2], kept[3]), complex(kept[7], kept[8])
         a, b = complex(kept[0], kept[1]), complex(kept[5], kept[6])
         for j in range(n):
-            _, rot = _frame(A0, B0, a, b, kept[4], kept[9], cbar, arc_out[2], phi_out[j])
-            t = A0 + kept[4] * complex(math.cos(phi_out[j]), math.sin(phi_out[j])) - rot * a
-            pose_out[j, 0] = t.real
-            pose_out[j, 1] = t.imag
-            pose_out[j, 2] = math.atan2(rot.imag, rot.real)
+            t = out[j, 0]
+            _, rot = _frame(A0, B0, a, b, kept[4], kept[9], cbar, arc_out[2], t)
+            pin = A0 + kept[4] * complex(math.cos(t), math.sin(t)) - rot * a
+            out[j, 1] = math.sqrt(max(out[j, 1], 0.0))
+            w = (t + math.pi) % (2.0 * math.pi) - math.pi  # as pipeline.se2.wrap
+            out[j, 2] = w + 2.0 * math.pi if w <= -math.pi else w
+            out[j, 3], out[j, 4], out[j, 5] = pin.real, pin.imag, math.atan2(rot.imag, rot.real)
     return pb, kb, best
 
 
