@@ -35,7 +35,7 @@ from .se2 import to_affine
 KERNELS: tuple[Any, ...] = (
     closest._kernel, evolution._gradients_kernel, evolution._rows_kernel, evolution._end_rows_kernel,
     penalties._following_kernel,
-    penalties._folding_kernel, penalties._rows_kernel, drivable._arcs_closest_kernel,
+    penalties._folding_kernel, penalties._rows_kernel, drivable._arcs_closest_kernel, drivable._arcs_kernel,
 )
 #: A crank-rocker with its targets: every penalty group has active rows at its closest poses.
 _FOURBAR = FourBar(ground=np.array([[0.0, 0.0], [1.0, 0.0]]), coupler=np.array([[0.0, 0.0], [0.8, 0.3]]),
@@ -83,7 +83,7 @@ def warm_up(progress: Callable[[str], None] | None = None) -> float:
         progress("compiling the numerical kernels (the first run after an install or an update; "
                  "they are cached for later runs) …")
     helper = _start_helper() if cold else None  # the rows' kernels in a second process meanwhile
-    _warm_closest()
+    _warm_poses()
     if helper is None or helper.wait() != 0:  # (a helper that failed: compile them here)
         _warm_rows()
     # everything loaded: one pass through the code that uses it
@@ -113,19 +113,22 @@ def _metric() -> Metric:
     return Metric.from_points(np.array([[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]]))
 
 
-def _warm_closest() -> None:
-    """Compile (or load) the closest-pose kernel."""
+def _warm_poses() -> None:
+    """Compile (or load) the kernels of the closest poses: global, and on the drivable arcs (about half
+    of the compiling; :func:`_warm_rows` is the other half)."""
     closest.closest_poses(_FOURBAR, _TARGETS, _metric())
+    drivable.arcs(_FOURBAR, 0.5)
+    drivable.arc_closest(_FOURBAR, _TARGETS, _metric(), 0.0, True)
 
 
 def _warm_rows() -> None:
-    """Compile (or load) the kernels of the evolution's and the penalties' rows."""
+    """Compile (or load) the kernels of the evolution's rows (at the targets and at arc ends) and the
+    penalties' rows."""
     m = _metric()
     cl = closest.closest_poses(_FOURBAR, _TARGETS, m) if _has_cache(closest._kernel) else _fake_closest()
     evolution.normal_rows(_FOURBAR, cl.pose, _TARGETS, m)
     evolution.constraint_gradients(_FOURBAR, to_affine(cl.pose))
     penalties.penalty_rows(_FOURBAR, cl, penalties.PenaltySettings.from_json(_ALL_GROUPS), 1.0, metric=m)
-    drivable.arc_closest(_FOURBAR, _TARGETS, m, 0.0, True)  # the drivable arcs' kernel
     X = to_affine(cl.pose)
     evolution.end_rows(_FOURBAR, X, ["min"] * len(X), m.coords(X), m.L, np.linalg.inv(m.L).T, 0.5)
 

@@ -349,7 +349,7 @@ def arc_closest(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, 
     This is the evolution's inner loop (one call per iteration and trial), so it is one kernel call
     (:func:`_arcs_closest_kernel`: the arcs of each pivot, the assignment on each, the poses of the
     best); the working range (:attr:`ArcPoses.drivability`) is worked out only when asked for."""
-    q = np.ascontiguousarray(targets, dtype=float).reshape(-1, 3)
+    q = np.array(targets, dtype=float, order="C").reshape(-1, 3)  # a writable copy: one signature
     n = len(q)
     M, J, cbar = metric_constants(metric)
     first, last = (0, 1) if driver == "either" else ((1, 1) if driver == "B0" else (0, 0))
@@ -512,8 +512,9 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
             dx, dy, ex, ey = cx[k] - qx, cy[k] - qy, rx[k] - tx, ry[k] - ty
             row[k] = M * (dx * dx + dy * dy) + J * (ex * ex + ey * ey)
     d = 1
-    blo = np.full(n, lo if not closed else -np.inf)
-    bhi = np.full(n, hi if not closed else np.inf)
+    blo, bhi = np.empty(n), np.empty(n)
+    for j in range(n):
+        blo[j], bhi[j] = (lo, hi) if not closed else (-np.inf, np.inf)
     for j in range(n):
         kb = 0
         for k in range(1, K):
@@ -635,11 +636,12 @@ def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: floa
                                cuts, iterations, end_tol, phi, f, ends)
             if math.isfinite(cost) and cost < best:
                 best, pb, kb = cost, p, k
-                out[:, 0] = phi
-                out[:, 1] = f
-                at_end[:] = ends
-                arc_out[:] = rows[k]
-                kept[:] = sp
+                for j in range(n):  # (loops: slice assignments are slow to compile)
+                    out[j, 0], out[j, 1], at_end[j] = phi[j], f[j], ends[j]
+                for i in range(ARC_COLUMNS):
+                    arc_out[i] = rows[k, i]
+                for i in range(10):
+                    kept[i] = sp[i]
     if pb >= 0:
         A0, B0 = complex(kept[2], kept[3]), complex(kept[7], kept[8])
         a, b = complex(kept[0], kept[1]), complex(kept[5], kept[6])

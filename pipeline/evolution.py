@@ -230,8 +230,11 @@ def end_gradient(s: Array, X: Array, code: int, cos_mu: float, gX: Array, gs: Ar
     """:func:`end_constraint` at one affine pose ``X (2, 3)`` of the four-bar of shape parameters
     ``s (10,)``; ``code`` the index of the end's kind in :data:`END_KINDS`, ``cos_mu = cos μ_min``.
     Fills ``gX (2, 3)`` and ``gs (10,)``."""
-    gX[:] = 0.0
-    gs[:] = 0.0
+    for r in range(2):  # (loops: slice assignments are slow to compile)
+        for c in range(3):
+            gX[r, c] = 0.0
+    for c in range(10):
+        gs[c] = 0.0
     m1 = (s[0], s[1], 1.0)
     m2 = (s[5], s[6], 1.0)
     ax = X[0, 0] * s[0] + X[0, 1] * s[1] + X[0, 2]
@@ -343,8 +346,12 @@ def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv
 def _gradients_kernel(s: Array, X: Array, dX: Array, Fs: Array) -> None:
     """:func:`constraint_gradients` at one affine displacement ``X (2, 3)``: fills ``dX (5, 2, 3)``
     and ``Fs (5, 10)``."""
-    dX[:] = 0.0
-    Fs[:] = 0.0
+    for i in range(5):  # (loops: slice assignments are slow to compile)
+        for c in range(10):
+            Fs[i, c] = 0.0
+        for r in range(2):
+            for c in range(3):
+                dX[i, r, c] = 0.0
     dX[0, 0, 0], dX[0, 1, 1] = 1.0, -1.0
     dX[1, 0, 1], dX[1, 1, 0] = 1.0, 1.0
     dX[2, 0, 0], dX[2, 1, 0] = 2.0 * X[0, 0], 2.0 * X[1, 0]
@@ -407,9 +414,9 @@ def _rows_kernel(s: Array, X: Array, Yq: Array, L: Array, Linv_T: Array, A: Arra
                 R[k, c] = N[k, c]
         # Q = H_0 … H_4 I[:, :5]
         Qj = Q[j]
-        Qj[:] = 0.0
-        for i in range(5):
-            Qj[i, i] = 1.0
+        for r in range(6):
+            for c in range(5):
+                Qj[r, c] = 1.0 if r == c else 0.0
         for k in range(4, -1, -1):
             for c in range(k, 5):
                 w = 0.0

@@ -75,11 +75,16 @@ class FourBar:
             object.__setattr__(self, name, arr)
         object.__setattr__(self, "crank", float(self.crank))
         object.__setattr__(self, "follower", float(self.follower))
-        (xi1, eta1), (xi2, eta2) = self.ground.tolist()
-        (a1, b1), (a2, b2) = self.coupler.tolist()
-        s = np.array([a1, b1, xi1, eta1, self.crank, a2, b2, xi2, eta2, self.follower])
-        s.setflags(write=False)
-        object.__setattr__(self, "_params", s)  # read in every iteration of the evolution
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_params", None)  # made again when asked for (read-only, as the kernels expect)
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        for name in ("ground", "coupler"):  # read-only again (pickle does not keep the flag)
+            self.__dict__[name].setflags(write=False)
 
     # --- construction ----------------------------------------------------------------------------
     @staticmethod
@@ -123,8 +128,16 @@ class FourBar:
 
     @property
     def params(self) -> Array:
-        """The ten shape parameters ``(10,)`` in the seed paper's order (read-only)."""
-        return self._params  # type: ignore[attr-defined, no-any-return]
+        """The ten shape parameters ``(10,)`` in the seed paper's order (read-only; made once, as the
+        evolution reads them in every iteration)."""
+        s = self.__dict__.get("_params")
+        if s is None:
+            (xi1, eta1), (xi2, eta2) = self.ground.tolist()
+            (a1, b1), (a2, b2) = self.coupler.tolist()
+            s = np.array([a1, b1, xi1, eta1, self.crank, a2, b2, xi2, eta2, self.follower])
+            s.setflags(write=False)
+            self.__dict__["_params"] = s
+        return s
 
     # --- derived lengths -------------------------------------------------------------------------
     @property

@@ -26,14 +26,22 @@ def wrap(angle: ArrayLike) -> Array:
 def rotation(theta: ArrayLike) -> Array:
     """Rotation matrices, ``theta : (...)`` → ``(..., 2, 2)``."""
     t = np.asarray(theta, dtype=float)
-    c, s = np.cos(t), np.sin(t)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    R = np.empty((*t.shape, 2, 2))
+    R[..., 0, 0] = R[..., 1, 1] = np.cos(t)
+    R[..., 1, 0] = np.sin(t)
+    R[..., 0, 1] = -R[..., 1, 0]
+    return R
 
 
 def to_affine(poses: ArrayLike) -> Array:
     """Poses ``(..., 3)`` → affine displacements ``(..., 2, 3)`` = ``[R(θ) | t]``."""
     p = np.asarray(poses, dtype=float)
-    return np.concatenate([rotation(p[..., 2]), p[..., :2, None]], axis=-1)
+    X = np.empty((*p.shape[:-1], 2, 3))
+    X[..., 0, 0] = X[..., 1, 1] = np.cos(p[..., 2])
+    X[..., 1, 0] = np.sin(p[..., 2])
+    X[..., 0, 1] = -X[..., 1, 0]
+    X[..., :, 2] = p[..., :2]
+    return X
 
 
 def from_affine(X: ArrayLike) -> Array:

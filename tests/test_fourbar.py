@@ -227,3 +227,15 @@ def test_non_object_is_rejected():
     for bad in ([1, 2], "fourbar", None, 3):
         with pytest.raises(InputError):
             FourBar.from_json(bad)
+
+
+def test_a_four_bar_comes_back_from_a_worker_read_only():
+    """Pickled to and from a worker process: the same four-bar, its arrays and parameters read-only
+    again (a writable copy would be another signature for the compiled kernels to compile)."""
+    import pickle
+
+    fb = FourBar.from_params(np.arange(10.0) + 1.0)
+    assert not fb.params.flags.writeable
+    back = pickle.loads(pickle.dumps(fb, protocol=4))
+    assert back.to_json() == fb.to_json() and np.array_equal(back.params, fb.params)
+    assert not (back.params.flags.writeable or back.ground.flags.writeable or back.coupler.flags.writeable)

@@ -97,12 +97,33 @@ def test_a_cold_cache_is_compiled_once_and_said_so(tmp_path):
     """A fresh numba cache folder: the first warm-up says it compiles and how long it took (the
     rows' kernels in a second process meanwhile); the next process loads them silently."""
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
-    code = ("from pipeline import compiled; compiled.warm_up(print); "
-            "print('cached', compiled.cached(), 'compiled here', compiled.compiled_signatures())")
+    code = ("from pipeline import compiled, closest, drivable; compiled.warm_up(print); "
+            "poses = [closest._kernel, drivable._arcs_closest_kernel, drivable._arcs_kernel]; "
+            "here = {k.__name__ for k in compiled.KERNELS if sum(k.stats.cache_misses.values())}; "
+            "print('cached', compiled.cached(), 'compiled here', compiled.compiled_signatures(), "
+            "'rows here', sorted(here - {k.__name__ for k in poses}), 'poses here', len(here))")
     first = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert "compiling the numerical kernels" in first.stdout
     assert "compiled the numerical kernels in" in first.stdout
-    # the parent compiled the closest-pose kernel only; the helper process compiled the rows' kernels
-    assert "cached True compiled here 1" in first.stdout
+    # the parent compiled the closest poses' kernels only (global, the arcs, the assignment on them);
+    # the helper process compiled the rows' kernels
+    assert "rows here [] poses here 3" in first.stdout
     second = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert second.stdout.strip() == "cached True compiled here 0"
+    assert second.stdout.strip() == "cached True compiled here 0 rows here [] poses here 0"
+
+
+@pytest.mark.slow
+def test_a_cold_run_compiles_nothing_after_its_warm_up(tmp_path):
+    """The default run on worker processes from a fresh numba cache: every kernel is compiled in the
+    warm-up, before the workers start, and nothing after it (no worker compiles, no second
+    signature from an array that lost its read-only flag on the way back from a worker)."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "NUMBA_DEBUG_CACHE": "1"}
+    p = subprocess.run([sys.executable, "-m", "pipeline", "run", "--out", str(tmp_path / "out"),
+                        "--executor", "processes"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                       text=True)  # numba's log (stdout) and the progress (stderr) in the order written
+    out = p.stdout
+    assert p.returncode in (0, 1), out[-2000:]
+    assert "compiled the numerical kernels in" in out
+    after = out.split("compiled the numerical kernels in", 1)[1]
+    assert "data saved" in out.split("compiled the numerical kernels in", 1)[0]  # (the log is on)
+    assert "data saved" not in after, [ln for ln in after.splitlines() if "data saved" in ln]
