@@ -19,6 +19,7 @@ distance; the closest-pose search works there.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -98,9 +99,10 @@ class Metric:
         return Metric.from_points(square)
 
     # --- derived quantities (never stored twice) -------------------------------------------------
-    @property
+    @cached_property
     def L(self) -> Array:
-        """Lower Cholesky factor, ``G = L Lᵀ``; ``X ↦ X L`` is an isometry onto R⁶."""
+        """Lower Cholesky factor, ``G = L Lᵀ``; ``X ↦ X L`` is an isometry onto R⁶ (made once, as
+        every closest pose's coordinates use it; not to be written to)."""
         return np.linalg.cholesky(self.G)
 
     @property
