@@ -263,20 +263,21 @@ def dyad_solve(
 
     The driver pin is ``A = P0 + r e^{i angle}``; the other pin ``B`` is at distance ``h`` from A and
     ``rho`` from ``Q0``, on the side ``sign`` of the line A→Q0. Returns ``(A, B, valid)``; B is NaN
-    where the circles do not meet.
+    where the circles do not meet (also where A lies on ``Q0``: there no circle of B is defined).
     """
     P0, Q0 = np.asarray(P0, dtype=complex), np.asarray(Q0, dtype=complex)
     r, rho = np.asarray(r, dtype=float), np.asarray(rho, dtype=float)
     A = P0 + r * np.exp(1j * np.asarray(angle, dtype=float))
     v = Q0 - A
     e = np.abs(v)
-    u = v / e
     h = np.asarray(h, dtype=float)
-    x = (h * h - rho * rho + e * e) / (2.0 * e)
-    h2 = h * h - x * x
-    valid = h2 >= -DEAD_POINT_TOL * h * h
-    height = np.sqrt(np.where(valid, np.maximum(h2, 0.0), np.nan))
-    B = A + u * (x + 1j * np.asarray(sign, dtype=float) * height)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # e = 0: NaN, not a warning
+        u = v / e
+        x = (h * h - rho * rho + e * e) / (2.0 * e)
+        h2 = h * h - x * x
+        valid = h2 >= -DEAD_POINT_TOL * h * h
+        height = np.sqrt(np.where(valid, np.maximum(h2, 0.0), np.nan))
+        B = A + u * (x + 1j * np.asarray(sign, dtype=float) * height)
     return A, B, valid
 
 
