@@ -12,6 +12,9 @@ pixels as a whole redraw). Every frame is mapped to one palette, made once from 
 (Pillow's adaptive palette; that frame has every colour), instead of a palette of its own per frame:
 the GIF's colours are the few of the drawing, and quantising each frame was most of the time of
 writing the file.
+
+matplotlib and Pillow are imported on the first GIF (:func:`pipeline.plots.pyplot`), so that
+:func:`frame_indices` costs no import of them.
 """
 
 from __future__ import annotations
@@ -19,16 +22,12 @@ from __future__ import annotations
 import os
 from typing import Any
 
-import matplotlib
+import numpy as np
+from numpy.typing import ArrayLike
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from numpy.typing import ArrayLike  # noqa: E402
-from PIL import Image  # noqa: E402
-
-from .fourbar import FourBar  # noqa: E402
-from .se2 import apply  # noqa: E402
+from .fourbar import FourBar
+from .plots import pyplot
+from .se2 import apply
 
 #: Frames in a GIF (a longer trajectory is subsampled evenly).
 DEFAULT_FRAMES = 48
@@ -60,6 +59,8 @@ def write_gif(path: str | os.PathLike[str], fourbar: FourBar, coupler_poses: Arr
     are drawn as arrows. Non-finite poses are skipped. Returns the number of frames written (0 if
     there is no finite pose, in which case no file is written). ``blit=False`` draws every frame
     whole (slower, the same pixels: a check of the blitting)."""
+    from PIL import Image
+
     poses = np.asarray(coupler_poses, dtype=float).reshape(-1, 3)
     poses = poses[np.all(np.isfinite(poses), axis=1)]
     idx = frame_indices(len(poses), frames)
@@ -77,6 +78,7 @@ def write_gif(path: str | os.PathLike[str], fourbar: FourBar, coupler_poses: Arr
     centre = 0.5 * (lo + hi)
     half = 0.5 * extent * (1 + 2 * MARGIN)
 
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=FIGSIZE, dpi=DPI)
     try:
         ax.set_aspect("equal")

@@ -13,7 +13,7 @@ import numpy as np
 
 from . import se2
 from .burmester import ExactSynthesis, curves
-from .plots import DPI, _save, plt
+from .plots import DPI, _save, pyplot
 from .task import Task
 
 #: The curves are sampled over a window about the Burmester points (centre points) whose half-width
@@ -30,7 +30,7 @@ def plot_burmester(path: str | os.PathLike[str], task: Task, exact: ExactSynthes
     res = exact.burmester
     q = res.poses
     L = res.scale
-    fig, (ax_m, ax_c) = plt.subplots(1, 2, figsize=(11.0, 5.2))
+    fig, (ax_m, ax_c) = pyplot().subplots(1, 2, figsize=(11.0, 5.2))
     circle = np.array([d.circle_point for d in res.dyads]).reshape(-1, 2)
     centre = np.array([d.centre_point for d in res.dyads]).reshape(-1, 2)
     inverse_q = se2.inverse(q)  # the centre points are the circle points of the inverse motion

@@ -13,26 +13,28 @@ Every function takes the output path first, then the data, writes a PNG and retu
 The end-effector outline is the polygon of the task's feature points, or, when the task has none (the
 default square is an implementation detail), a triangle pointing along the coupler's x axis with the
 size of the default square.
+
+matplotlib (about a third of a second to import) is imported on the first drawing, by
+:func:`pyplot`: a module that needs only this one's constants or :func:`outline` (the HTML page, a run
+that draws its figures in a process of its own) does not load it.
 """
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any
+from functools import cache
+from typing import TYPE_CHECKING, Any
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.patches import Polygon  # noqa: E402
+from .closest import ClosestPoses
+from .fourbar import FourBar, configuration, loops
+from .se2 import Array, apply
+from .task import Task
 
-from .closest import ClosestPoses  # noqa: E402
-from .fourbar import FourBar, configuration, loops  # noqa: E402
-from .se2 import Array, apply  # noqa: E402
-from .task import Task  # noqa: E402
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 #: Figure resolution and size (inches) of single-panel figures.
 DPI = 120
@@ -47,6 +49,17 @@ RESIDUAL_FLOOR = 1e-16
 
 TARGET_STYLE = {"facecolor": "0.25", "edgecolor": "k", "alpha": 0.85, "lw": 0.8}
 CLOSEST_STYLE = {"facecolor": "none", "edgecolor": "tab:red", "alpha": 1.0, "lw": 1.1}
+
+
+@cache
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the Agg backend (no display), imported on the first call."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def outline(task: Task) -> Array:
@@ -68,6 +81,8 @@ def _labels(ax: Axes, task: Task) -> None:
 
 
 def _shapes(ax: Axes, poses: Array, shape: Array, style: dict[str, Any], label: str) -> None:
+    from matplotlib.patches import Polygon
+
     for k, p in enumerate(np.asarray(poses, dtype=float).reshape(-1, 3)):
         if not np.all(np.isfinite(p)):
             continue
@@ -78,6 +93,8 @@ def _shapes(ax: Axes, poses: Array, shape: Array, style: dict[str, Any], label: 
 def draw_fourbar(ax: Axes, fb: FourBar, pose: Array, *, color: str = "tab:blue") -> None:
     """The four-bar in the configuration with coupler pose ``pose (3,)``: ground pivots, crank,
     coupler triangle (both moving pivots and the coupler origin) and follower."""
+    from matplotlib.patches import Polygon
+
     A0, B0 = fb.ground
     A, B = apply(pose, fb.coupler[0]), apply(pose, fb.coupler[1])
     origin = np.asarray(pose[:2], dtype=float)
@@ -118,7 +135,7 @@ def plot_poses(path: str | os.PathLike[str], fourbar: FourBar, task: Task, close
                at: int | None = None, title: str | None = None) -> str:
     """Targets and closest poses as outlines and the four-bar reaching target ``at`` (0-based;
     default the third, as in the seed paper's Figure 1). Returns ``path``."""
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, ax = pyplot().subplots(figsize=FIGSIZE)
     _panel(ax, fourbar, task, closest, 2 if at is None else at,
            title or f"{task.name}: targets and closest poses")
     ax.legend(fontsize=7, loc="best")
@@ -129,7 +146,7 @@ def plot_snapshots(path: str | os.PathLike[str], task: Task,
                    stages: Sequence[tuple[str, FourBar, ClosestPoses]], *, at: int = 2) -> str:
     """Several stages of an evolution side by side (the seed paper's Figure 1: initial four-bar,
     after 15 and after 30 iterations): ``stages`` are ``(title, four-bar, closest poses)``."""
-    fig, axes = plt.subplots(1, len(stages), figsize=(4.6 * len(stages), 4.4), squeeze=False)
+    fig, axes = pyplot().subplots(1, len(stages), figsize=(4.6 * len(stages), 4.4), squeeze=False)
     for ax, (title, fb, cl) in zip(axes[0], stages, strict=True):
         _panel(ax, fb, task, cl, at, title)
     axes[0][0].legend(fontsize=6, loc="best")
@@ -140,7 +157,7 @@ def plot_coupler_curve(path: str | os.PathLike[str], fourbar: FourBar, task: Tas
                        closest: ClosestPoses | None = None, *, title: str | None = None) -> str:
     """The path of the coupler origin on every circuit (sampled), the target positions and, if
     given, the closest poses' positions. Returns ``path``."""
-    fig, ax = plt.subplots(figsize=FIGSIZE)
+    fig, ax = pyplot().subplots(figsize=FIGSIZE)
     colors = ("tab:blue", "tab:orange")
     for k, lp in enumerate(loops(fourbar)):
         phi, sig = lp.crank(np.arange(CURVE_SAMPLES + 1) / CURVE_SAMPLES)
@@ -177,7 +194,7 @@ def plot_residuals(path: str | os.PathLike[str], curves: Sequence[tuple[str, Any
                    ylabel: str = "metric RMS √(Σ dist²/n)") -> str:
     """Several residual curves on one log axis (``curves``: ``(label, data)``, data as in
     :func:`residual_curve`): the seed paper's Figure 3 (right) uses a solid and a dotted one."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = pyplot().subplots(figsize=(6.4, 4.2))
     for k, (label, data) in enumerate(curves):
         r = residual_curve(data)
         ax.semilogy(np.arange(len(r)), np.maximum(r, RESIDUAL_FLOOR), styles[k % len(styles)], color="k",
@@ -203,7 +220,7 @@ def plot_torque(path: str | os.PathLike[str], dyn: Any, *, title: str | None = N
     from the start of the sweep). At constant speed the power is the torque times the speed, so the
     two curves have one shape; the panels give each its own unit."""
     deg = np.degrees(np.asarray(dyn.crank_angle, dtype=float))
-    fig, (ax, ax2) = plt.subplots(2, 1, figsize=FIGSIZE, sharex=True)
+    fig, (ax, ax2) = pyplot().subplots(2, 1, figsize=FIGSIZE, sharex=True)
     ax.plot(deg, dyn.torque, color="tab:blue", lw=1.6, label="MuJoCo")
     ax.plot(deg, dyn.virtual_work, color="k", lw=0.8, ls="--", label="virtual work")
     ax.set_ylabel("crank torque (N·m)")
@@ -221,5 +238,5 @@ def plot_torque(path: str | os.PathLike[str], dyn: Any, *, title: str | None = N
 def _save(fig: Any, path: str | os.PathLike[str]) -> str:
     fig.tight_layout()
     fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESSION})
-    plt.close(fig)
+    pyplot().close(fig)
     return os.fspath(path)

@@ -85,3 +85,23 @@ def test_a_four_bar_that_does_not_assemble_still_draws(tmp_path, run) -> None:
     cl = closest_poses(far, task.poses, task.metric)
     _png(plot_poses(tmp_path / "p.png", far, task, cl))
     _png(plot_coupler_curve(tmp_path / "c.png", far, task, cl))
+
+
+def test_matplotlib_loads_with_the_first_drawing_not_with_the_modules() -> None:
+    """The command line and the modules that need only the figures' constants (the page, the batch,
+    the runner) do not import matplotlib (a third of a second); the first figure does."""
+    import subprocess
+    import sys
+
+    code = ("import sys\n"
+            "from pipeline.cli import build_parser\n"
+            "build_parser()\n"
+            "import pipeline.animation, pipeline.batch, pipeline.burmester_plot, pipeline.html\n"
+            "import pipeline.plots, pipeline.runner\n"
+            "heavy = sorted(m for m in ('matplotlib', 'PIL', 'playwright') if m in sys.modules)\n"
+            "assert not heavy, heavy\n"
+            "pipeline.plots.pyplot()\n"
+            "import matplotlib\n"
+            "assert 'matplotlib.pyplot' in sys.modules and matplotlib.get_backend().lower() == 'agg'\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
