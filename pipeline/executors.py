@@ -20,6 +20,11 @@ of its own, so one item that keeps killing its worker is reported failed and can
 times, then ``KilledWorker``, reported as :class:`WorkerLost`); a task that raises is retried ``retries``
 times (``client.map(..., retries=…)``).
 
+Side work. ``side_calls(executor, prepare)`` gives an object that runs calls one after the other
+(``submit(fn, *args, **kwargs)``, then ``results()``): for local processes in a process of its own,
+started like the workers (:class:`SideProcess`), so that this process goes on meanwhile; for any other
+executor here, in ``results()`` (:class:`InlineCalls`). A run draws its figures so while it simulates.
+
 Dask is an optional extra (``pip install -e '.[dask]'``), imported only when a Dask executor is made.
 ``scheduler="local"`` starts a ``LocalCluster`` with one single-threaded worker process per core (closed
 by ``close()``); any other value is the address of a running scheduler (``tcp://host:8786``).
@@ -32,6 +37,7 @@ import contextlib
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
 import time
 import traceback
@@ -163,7 +169,7 @@ class SerialExecutor(_Base):
         return out
 
 
-def _check_picklable(fn: Callable[[Any], Any]) -> None:
+def _check_picklable(fn: Callable[..., Any]) -> None:
     try:
         pickle.dumps(fn)
     except (pickle.PicklingError, AttributeError, TypeError) as e:
@@ -232,6 +238,14 @@ class ProcessExecutor(_Base):
         self._shared_pool()
 
     def _new_pool(self, n: int) -> ProcessPoolExecutor:
+        with self._server() as ctx:
+            return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_watch_parent,
+                                       initargs=(os.getpid(),))
+
+    @contextlib.contextmanager
+    def _server(self) -> Iterator[Any]:
+        """The context that starts this executor's processes, with the fork server running (started
+        now with :attr:`preload` if it is not) and :data:`WORKER_ENV` set while processes start."""
         ctx = multiprocessing.get_context(START_METHOD)
         with _worker_environment():
             if START_METHOD == "forkserver":
@@ -240,8 +254,7 @@ class ProcessExecutor(_Base):
                 if self.preload:
                     ctx.set_forkserver_preload(["__main__", *self.preload])  # type: ignore[attr-defined]
                 forkserver.ensure_running()  # the server (and every worker it forks) gets the environment
-            return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_watch_parent,
-                                       initargs=(os.getpid(),))
+            yield ctx
 
     def _shared_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
@@ -316,6 +329,169 @@ class ProcessExecutor(_Base):
                 if on_done:
                     on_done(i, o)
         return broken
+
+
+class _RemoteTraceback(Exception):
+    """The traceback of an exception raised in a side process, as its cause (the text is the
+    traceback; :mod:`concurrent.futures` does the same for its workers)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def _side_main(conn: Any, prepare: Callable[[], Any] | None) -> None:
+    """A side process: ``prepare()``, then each call received on ``conn`` is run and answered with
+    ``(ok, value or exception, traceback text, seconds)``, until ``None`` or the end of the pipe (the
+    process that made it is gone). Ctrl-C is left to that process, which ends this one."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    failed: BaseException | None = None
+    if prepare is not None:
+        try:
+            prepare()
+        except Exception as e:  # noqa: BLE001 - answered to every call
+            failed = e
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        fn, args, kwargs = msg
+        t0 = time.perf_counter()
+        try:
+            if failed is not None:
+                raise failed
+            reply: tuple[Any, ...] = (True, fn(*args, **kwargs), "", 0.0)
+        except Exception as e:  # noqa: BLE001 - sent back and raised there
+            reply = (False, e, traceback.format_exc(), 0.0)
+        reply = (*reply[:3], time.perf_counter() - t0)
+        try:
+            conn.send(reply)
+        except (pickle.PicklingError, AttributeError, TypeError) as e:  # an unpicklable value or error
+            conn.send((False, RuntimeError(f"the result of {fn!r} does not pickle: {e}"), reply[2], reply[3]))
+
+
+class InlineCalls:
+    """Calls run in this process, in order, when their results are asked for (the same interface as
+    :class:`SideProcess`)."""
+
+    def __init__(self) -> None:
+        self._calls: list[tuple[Callable[..., Any], tuple[Any, ...], dict[str, Any]]] = []
+        #: Seconds the calls took.
+        self.seconds = 0.0
+
+    def start(self) -> None:
+        """Nothing to start."""
+
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+        self._calls.append((fn, args, kwargs))
+
+    def results(self) -> list[Any]:
+        """Run the calls submitted since the last time, in order; their results (the first failure
+        raises)."""
+        calls, self._calls = self._calls, []
+        out = []
+        for fn, args, kwargs in calls:
+            t0 = time.perf_counter()
+            try:
+                out.append(fn(*args, **kwargs))
+            finally:
+                self.seconds += time.perf_counter() - t0
+        return out
+
+    def close(self, stop: bool = False) -> None:
+        """Forget the calls not run."""
+        self._calls = []
+
+    def __enter__(self) -> InlineCalls:
+        return self
+
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(stop=exc_type is not None)
+
+
+class SideProcess(InlineCalls):
+    """Calls run in a process of their own, in the order they are submitted, while this process goes
+    on. The process is started like the workers of ``executor`` (forked from its fork server, which
+    has the executor's preload, with :data:`WORKER_ENV`), by :meth:`start` or on the first call:
+    start it after the executor's pool, so that the server has the preload. ``prepare`` (a picklable
+    function) runs there first, e.g. imports that the calls need, while nothing is sent yet.
+
+    :meth:`results` waits for every call submitted and returns their results in order; the first that
+    failed raises its own exception (its traceback in the side process as the cause), and a side
+    process that died raises :class:`WorkerLost`. :meth:`close` ends the process (at once if calls
+    are still running) and waits for it: after ``close()`` it writes nothing more."""
+
+    def __init__(self, executor: ProcessExecutor, prepare: Callable[[], Any] | None = None) -> None:
+        super().__init__()
+        self._executor = executor
+        self._prepare = prepare
+        self._process: Any = None
+        self._conn: Any = None
+        self._pending = 0
+
+    def start(self) -> None:
+        if self._process is not None:
+            return
+        if self._prepare is not None:
+            _check_picklable(self._prepare)
+        with self._executor._server() as ctx:
+            here, there = ctx.Pipe()
+            process = ctx.Process(target=_side_main, args=(there, self._prepare), name="fourbar-side",
+                                  daemon=True)
+            process.start()
+        there.close()  # only the side process holds that end now: its death ends the pipe here
+        self._process, self._conn = process, here
+
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+        _check_picklable(fn)
+        self.start()
+        self._conn.send((fn, args, kwargs))
+        self._pending += 1
+
+    def results(self) -> list[Any]:
+        out = []
+        while self._pending:
+            try:
+                ok, value, tb, seconds = self._conn.recv()
+            except (EOFError, OSError):
+                self._process.join(PARENT_POLL_S)
+                raise WorkerLost(f"the side process died (exit code {self._process.exitcode}) with "
+                                 f"{self._pending} call(s) unanswered") from None
+            self._pending -= 1
+            self.seconds += seconds
+            if not ok:
+                value.__cause__ = _RemoteTraceback(tb)
+                raise value
+            out.append(value)
+        return out
+
+    def close(self, stop: bool = False) -> None:
+        """End the side process: ``stop`` (or calls still running) terminates it; else it is told to
+        end. Either way this returns when it has ended."""
+        process, self._process = self._process, None
+        if process is None:
+            return
+        if not (stop or self._pending):  # idle: told to end, it ends at once (or after its prepare)
+            try:
+                self._conn.send(None)
+            except OSError:  # the pipe is gone: so is the process
+                pass
+            process.join(PARENT_POLL_S)
+        if process.is_alive():  # calls still running, or this process is failing: stop it
+            process.terminate()
+            process.join()
+        self._conn.close()
+        self._pending = 0
+
+
+def side_calls(executor: Executor, prepare: Callable[[], Any] | None = None) -> InlineCalls:
+    """Where side work of a run goes: a :class:`SideProcess` next to the workers of local processes,
+    else :class:`InlineCalls` here (``prepare`` is then left to the caller)."""
+    if isinstance(executor, ProcessExecutor):
+        return SideProcess(executor, prepare)
+    return InlineCalls()
 
 
 class DaskExecutor(_Base):

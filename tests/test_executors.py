@@ -6,6 +6,7 @@ import argparse
 import functools
 import os
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -15,12 +16,15 @@ from pipeline.errors import InputError
 from pipeline.executors import (
     PARENT_POLL_S,
     DaskExecutor,
+    InlineCalls,
     ProcessExecutor,
     SerialExecutor,
+    SideProcess,
     WorkerLost,
     add_executor_arguments,
     executor_from_args,
     get_executor,
+    side_calls,
 )
 from pipeline.fourbar import FourBar
 from pipeline.metric import Metric
@@ -232,3 +236,66 @@ def test_workers_exit_when_their_parent_is_killed(tmp_path):
     while any(alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(alive(w) for w in workers)
+
+
+# --- side calls: work beside the pool, in order ------------------------------------------------------
+def write_after(path: str, text: str, delay: float) -> str:
+    time.sleep(delay)
+    with open(path, "w") as fh:
+        fh.write(text)
+    return text
+
+
+def side_pid() -> int:
+    return os.getpid()
+
+
+def kill_self() -> None:
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def test_side_calls_are_a_process_beside_local_workers_and_inline_elsewhere(processes):
+    assert isinstance(side_calls(processes), SideProcess)
+    assert type(side_calls(SerialExecutor())) is InlineCalls
+
+
+def test_a_side_process_runs_its_calls_in_order_in_another_process(processes, tmp_path):
+    with side_calls(processes, prepare=side_pid) as side:
+        side.start()
+        side.submit(seeded_work, 11)
+        side.submit(write_after, str(tmp_path / "a"), "first", 0.2)
+        side.submit(write_after, str(tmp_path / "a"), "second", 0.0)
+        side.submit(side_pid)
+        *values, pid = side.results()
+    assert values == [seeded_work(11), "first", "second"]
+    assert (tmp_path / "a").read_text() == "second", "the calls ran in the order they were sent"
+    assert pid != os.getpid()
+    assert side.seconds >= 0.2
+    inline = InlineCalls()
+    inline.submit(seeded_work, 11)
+    assert inline.results() == [seeded_work(11)]
+
+
+def test_a_failed_side_call_raises_its_own_exception_with_the_remote_traceback(processes):
+    with side_calls(processes) as side:
+        side.submit(fails_on_three, 1)
+        side.submit(fails_on_three, 3)
+        with pytest.raises(ArithmeticError, match="three is not allowed") as info:
+            side.results()
+    assert "fails_on_three" in str(info.value.__cause__), "the side process's traceback is the cause"
+
+
+def test_a_dead_side_process_is_a_lost_worker(processes):
+    with side_calls(processes) as side:
+        side.submit(kill_self)
+        with pytest.raises(WorkerLost, match="side process died"):
+            side.results()
+
+
+def test_a_side_process_stopped_while_busy_writes_nothing_more(processes, tmp_path):
+    late = tmp_path / "late"
+    with pytest.raises(KeyboardInterrupt), side_calls(processes) as side:
+        side.submit(write_after, str(late), "too late", 1.0)
+        raise KeyboardInterrupt  # the run fails while the side call still runs: it is stopped at once
+    time.sleep(1.5)
+    assert not late.exists()
