@@ -21,6 +21,7 @@ that draws its figures in a process of its own) does not load it.
 
 from __future__ import annotations
 
+import io
 import os
 from collections.abc import Sequence
 from functools import cache
@@ -60,6 +61,21 @@ def pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def warm_up() -> None:
+    """Import matplotlib and draw a small figure into memory (fonts, text layout and the PNG writer
+    loaded), so that a process's first real figure costs what the later ones do (a process that draws
+    a run's figures calls it before their inputs exist)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=FIGSIZE)
+    ax.semilogy([0.0, 1.0, 2.0], [1.0, 0.1, 0.01], "-", label="warm-up")
+    ax.set_xlabel("iteration")
+    ax.set_title("warm-up", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(io.BytesIO(), format="png", dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESSION})
+    plt.close(fig)
 
 
 def outline(task: Task) -> Array:

@@ -10,6 +10,17 @@ The run directory ``<out>/<timestamp>-<task name>/`` is built under a hidden tem
 directory without the ``.tmp-`` prefix is always complete. A run that fails or is interrupted
 (``KeyboardInterrupt`` included) removes its temporary folder; a killed process leaves only the
 hidden ``.tmp-*`` folder, which never counts as a run.
+
+The figures need the synthesis (the residual), the analysis (the poses, the coupler curve) or the
+simulation (the animation): each is sent to :func:`pipeline.executors.side_calls` as soon as its inputs
+exist. With local worker processes they are drawn in a process of their own, started when the first
+start of the multi-start ends (it imports matplotlib meanwhile), while this process simulates, records
+and writes the report; the run waits for them before it lists its files, and a figure that fails fails
+the run as it would here (the side process is ended before the temporary folder is removed). With any
+other executor they are drawn here, in that order, after the recording. ``timings`` in the report:
+each stage of this process, ``figures`` the seconds spent drawing (wherever), ``figures_wait`` what this
+process waited for them after its own stages (the drawing that the overlap did not hide), ``total`` the
+run's wall time from the start of :func:`execute` to the report written.
 """
 
 from __future__ import annotations
@@ -24,6 +35,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -32,7 +44,7 @@ from . import __version__
 from .closest import closest_poses
 from .drivable import arc_closest, pivot_fits
 from .errors import InputError
-from .executors import Executor
+from .executors import Executor, InlineCalls, SerialExecutor, SideProcess, side_calls
 from .fourbar import FourBar, grashof
 from .paths import output_folder
 from .penalties import PenaltySettings, default_settings
@@ -123,19 +135,19 @@ def safe_name(name: str) -> str:
 # --- the run -----------------------------------------------------------------------------------------
 class _Log:
     """``run.log`` in the run directory, each line also sent to the progress callback. The first line
-    of an ended start starts a thread that imports the drawing modules (matplotlib: about half a
-    second), while this process mostly waits for the rest of the multi-start."""
+    of an ended start calls ``on_first_start`` (once): the multi-start's workers are running then, and
+    this process mostly waits for them."""
 
     def __init__(self, path: str, progress: Progress | None, t0: float) -> None:
         self._fh = open(path, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
         self._progress = progress
         self._t0 = t0
-        self._drawing_imported = False
+        self.on_first_start: Callable[[], None] | None = None
 
     def __call__(self, line: str) -> None:
-        if not self._drawing_imported and isinstance(line, StartLine):
-            self._drawing_imported = True
-            threading.Thread(target=_import_drawing, name="fourbar-import-figures", daemon=True).start()
+        if self.on_first_start is not None and isinstance(line, StartLine):
+            hook, self.on_first_start = self.on_first_start, None
+            hook()
         self._fh.write(f"[{time.perf_counter() - self._t0:8.3f} s] {line}\n")
         self._fh.flush()
         if self._progress is not None:
@@ -229,8 +241,47 @@ def _fsync_dir(path: str) -> None:
 
 def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySettings,
          executor: Executor | None, log: _Log, t0: float, t_load: float) -> dict[str, Any]:
-    """The stages, each writing its files into ``tmp``; returns the report (also written)."""
-    from . import circuits, compiled, synthesis
+    """The stages and the figures (module doc of :mod:`pipeline.runner`); returns the report."""
+    from .plots import warm_up
+
+    # the figures are drawn beside the stages that follow the synthesis: in a process of their own next
+    # to local worker processes (which imports matplotlib while the multi-start runs), else here
+    with side_calls(executor or SerialExecutor(), prepare=warm_up) as figures:
+        log.on_first_start = partial(_prepare_outputs, figures)
+        return _stages(task, tmp, n_starts=n_starts, seed=seed, settings=settings, executor=executor,
+                       log=log, t0=t0, t_load=t_load, figures=figures)
+
+
+def _prepare_outputs(figures: InlineCalls) -> None:
+    """While the multi-start runs: start the figures' process, and import in a thread what the stages
+    after the synthesis load (MuJoCo, the MCAP writer, the page; matplotlib when the figures are drawn
+    here), so that they load while this process waits for the workers."""
+    figures.start()
+    threading.Thread(target=_import_outputs, args=(not isinstance(figures, SideProcess),),
+                     name="fourbar-import-outputs", daemon=True).start()
+
+
+def _import_outputs(drawing: bool) -> None:
+    """Import the modules of the stages after the synthesis (:func:`_prepare_outputs`). Only a head
+    start: a failure is left to the stage that imports the module itself (an import that this thread
+    waits for can fail because Ctrl-C interrupted it in the main thread)."""
+    try:
+        from . import html, recording, verify  # noqa: F401
+
+        if drawing:
+            from .plots import pyplot
+
+            pyplot()
+    except Exception:  # noqa: BLE001, S110 - see above
+        pass
+
+
+def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySettings,
+            executor: Executor | None, log: _Log, t0: float, t_load: float,
+            figures: InlineCalls) -> dict[str, Any]:
+    """The stages, each writing its files into ``tmp``, and the figures sent to ``figures`` as soon as
+    their inputs exist; returns the report (also written)."""
+    from . import animation, circuits, compiled, plots, synthesis
 
     timings: dict[str, float] = {"load": t_load}
     path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
@@ -276,6 +327,13 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     timings["analysis"] = time.perf_counter() - t
     write_json(path("fourbar"), finite_or_null(fb.to_json()))
 
+    # 5a. the figures of the synthesis and the analysis (drawn while the next stages run)
+    figures.submit(plots.plot_residual, path("figure_residual"), plots.residual_curve(result),
+                   title=f"{task.name}: residual of the best start")
+    if assembled:
+        figures.submit(plots.plot_poses, path("figure_poses"), fb, task, closest)
+        figures.submit(plots.plot_coupler_curve, path("figure_coupler_curve"), fb, task, closest)
+
     # 3. MJCF + MuJoCo sweep + verification, 4. MCAP log
     verification = None
     simulation = None
@@ -285,6 +343,9 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
         verification = _simulate(fb, task, closest, path("mjcf"), log)
         simulation = verification.to_json()
         timings["simulation"] = time.perf_counter() - t
+        # 5b. the animation of the simulated motion
+        figures.submit(animation.write_gif, path("animation"), fb, _motion(fb, closest, verification),
+                       task.poses, title=task.name)
         if task.dynamics is not None:
             t = time.perf_counter()
             dyn = _dynamics(fb, task, closest, tmp, log, mu_min)
@@ -296,17 +357,20 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
             timings["recording"] = time.perf_counter() - t
             log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
-    # 5. figures and animation
-    t = time.perf_counter()
-    _figures(tmp, task, fb, closest, result, verification, assembled, log)
-    timings["figures"] = time.perf_counter() - t
-
     # the other pivot (B0 of the reported four-bar): its best drivable arc, for the report
     other = (pivot_fits(fb, task.poses, task.metric, mu_min, task.ordered, ("B0",))["B0"]
              if analysis is not None else None)
     drivable = ({**analysis["drivable"], "other_pivot": other} if analysis and analysis["drivable"]
                 else {"drivable": False, "reason": "the four-bar does not assemble"})
     published = _published(task)
+
+    # 5. the figures and the animation, drawn by now (or here, now): what is left is waited for
+    t = time.perf_counter()
+    drawn = figures.results()
+    timings["figures_wait"] = time.perf_counter() - t
+    timings["figures"] = figures.seconds
+    if assembled:
+        log(f"figures drawn ({drawn[-1]} animation frames)")
     timings["total"] = time.perf_counter() - t0
     parts: dict[str, Any] = {
         "version": __version__,
@@ -345,6 +409,7 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     write_page(path("html"), report, task, fb, getattr(verification, "trajectory", None))
     report["timings"]["html"] = time.perf_counter() - t
     log(f"wrote {FILES['html']} in {report['timings']['html']:.2f} s")
+    report["timings"]["total"] = time.perf_counter() - t0  # the whole run's wall time, the page's too
     write_json(path("report"), report)
     return report
 
@@ -357,10 +422,6 @@ def _driver(fb: FourBar, task: Task, other: dict[str, Any] | None) -> dict[str, 
     return {"pivot": "A0", "position": fb.ground[0].tolist(), "other_position": fb.ground[1].tolist(),
             "pinned": task.driver != "either", "task_driver": task.driver,
             "other_pivot_drivable": (other or {}).get("drivable")}
-
-
-def _import_drawing() -> None:
-    from . import animation, plots  # noqa: F401
 
 
 def _synthesis_summary(result: Any, n_starts: int, seed: int, settings: PenaltySettings) -> dict[str, Any]:
@@ -460,29 +521,17 @@ def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification:
         dynamics=dynamics)
 
 
-def _figures(tmp: str, task: Task, fb: FourBar, closest: Any, result: Any, verification: Any,
-             assembled: bool, log: _Log) -> None:
-    from . import animation, plots
-
-    def p(role: str) -> str:
-        return os.path.join(tmp, FILES[role])
-
-    plots.plot_residual(p("figure_residual"), result, title=f"{task.name}: residual of the best start")
-    if not assembled:
-        return
-    plots.plot_poses(p("figure_poses"), fb, task, closest)
-    plots.plot_coupler_curve(p("figure_coupler_curve"), fb, task, closest)
+def _motion(fb: FourBar, closest: Any, verification: Any) -> Any:
+    """The coupler poses ``(T, 3)`` the animation shows: the simulated trajectory, or without one the
+    analytic motion of the circuit of the first target."""
     traj = getattr(verification, "trajectory", None)
     if traj is not None and traj.steps:
-        poses = traj.coupler_pose
-    else:  # no simulation: the analytic motion of the circuit of the first target
-        from .fourbar import configuration, loops
+        return traj.coupler_pose
+    from .fourbar import configuration, loops
 
-        lp = loops(fb)[int(max(closest.circuit[0], 0))]
-        phi, sig = lp.crank(np.linspace(0.0, 1.0, 200, endpoint=False))
-        poses = configuration(fb, phi, sig).pose
-    n = animation.write_gif(p("animation"), fb, poses, task.poses, title=task.name)
-    log(f"figures drawn ({n} animation frames)")
+    lp = loops(fb)[int(max(closest.circuit[0], 0))]
+    phi, sig = lp.crank(np.linspace(0.0, 1.0, 200, endpoint=False))
+    return configuration(fb, phi, sig).pose
 
 
 def _published(task: Task) -> dict[str, Any] | None:

@@ -11,9 +11,11 @@ from pipeline.bench.run import STAGES, _run_once, iteration_times
 
 def test_a_whole_run_is_timed_from_outside_and_split_by_its_report():
     wall, timings = _run_once(dict(os.environ))
-    assert set(STAGES) <= set(timings)
-    # the process's wall time holds every stage, and the report's total holds the stages
+    assert set(STAGES) <= set(timings) and "figures" in timings
+    # the process's wall time holds the run's total, and the total the main process's stages, which
+    # follow one another (the figures are drawn beside them: their own seconds are not in the sum)
     assert wall >= timings["total"] >= sum(timings[s] for s in STAGES) * 0.99
+    assert timings["figures"] > 0 and timings["figures_wait"] >= 0
 
 
 def test_iteration_times_are_measured_for_both_settings():

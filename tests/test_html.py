@@ -273,9 +273,14 @@ def test_every_run_has_a_small_self_contained_page(runs, name):
     assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", text), "a link to the network"
     assert "<link" not in text and "@import" not in text and "url(" not in text
     data = _embedded(text)
+    # the page embeds the report as it stood before the page was written: the page's own time and the
+    # whole run's (which holds the page's) are added to report.json after
     timings = dict(report["timings"])
     timings.pop("html")
-    assert data["report"] == {**report, "timings": timings}, "the page embeds the run's report"
+    embedded = dict(data["report"]["timings"])
+    assert embedded.pop("total") <= timings.pop("total")
+    assert {**data["report"], "timings": embedded} == {**report, "timings": timings}, \
+        "the page embeds the run's report"
     # the closest poses the page jumps to are the report's, exactly
     assert [c["pose"] for c in data["view"]["closest"]] == [c["pose"] for c in report["closest"]]
 

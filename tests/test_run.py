@@ -230,6 +230,74 @@ def test_failure_in_a_stage_leaves_nothing(tmp_path: Path, monkeypatch: pytest.M
     assert os.listdir(tmp_path / "out") == []
 
 
+# --- the figures drawn beside the simulation (local worker processes) ---------------------------------
+BESIDE = """
+import json, sys
+from pipeline.executors import ProcessExecutor
+from pipeline.runner import execute
+
+task, out, preload = sys.argv[1], sys.argv[2], tuple(sys.argv[3:])
+with ProcessExecutor(workers=2, preload=preload) as ex:
+    try:
+        outcome = execute(task, out=out, starts=STARTS, seed=SEED, executor=ex)
+    except RuntimeError as e:
+        print(json.dumps({"error": f"{type(e).__name__}: {e}"}))
+    else:
+        print(json.dumps({"run_dir": outcome.run_dir, "imported": sorted(
+            m for m in ("matplotlib", "PIL", "playwright") if m in sys.modules)}))
+"""
+
+
+def _beside(task: Path, out: Path, *preload: str) -> dict[str, Any]:
+    """A run on two local worker processes in a process of its own (so that its fork server is new and
+    gets ``preload``); what it printed."""
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent),
+                                                         os.environ.get("PYTHONPATH", "")])}
+    code = BESIDE.replace("STARTS", str(STARTS)).replace("SEED", str(SEED))
+    done = subprocess.run([sys.executable, "-c", code, str(task), str(out), *preload], env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return dict(json.loads(done.stdout))
+
+
+def _without_times(report: Any) -> Any:
+    """A report without what depends on the machine's speed: timings, each start's seconds."""
+    if isinstance(report, dict):
+        return {k: _without_times(v) for k, v in report.items() if k not in ("timings", "seconds")}
+    if isinstance(report, list):
+        return [_without_times(v) for v in report]
+    return report
+
+
+def test_figures_drawn_beside_the_simulation_are_those_drawn_here(run: dict[str, Any],
+                                                                  tmp_path: Path) -> None:
+    beside = _beside(run["task_path"], tmp_path / "out")
+    assert beside["imported"] == [], "the run's own process drew nothing: matplotlib loaded elsewhere"
+    here, there = run["dir"], Path(beside["run_dir"])
+    assert sorted(os.listdir(there)) == sorted(os.listdir(here))
+    for name in ("figure_poses", "figure_residual", "figure_coupler_curve", "animation", "mcap", "mjcf",
+                 "fourbar", "task"):
+        assert (there / FILES[name]).read_bytes() == (here / FILES[name]).read_bytes(), name
+    report = _strict((there / FILES["report"]).read_text())
+    assert _without_times(report) == _without_times(_strict((here / FILES["report"]).read_text()))
+    # timings: this process's stages follow one another within the total; the drawing ran beside them
+    t = report["timings"]
+    stages = ("load", "compile", "synthesis", "analysis", "simulation", "recording", "figures_wait", "html")
+    assert t["total"] >= sum(t[s] for s in stages)
+    assert t["figures"] > 0 and t["figures_wait"] >= 0
+
+
+def test_a_figure_that_fails_beside_fails_the_run_and_leaves_nothing(run: dict[str, Any],
+                                                                      tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    beside = _beside(run["task_path"], out, "broken_figures")
+    assert beside == {"error": "RuntimeError: the coupler curve broke"}
+    assert os.listdir(out) == [], "no run directory, no temporary folder"
+
+
 def test_bad_options_raise_before_anything_exists(tmp_path: Path) -> None:
     task = write_small_task(tmp_path / "t.json")
     for kwargs in ({"starts": 0}, {"seed": -1}, {"starts": True}, {"seed": 1.5}):

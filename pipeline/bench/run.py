@@ -10,7 +10,13 @@ from outside, so imports, the kernels' loading, the worker pool and every stage 
 * ``run cold``: one run with a fresh numba cache folder (``NUMBA_CACHE_DIR``), as after an install,
   against the warm run (the issue: at most twice the warm run);
 * ``stage …``: the split of the last warm run by stage (its report.json timings), each against the
-  run's total;
+  run's total: the stages of the main process one after the other (``figures wait``: what it waited
+  for the figures after its own stages), so that they add up to about the total;
+* ``figures drawn``: the seconds spent drawing the figures and the GIF, in a process of their own beside
+  the simulation and the recording, against what the run waited for them (the note: how much of the
+  drawing the overlap hid);
+* ``outside the run``: the process's wall time less the report's total (the interpreter, the imports
+  before the run starts, the worker pool's shutdown, the exit), against the wall time;
 * ``run / synthesis``: the last warm run's total against its synthesis stage;
 * ``iteration penalized``: the time of one evolution iteration with the default run's penalties
   against one without (serial, in this process, warm; the issue: at most 1.3 times).
@@ -41,8 +47,9 @@ REPEATS = 5
 REPEATS_QUICK = 1
 #: Repetitions of the iteration timing (all starts evolved each time; the fastest counts).
 ITERATION_REPEATS = 5
-#: The report's stages, in the order of a run.
-STAGES = ("load", "compile", "synthesis", "analysis", "simulation", "recording", "figures")
+#: The report's stages of the main process, in the order of a run (one after the other: they add up to
+#: about the total).
+STAGES = ("load", "compile", "synthesis", "analysis", "simulation", "recording", "figures_wait", "html")
 
 
 def _run_once(env: dict[str, str]) -> tuple[float, dict[str, Any]]:
@@ -110,9 +117,18 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     total = float(timings["total"])
     for st in STAGES:
         if st in timings:
-            lines.append(BenchLine(f"stage {st}", "s", float(timings[st]), total, "the run's total"))
+            lines.append(BenchLine(f"stage {st.replace('_', ' ')}", "s", float(timings[st]), total,
+                                   "the run's total"))
+    drawn, waited = float(timings.get("figures", 0.0)), float(timings.get("figures_wait", 0.0))
+    lines.append(BenchLine("figures drawn", "s", drawn, waited, "what the run waited for them",
+                           note=f"beside the simulation and the recording; {max(drawn - waited, 0.0):.2f} s "
+                           "of the drawing hidden by the overlap"))
+    wall = walls[-1]
+    lines.append(BenchLine("outside the run", "s", wall - total, wall, "the process's wall time",
+                           note="interpreter, imports before the run, pool shutdown, exit"))
     lines.append(BenchLine("run / synthesis", "s", total, float(timings["synthesis"]), "its synthesis",
-                           note=f"total / synthesis = {total / float(timings['synthesis']):.2f}"))
+                           note=f"total / synthesis = {total / float(timings['synthesis']):.2f}; "
+                           f"wall / synthesis = {wall / float(timings['synthesis']):.2f}"))
     lines.append(BenchLine("iteration penalized", "ms", 1e3 * pen, 1e3 * off, "unpenalized iteration",
                            note=f"penalized / unpenalized = {pen / off:.2f}"))
     return lines
