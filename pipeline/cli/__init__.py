@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from ..errors import InputError
@@ -39,7 +40,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 
+#: MuJoCo's OpenGL backend, unless the user chose one: no command renders with it, and importing
+#: ``mujoco`` with one (GLFW) starts a Python process to query the library's version (about 50 ms),
+#: which an interrupt can catch reading its input (a traceback of its own on stderr).
+MUJOCO_GL = "disable"
+
+
 def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", MUJOCO_GL)
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
