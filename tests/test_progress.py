@@ -92,6 +92,26 @@ def test_quiet_prints_nothing_and_json_only_the_report(tmp_path):
     assert "best so far" in err
 
 
+def test_the_command_with_local_workers_is_silent_when_quiet_and_its_json_complete(tmp_path):
+    """The whole ``fourbar`` process (workers, the figures' process, the exit that skips the
+    interpreter's teardown): with --quiet nothing on either stream, with --json the whole report on
+    stdout, flushed before the exit."""
+    task = write_small_task(tmp_path / "small.json")
+    base = [sys.executable, "-m", "pipeline", "run", str(task), "--starts", "3", "--executor", "processes"]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout buffered, as usual
+    quiet = subprocess.run([*base, "--out", str(tmp_path / "q"), "--quiet"], capture_output=True, text=True,
+                           timeout=300, env=env)
+    assert (quiet.returncode, quiet.stdout, quiet.stderr) == (0, "", "")
+    out = tmp_path / "j"
+    done = subprocess.run([*base, "--out", str(out), "--json"], capture_output=True, text=True, timeout=300,
+                          env=env)
+    assert done.returncode == 0, done.stderr
+    (run_dir,) = os.listdir(out)
+    assert done.stdout.endswith("}\n"), "the whole line, its end too"
+    assert json.loads(done.stdout) == json.loads((out / run_dir / "report.json").read_text())
+    assert "figures drawn" in done.stderr and "Traceback" not in done.stderr
+
+
 @pytest.mark.slow
 def test_a_cold_cache_is_compiled_once_and_said_so(tmp_path):
     """A fresh numba cache folder: the first warm-up says it compiles and how long it took (the

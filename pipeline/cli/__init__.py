@@ -7,9 +7,11 @@ Bad input (:class:`pipeline.InputError`) becomes one line on stderr and exit sta
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import os
 import sys
+from typing import NoReturn
 
 from ..errors import InputError
 
@@ -65,5 +67,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
 
+def entry() -> NoReturn:
+    """The ``fourbar`` command (and ``python -m pipeline``): :func:`main`, then the exit without the
+    interpreter's teardown. Once the streams are flushed and the exit handlers have run (worker
+    processes and their semaphores cleaned up, as at a normal exit), what is left is freeing the
+    modules one by one (numba, matplotlib, MuJoCo: about a quarter of a second), which the operating
+    system does at once."""
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (BrokenPipeError, OSError):  # a reader that went away: nothing more to tell it
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
