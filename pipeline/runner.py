@@ -253,25 +253,26 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
 
 
 def _prepare_outputs(figures: InlineCalls) -> None:
-    """While the multi-start runs: start the figures' process, and import in a thread what the stages
-    after the synthesis load (MuJoCo, the MCAP writer, the page; matplotlib when the figures are drawn
-    here), so that they load while this process waits for the workers."""
-    figures.start()
-    threading.Thread(target=_import_outputs, args=(not isinstance(figures, SideProcess),),
-                     name="fourbar-import-outputs", daemon=True).start()
+    """While the multi-start runs: start the figures' process; or, when the figures are drawn here,
+    import in a thread what the stages after the synthesis load (matplotlib, MuJoCo, the MCAP writer,
+    the page), so that they load while this process waits for the workers. (Beside a figures' process
+    this process imports them after the synthesis: the drawing takes longer than its own stages, so
+    that costs no time, whereas importing during the multi-start takes a core from the workers.)"""
+    if isinstance(figures, SideProcess):
+        figures.start()
+    else:
+        threading.Thread(target=_import_outputs, name="fourbar-import-outputs", daemon=True).start()
 
 
-def _import_outputs(drawing: bool) -> None:
+def _import_outputs() -> None:
     """Import the modules of the stages after the synthesis (:func:`_prepare_outputs`). Only a head
     start: a failure is left to the stage that imports the module itself (an import that this thread
     waits for can fail because Ctrl-C interrupted it in the main thread)."""
     try:
         from . import html, recording, verify  # noqa: F401
+        from .plots import pyplot
 
-        if drawing:
-            from .plots import pyplot
-
-            pyplot()
+        pyplot()
     except Exception:  # noqa: BLE001, S110 - see above
         pass
 
