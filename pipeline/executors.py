@@ -384,8 +384,10 @@ class InlineCalls:
     def start(self) -> None:
         """Nothing to start."""
 
-    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> int:
+        """Send ``fn(*args, **kwargs)``; returns where its result will be in :meth:`results`."""
         self._calls.append((fn, args, kwargs))
+        return len(self._calls) - 1
 
     def results(self) -> list[Any]:
         """Run the calls submitted since the last time, in order; their results (the first failure
@@ -444,11 +446,12 @@ class SideProcess(InlineCalls):
         there.close()  # only the side process holds that end now: its death ends the pipe here
         self._process, self._conn = process, here
 
-    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> int:
         _check_picklable(fn)
         self.start()
         self._conn.send((fn, args, kwargs))
         self._pending += 1
+        return self._pending - 1
 
     def results(self) -> list[Any]:
         out = []

@@ -345,11 +345,11 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
         simulation = verification.to_json()
         timings["simulation"] = time.perf_counter() - t
         # 5b. the animation of the simulated motion
-        figures.submit(animation.write_gif, path("animation"), fb, _motion(fb, closest, verification),
-                       task.poses, title=task.name)
+        gif = figures.submit(animation.write_gif, path("animation"), fb, _motion(fb, closest, verification),
+                             task.poses, title=task.name)
         if task.dynamics is not None:
             t = time.perf_counter()
-            dyn = _dynamics(fb, task, closest, tmp, log, mu_min)
+            dyn = _dynamics(fb, task, closest, tmp, log, mu_min, figures)
             timings["dynamics"] = time.perf_counter() - t
         if verification.trajectory is not None:  # None: MuJoCo could not model it (the verdict says)
             t = time.perf_counter()
@@ -371,7 +371,7 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
     timings["figures_wait"] = time.perf_counter() - t
     timings["figures"] = figures.seconds
     if assembled:
-        log(f"figures drawn ({drawn[-1]} animation frames)")
+        log(f"figures drawn ({drawn[gif]} animation frames)")
     timings["total"] = time.perf_counter() - t0
     parts: dict[str, Any] = {
         "version": __version__,
@@ -466,10 +466,11 @@ def _simulate(fb: FourBar, task: Task, closest: Any, mjcf_path: str, log: _Log) 
     return v
 
 
-def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min: float) -> Any:
-    """The dynamics sweep (:mod:`pipeline.dynamics`) and its files: ``dynamics.csv``, ``torque.png``,
-    ``dynamics.xml``. ``None`` when there is no working range, a failed ``dynamics`` object when the
-    sweep raised."""
+def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min: float,
+              figures: InlineCalls) -> Any:
+    """The dynamics sweep (:mod:`pipeline.dynamics`) and its files: ``dynamics.csv``, ``dynamics.xml``
+    and ``torque.png`` (sent to ``figures``, like the run's other figures). ``None`` when there is no
+    working range, a failed ``dynamics`` object when the sweep raised."""
     from . import dynamics, mjcf, plots
 
     assert task.dynamics is not None
@@ -487,8 +488,8 @@ def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min
         return None
     dyn.write_csv(os.path.join(tmp, DYNAMICS_FILES["dynamics_csv"]))
     mjcf.write_mjcf(os.path.join(tmp, DYNAMICS_FILES["mjcf_dynamics"]), dyn.mjcf)
-    plots.plot_torque(os.path.join(tmp, DYNAMICS_FILES["figure_torque"]), dyn,
-                      title=f"{task.name}: crank torque and power at {task.dynamics.rpm:g} rpm")
+    figures.submit(plots.plot_torque, os.path.join(tmp, DYNAMICS_FILES["figure_torque"]), dyn,
+                   title=f"{task.name}: crank torque and power at {task.dynamics.rpm:g} rpm")
     s = dyn.to_json()
     log(f"dynamics: {s['status']}; peak torque {s['torque_peak_Nm']} N·m, peak power {s['power_peak_W']} W")
     return dyn
