@@ -117,7 +117,8 @@ def test_report_keys_and_status(run: dict[str, Any]) -> None:
         assert f"{k} defect" in report["reasons"]
     if verified:
         assert all(t["reached"] for t in sim["per_target"])
-    assert set(report["timings"]) >= {"synthesis", "simulation", "recording", "figures", "total"}
+    assert set(report["timings"]) >= {"synthesis", "simulation", "recording", "figures", "figures_wait",
+                                      "total", "html"}
     assert report["synthesis"]["starts"] == STARTS and report["synthesis"]["seed"] == SEED
     assert report["synthesis"]["penalties"]["transmission"]["min_deg"] == 30.0
     assert report["synthesis"]["penalties"]["drivable"]["enabled"] is True
