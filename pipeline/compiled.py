@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from . import closest, drivable, evolution, penalties
-from .executors import Executor, ProcessExecutor
+from .executors import Executor, InlineCalls, ProcessExecutor
 from .fourbar import FourBar, configuration
 from .metric import Metric
 from .se2 import to_affine
@@ -97,15 +97,18 @@ def warm_up(progress: Callable[[str], None] | None = None) -> float:
     return _done
 
 
-def prepare_workers(executor: Executor) -> None:
+def prepare_workers(executor: Executor, side: InlineCalls | None = None) -> None:
     """Start a process executor's workers now with the kernels loaded: forked from this process once
     :func:`warm_up` has run here (and no other thread runs; they start at once), otherwise forked
     from a server that loads them (from the cache :func:`warm_up` filled) once for all of them.
+    ``side`` (:func:`pipeline.executors.side_calls` of the executor) is started first, the same way.
     Other executors start on first use."""
     if isinstance(executor, ProcessExecutor):
         executor.fork = _done is not None
         if WORKER_PRELOAD not in executor.preload:
             executor.preload = (*executor.preload, WORKER_PRELOAD)
+        if side is not None:  # before the pool, whose first submission starts a thread here
+            side.start()
         executor.start()
 
 
