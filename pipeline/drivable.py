@@ -479,26 +479,22 @@ def _refine_one(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
 
 @njit(cache=True, error_model="numpy")
 def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
-                cbar: complex, lo: float, hi: float, sigma: float, closed: bool, q: Array, ordered: bool,
-                K: int, cuts: int, iterations: int, end_tol: float, phi_out: Array, f_out: Array,
-                at_end: Array) -> float:
-    """The best poses on one arc (:func:`arc_closest`): fills the crank angles ``phi_out (n,)``
-    (unwrapped, monotone along the arc for an ordered task), squared distances ``f_out (n,)`` and end
-    flags ``at_end (n,)``; returns the total squared distance."""
-    n = q.shape[0]
-    cq = np.empty(n, dtype=np.complex128)
-    rq = np.empty(n, dtype=np.complex128)
-    for j in range(n):
-        rq[j] = complex(math.cos(q[j, 2]), math.sin(q[j, 2]))
-        cq[j] = complex(q[j, 0], q[j, 1]) + rq[j] * cbar
+                cbar: complex, lo: float, hi: float, sigma: float, closed: bool, cq: Array, rq: Array,
+                ordered: bool, K: int, cuts: int, iterations: int, end_tol: float, phi_out: Array,
+                f_out: Array, at_end: Array, D2: Array, back: Array, W: Array) -> float:
+    """The best poses on one arc (:func:`arc_closest`) for targets given by their barycenter images
+    ``cq (n,)`` and rotations ``rq (n,)``: fills the crank angles ``phi_out (n,)`` (unwrapped,
+    monotone along the arc for an ordered task), squared distances ``f_out (n,)`` and end flags
+    ``at_end (n,)``; returns the total squared distance. ``D2 (n, K)``, ``back (n, K)`` and
+    ``W (5, K)`` are work space (allocated once per call of :func:`_arcs_closest_kernel`)."""
+    n = cq.shape[0]
     span = hi - lo
     dphi = span / K if closed else span / (K - 1)
-    D2 = np.empty((n, K))
     # the crank pin's angle steps by dphi: e^{iφ} by rotation, recentred on the exact value every
     # RECENTRE samples (the rounding of the coarse search stays below 1e-14)
     step_rot = complex(math.cos(dphi), math.sin(dphi))
     u = complex(math.cos(lo), math.sin(lo))
-    cx, cy, rx, ry = np.empty(K), np.empty(K), np.empty(K), np.empty(K)
+    cx, cy, rx, ry, cost = W[0], W[1], W[2], W[3], W[4]
     for k in range(K):
         if k % RECENTRE == 0:
             u = complex(math.cos(lo + k * dphi), math.sin(lo + k * dphi))
@@ -512,9 +508,7 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
             dx, dy, ex, ey = cx[k] - qx, cy[k] - qy, rx[k] - tx, ry[k] - ty
             row[k] = M * (dx * dx + dy * dy) + J * (ex * ex + ey * ey)
     d = 1
-    blo, bhi = np.empty(n), np.empty(n)
-    for j in range(n):
-        blo[j], bhi[j] = (lo, hi) if not closed else (-np.inf, np.inf)
+    blo, bhi = (lo, hi) if not closed else (-np.inf, np.inf)  # every target's bounds on the arc
     for j in range(n):
         kb = 0
         for k in range(1, K):
@@ -544,8 +538,6 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
     if not in_order:
         # dynamic programming along the arc from a start sample in a direction: sample indices
         # non-decreasing along the sequence k = 0 … K−1 of angles start + d·k·dphi
-        cost = np.empty(K)
-        back = np.empty((n, K), dtype=np.int64)
         best_total = np.inf
         n_cuts = cuts if closed else 1
         for ci in range(n_cuts):
@@ -581,7 +573,7 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
     for sweep in range(2 if (ordered and n >= 2) else 1):
         order = range(n) if sweep == 0 else range(n - 1, -1, -1)
         for j in order:
-            lb, ub = blo[j], bhi[j]
+            lb, ub = blo, bhi
             if ordered and n >= 2:
                 if j > 0:
                     if d == 1:
@@ -624,6 +616,12 @@ def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: floa
     phi = np.empty(n)
     f = np.empty(n)
     ends = np.empty(n, dtype=np.int64)
+    D2, back, W = np.empty((n, K)), np.empty((n, K), dtype=np.int64), np.empty((5, K))
+    cq = np.empty(n, dtype=np.complex128)
+    rq = np.empty(n, dtype=np.complex128)
+    for j in range(n):
+        rq[j] = complex(math.cos(q[j, 2]), math.sin(q[j, 2]))
+        cq[j] = complex(q[j, 0], q[j, 1]) + rq[j] * cbar
     best, pb, kb = np.inf, -1, -1
     for p in range(first, last + 1):
         for i in range(10):
@@ -632,8 +630,8 @@ def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: floa
         a, b = complex(sp[0], sp[1]), complex(sp[5], sp[6])
         for k in range(_arcs_kernel(sp, mu_min, rows)):
             lo, hi, sigma, closed = rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3] != 0.0
-            cost = _arc_kernel(A0, B0, a, b, sp[4], sp[9], M, J, cbar, lo, hi, sigma, closed, q, ordered, K,
-                               cuts, iterations, end_tol, phi, f, ends)
+            cost = _arc_kernel(A0, B0, a, b, sp[4], sp[9], M, J, cbar, lo, hi, sigma, closed, cq, rq, ordered,
+                               K, cuts, iterations, end_tol, phi, f, ends, D2, back, W)
             if math.isfinite(cost) and cost < best:
                 best, pb, kb = cost, p, k
                 for j in range(n):  # (loops: slice assignments are slow to compile)

@@ -544,13 +544,15 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
         bs.extend(parts[1])
         names.extend(parts[2])
 
+    on = {g: settings.on(g) for g in ("folding", "transmission", "crank", "branch", "lengths")}
+    if settings.drivable:  # the arc keeps circuit, branch and transmission by construction
+        on["folding"] = on["transmission"] = on["branch"] = False
+    if not any(on.values()):  # (drivable mode's default: nothing to add, in every iteration)
+        return PenaltyRows.empty()
     size = fourbar.size
     s = fourbar.params
     phi = np.asarray(closest.crank_angle, dtype=float)
     idx = np.nonzero(np.isfinite(phi))[0]
-    on = {g: settings.on(g) for g in ("folding", "transmission", "crank", "branch", "lengths")}
-    if settings.drivable:  # the arc keeps circuit, branch and transmission by construction
-        on["folding"] = on["transmission"] = on["branch"] = False
     lp = loops(fourbar) if on["branch"] and len(idx) else []
     branch = bool(lp) and lp[0].kind != "full"  # a rocking crank (not crank_turns_fully, assembles)
     # the per-target quantities do not depend on which targets are asked for: computed once for both
