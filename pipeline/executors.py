@@ -63,8 +63,10 @@ PARENT_POLL_S = 1.0
 CONNECT_TIMEOUT_S = 10.0
 #: How local processes are started: a fork server is safe next to threads (a Dask client, a GUI).
 START_METHOD = "forkserver"
-#: Where the platform has it, a pool may instead fork this process itself (:attr:`ProcessExecutor.fork`):
-#: the workers start at once with everything it has loaded; used only while no other thread runs.
+#: On Linux a pool may instead fork this process itself (:attr:`ProcessExecutor.fork`): the workers
+#: start at once with everything it has loaded; used only while no other thread runs. (Its BLAS has
+#: started by then, so WORKER_ENV does not reach it; the evolution's systems are below BLAS's threading
+#: threshold.)
 FORK = "fork"
 DASK_HINT = "install with pip install -e '.[dask]'"
 #: Environment of worker processes: one BLAS thread each (the parallelism is across processes; the
@@ -220,9 +222,11 @@ def _worker_environment() -> Iterator[None]:
 
 
 def fork_is_safe() -> bool:
-    """Whether this process may fork its workers: the platform has fork and no other thread runs
-    (a thread holding a lock at the fork would leave it held for ever in the child)."""
-    return FORK in multiprocessing.get_all_start_methods() and threading.active_count() == 1
+    """Whether this process may fork its workers: on Linux (macOS's system libraries do not survive a
+    fork without exec, which is why Python spawns there) and while no other thread runs (a thread
+    holding a lock at the fork would leave it held for ever in the child)."""
+    return (sys.platform.startswith("linux") and FORK in multiprocessing.get_all_start_methods()
+            and threading.active_count() == 1)
 
 
 class ProcessExecutor(_Base):
