@@ -17,9 +17,11 @@ from outside, so imports, the kernels' loading, the worker pool and every stage 
   drawing the overlap hid);
 * ``outside the run``: the process's wall time less the report's total (the interpreter, the imports
   before the run starts, the worker pool's shutdown, the exit), against the wall time;
-* ``run / synthesis``: the last warm run's total against its synthesis stage;
+* ``run / synthesis``: the last warm run's total against its synthesis stage (and against the
+  synthesis with the ``compile`` stage before it: the kernels loaded and the workers forked);
 * ``iteration penalized``: the time of one evolution iteration with the default run's penalties
-  against one without (serial, in this process, warm; the issue: at most 1.3 times).
+  (drivable mode: the closest poses on one drivable arc) against one without (serial, in this process,
+  warm; the issue: at most 1.3 times).
 """
 
 from __future__ import annotations
@@ -126,9 +128,12 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     wall = walls[-1]
     lines.append(BenchLine("outside the run", "s", wall - total, wall, "the process's wall time",
                            note="interpreter, imports before the run, pool shutdown, exit"))
+    prepared = float(timings["synthesis"]) + float(timings.get("compile", 0.0))
     lines.append(BenchLine("run / synthesis", "s", total, float(timings["synthesis"]), "its synthesis",
                            note=f"total / synthesis = {total / float(timings['synthesis']):.2f}; "
-                           f"wall / synthesis = {wall / float(timings['synthesis']):.2f}"))
+                           f"wall / synthesis = {wall / float(timings['synthesis']):.2f}; total / (kernels "
+                           f"loaded and workers started + synthesis) = "
+                           f"{total / prepared:.2f}"))
     lines.append(BenchLine("iteration penalized", "ms", 1e3 * pen, 1e3 * off, "unpenalized iteration",
                            note=f"penalized / unpenalized = {pen / off:.2f}"))
     return lines
