@@ -366,17 +366,10 @@ def arc_closest(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, 
 
 # --- the kernel ------------------------------------------------------------------------------------
 @njit(cache=True, error_model="numpy")
-def _frame(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, cbar: complex,
-           sigma: float, phi: float) -> tuple[complex, complex]:
-    """The configuration at crank angle ``phi`` and sign ``sigma``: the image of the feature points'
-    barycenter and the rotation ``e^{iθ}`` (complex numbers)."""
-    return _frame_at(A0, B0, a, b, r1, r2, cbar, sigma, complex(math.cos(phi), math.sin(phi)))
-
-
-@njit(cache=True, error_model="numpy")
 def _frame_at(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, cbar: complex,
               sigma: float, u: complex) -> tuple[complex, complex]:
-    """:func:`_frame` at the crank direction ``u = e^{iφ}``."""
+    """The configuration at crank direction ``u = e^{iφ}`` and sign ``sigma``: the image of the
+    feature points' barycenter and the rotation ``e^{iθ}`` (complex numbers)."""
     A = A0 + r1 * u
     v = B0 - A
     e2 = v.real * v.real + v.imag * v.imag
@@ -395,7 +388,7 @@ def _sq_dist(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: fl
     crank angle ``phi`` and sign ``sigma`` to a target (barycenter image ``cq``, rotation ``rq``), and
     its first and second derivatives in ``phi`` along the motion.
 
-    As in :func:`_frame`: ``A = A0 + ρ1 e^{iφ}``, ``v = B0 − A``, ``B − A = v z`` with
+    As in :func:`_frame_at`: ``A = A0 + ρ1 e^{iφ}``, ``v = B0 − A``, ``B − A = v z`` with
     ``z = x + iσy``, ``x = (h² − ρ2² + |v|²) / 2|v|²``, ``y = √(h²/|v|² − x²)``; the rotation is
     ``(B − A) k1`` and the barycenter ``A + (B − A) k2`` (``k1 = conj(b − a)/h²``, ``k2 = k1 (c̄ − a)``),
     so every derivative follows from those of ``A`` (``A' = i(A − A0)``, ``A'' = A0 − A``) and of
@@ -645,8 +638,9 @@ def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: floa
         a, b = complex(kept[0], kept[1]), complex(kept[5], kept[6])
         for j in range(n):
             t = out[j, 0]
-            _, rot = _frame(A0, B0, a, b, kept[4], kept[9], cbar, arc_out[2], t)
-            pin = A0 + kept[4] * complex(math.cos(t), math.sin(t)) - rot * a
+            u = complex(math.cos(t), math.sin(t))
+            _, rot = _frame_at(A0, B0, a, b, kept[4], kept[9], cbar, arc_out[2], u)
+            pin = A0 + kept[4] * u - rot * a
             out[j, 1] = math.sqrt(max(out[j, 1], 0.0))
             w = (t + math.pi) % (2.0 * math.pi) - math.pi  # as pipeline.se2.wrap
             out[j, 2] = w + 2.0 * math.pi if w <= -math.pi else w
