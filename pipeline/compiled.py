@@ -33,7 +33,7 @@ from .se2 import to_affine
 
 #: The kernels that :func:`warm_up` prepares (the ones called from Python; they compile their callees).
 KERNELS: tuple[Any, ...] = (
-    closest._kernel, evolution._gradients_kernel, evolution._rows_kernel, evolution._end_rows_kernel,
+    closest._kernel, evolution._rows_kernel, evolution._end_rows_kernel,
     penalties._following_kernel,
     penalties._folding_kernel, penalties._rows_kernel, drivable._arcs_closest_kernel, drivable._arcs_kernel,
 )
@@ -130,7 +130,6 @@ def _warm_rows() -> None:
     m = _metric()
     cl = closest.closest_poses(_FOURBAR, _TARGETS, m) if _has_cache(closest._kernel) else _fake_closest()
     evolution.normal_rows(_FOURBAR, cl.pose, _TARGETS, m)
-    evolution.constraint_gradients(_FOURBAR, to_affine(cl.pose))
     penalties.penalty_rows(_FOURBAR, cl, penalties.PenaltySettings.from_json(_ALL_GROUPS), 1.0, metric=m)
     X = to_affine(cl.pose)
     evolution.end_rows(_FOURBAR, X, ["min"] * len(X), m.coords(X), m.L, np.linalg.inv(m.L).T, 0.5)

@@ -167,21 +167,6 @@ class EvolutionResult:
 
 
 # --- the rows of eq. (3) -------------------------------------------------------------------------
-def constraint_gradients(fourbar: FourBar, X: ArrayLike) -> tuple[Array, Array]:
-    """Gradients of ``F1 … F5`` at affine displacements ``X (n, 2, 3)``.
-
-    Returns ``dF_dX (n, 5, 2, 3)`` (with respect to the entries of ``X``) and ``F_s (n, 5, 10)``
-    (with respect to the shape parameters; rows of the SE(2) constraints are zero).
-    Compiled: :func:`_gradients_kernel`.
-    """
-    X = np.ascontiguousarray(X, dtype=float).reshape(-1, 2, 3)
-    n = X.shape[0]
-    dX, Fs = np.empty((n, 5, 2, 3)), np.empty((n, 5, 10))
-    for j in range(n):
-        _gradients_kernel(fourbar.params, X[j], dX[j], Fs[j])
-    return dX, Fs
-
-
 def normal_rows(fourbar: FourBar, closest_pose: ArrayLike, targets: ArrayLike, metric: Metric
                 ) -> tuple[Array, Array, Array]:
     """The least-squares rows of eq. (3) for every target (module doc).
@@ -344,7 +329,7 @@ def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv
 
 @njit(cache=True, error_model="numpy")
 def _gradients_kernel(s: Array, X: Array, dX: Array, Fs: Array) -> None:
-    """:func:`constraint_gradients` at one affine displacement ``X (2, 3)``: fills ``dX (5, 2, 3)``
+    """Gradients of ``F1 … F5`` at one affine displacement ``X (2, 3)``: fills ``dX (5, 2, 3)``
     and ``Fs (5, 10)``."""
     for i in range(5):  # (loops: slice assignments are slow to compile)
         for c in range(10):
