@@ -37,9 +37,7 @@ def to_affine(poses: ArrayLike) -> Array:
     """Poses ``(..., 3)`` → affine displacements ``(..., 2, 3)`` = ``[R(θ) | t]``."""
     p = np.asarray(poses, dtype=float)
     X = np.empty((*p.shape[:-1], 2, 3))
-    X[..., 0, 0] = X[..., 1, 1] = np.cos(p[..., 2])
-    X[..., 1, 0] = np.sin(p[..., 2])
-    X[..., 0, 1] = -X[..., 1, 0]
+    X[..., :2] = rotation(p[..., 2])
     X[..., :, 2] = p[..., :2]
     return X
 
