@@ -42,6 +42,15 @@ def _random_fourbar(rng: np.random.Generator) -> FourBar:
                    abs(rng.normal()) + 0.3)
 
 
+def _with_open_arc(rng: np.random.Generator, mu_min: float):
+    """A random four-bar (:func:`_random_fourbar`, drawn until one has one) and its first open arc."""
+    while True:
+        fb = _random_fourbar(rng)
+        open_arcs = [a for a in arcs(fb, mu_min) if not a.closed]
+        if open_arcs:
+            return fb, open_arcs[0]
+
+
 def _dense(fb: FourBar, arc, n: int) -> np.ndarray:
     return np.linspace(arc.lo, arc.hi, n, endpoint=not arc.closed)
 
@@ -144,18 +153,12 @@ def test_arc_closest_in_order_is_close_to_a_dense_dynamic_programme_and_drivable
 def test_poses_on_an_arc_are_their_own_closest_poses_to_rounding():
     rng = np.random.default_rng(6)
     mu0 = math.radians(30.0)
-    done = 0
-    while done < 20:
-        fb = _random_fourbar(rng)
-        open_arcs = [a for a in arcs(fb, mu0) if not a.closed]
-        if not open_arcs:
-            continue
-        a = open_arcs[0]
+    for _ in range(20):
+        fb, a = _with_open_arc(rng, mu0)
         x = np.sort(rng.uniform(a.lo, a.hi, 7))
         q = configuration(fb, x, a.sigma).pose
         got = arc_closest(fb, q, Metric.default_for(q), mu0, True)
         assert np.max(got.closest.distance) < 1e-12 * fb.size
-        done += 1
 
 
 def test_the_refinements_derivatives_match_central_differences():
@@ -164,13 +167,9 @@ def test_the_refinements_derivatives_match_central_differences():
     rng = np.random.default_rng(8)
     metric = Metric.from_points(np.array([[0.0, 0.0], [0.4, 0.1], [0.1, 0.5]]))
     M, J, cbar = metric_constants(metric)
-    checked, h = 0, 1e-4
-    while checked < 200:
-        fb = _random_fourbar(rng)
-        found = [a for a in arcs(fb, math.radians(10.0)) if not a.closed]
-        if not found:
-            continue
-        a = found[0]
+    h = 1e-4
+    for _ in range(200):
+        fb, a = _with_open_arc(rng, math.radians(10.0))
         phi = rng.uniform(a.lo + 0.05 * (a.hi - a.lo), a.hi - 0.05 * (a.hi - a.lo))
         pins = [complex(*p) for p in (*fb.ground.tolist(), *fb.coupler.tolist())]
         q = rng.normal(size=3)
@@ -190,7 +189,6 @@ def test_the_refinements_derivatives_match_central_differences():
         # and the distance is the metric's, at the pose of the arc
         pose = configuration(fb, phi, a.sigma).pose
         assert abs(math.sqrt(f0) - metric.distance(pose, q)) < 1e-10 * (1.0 + math.sqrt(f0))
-        checked += 1
 
 
 def test_arc_closest_reports_the_configurations_of_its_crank_angles():
@@ -228,13 +226,8 @@ def test_end_rows_move_the_pose_with_the_end_of_its_arc():
     rng = np.random.default_rng(7)
     for mu_deg in (30.0, 0.0):
         mu0 = math.radians(mu_deg)
-        done = 0
-        while done < 12:
-            fb = _random_fourbar(rng)
-            open_arcs = [a for a in arcs(fb, mu0) if not a.closed]
-            if not open_arcs:
-                continue
-            a = open_arcs[0]
+        for _ in range(12):
+            fb, a = _with_open_arc(rng, mu0)
             m = Metric.from_points(rng.normal(size=(4, 2)))
             L = m.L
             for end in ("lo", "hi"):
@@ -254,7 +247,6 @@ def test_end_rows_move_the_pose_with_the_end_of_its_arc():
                         ys.append(m.coords(to_affine(pose)).reshape(6))
                     fd[:, k] = (ys[0] - ys[1]) / (2 * eps)
                 assert np.max(np.abs(J[0] - fd)) <= 1e-5 * np.max(np.abs(fd))
-            done += 1
 
 
 def _end_pose(fb: FourBar, phi: float, sigma: float, kind: str) -> np.ndarray:
