@@ -367,10 +367,12 @@ class _RemoteTraceback(Exception):
         return str(self.args[0])
 
 
-def _side_main(conn: Any, prepare: Callable[[], Any] | None) -> None:
-    """A side process: ``prepare()``, then each call received on ``conn`` is run and answered with
-    ``(ok, value or exception, traceback text, seconds)``, until ``None`` or the end of the pipe (the
-    process that made it is gone). Ctrl-C is left to that process, which ends this one."""
+def _side_main(conns: list[Any], prepare: Callable[[], Any] | None) -> None:
+    """A side process: ``prepare()``, then one lane per connection of ``conns`` (:class:`SideProcess`):
+    the first served here, each further one by a child forked from here after ``prepare`` (sharing
+    what it loaded), which is killed when this process dies. Each call received on a lane is run and
+    answered with ``(ok, value or exception, traceback text, seconds)``, until ``None`` or the end of
+    the pipe (the process that made it is gone). Ctrl-C is left to that process, which ends this one."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     failed: BaseException | None = None
     if prepare is not None:
@@ -378,6 +380,28 @@ def _side_main(conn: Any, prepare: Callable[[], Any] | None) -> None:
             prepare()
         except Exception as e:  # noqa: BLE001 - answered to every call
             failed = e
+    children = []
+    for k in range(1, len(conns)):
+        pid = os.fork()
+        if pid == 0:  # a lane of its own: only its end of the pipe open, dead with its parent
+            _die_with_parent()
+            for j, c in enumerate(conns):
+                if j != k:
+                    c.close()
+            try:
+                _serve(conns[k], failed)
+            finally:
+                os._exit(0)
+        conns[k].close()  # held by the child alone: its death ends the pipe in the parent process
+        children.append(pid)
+    _serve(conns[0], failed)
+    for pid in children:  # told to end (or orphaned) like this lane: they end too
+        with contextlib.suppress(ChildProcessError):
+            os.waitpid(pid, 0)
+
+
+def _serve(conn: Any, failed: BaseException | None) -> None:
+    """One lane of :func:`_side_main`."""
     while True:
         try:
             msg = conn.recv()
@@ -398,6 +422,17 @@ def _side_main(conn: Any, prepare: Callable[[], Any] | None) -> None:
             conn.send(reply)
         except (pickle.PicklingError, AttributeError, TypeError) as e:  # an unpicklable value or error
             conn.send((False, RuntimeError(f"the result of {fn!r} does not pickle: {e}"), reply[2], reply[3]))
+
+
+def _die_with_parent() -> None:
+    """Have the kernel kill this process when its parent dies (Linux's ``PR_SET_PDEATHSIG``)."""
+    import ctypes
+
+    PR_SET_PDEATHSIG = 1
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() == 1:  # the parent died before the call
+        os._exit(0)
 
 
 class InlineCalls:
@@ -442,24 +477,33 @@ class InlineCalls:
 
 
 class SideProcess(InlineCalls):
-    """Calls run in a process of their own, in the order they are submitted, while this process goes
-    on. The process is started like the workers of ``executor`` (forked from its fork server, which
-    has the executor's preload, with :data:`WORKER_ENV`), by :meth:`start` or on the first call:
-    start it after the executor's pool, so that the server has the preload. ``prepare`` (a picklable
-    function) runs there first, e.g. imports that the calls need, while nothing is sent yet.
+    """Calls run in a process of their own while this process goes on. The process is started like the
+    workers of ``executor`` (forked from this process or from its fork server, which has the
+    executor's preload, with :data:`WORKER_ENV`), by :meth:`start` or on the first call: start it
+    after the executor's pool, so that the server has the preload. ``prepare`` (a picklable function)
+    runs there first, e.g. imports that the calls need, while nothing is sent yet.
 
-    :meth:`results` waits for every call submitted and returns their results in order; the first that
-    failed raises its own exception (its traceback in the side process as the cause), and a side
-    process that died raises :class:`WorkerLost`. :meth:`close` ends the process (at once if calls
-    are still running) and waits for it: after ``close()`` it writes nothing more."""
+    ``lanes`` (Linux; one elsewhere) is how many calls may run at once: the side process forks a
+    child per further lane once ``prepare`` has run (each child has what it loaded), and the calls
+    are dealt to the lanes in turn; each lane runs its calls in the order they were submitted.
 
-    def __init__(self, executor: ProcessExecutor, prepare: Callable[[], Any] | None = None) -> None:
+    :meth:`results` waits for every call submitted and returns their results in submission order;
+    the first that failed raises its own exception (its traceback in the side process as the cause),
+    and a lane that died raises :class:`WorkerLost`. :meth:`close` ends the process and its lanes (at
+    once if calls are still running) and waits for it: after ``close()`` they write nothing more."""
+
+    def __init__(self, executor: ProcessExecutor, prepare: Callable[[], Any] | None = None,
+                 lanes: int = 1) -> None:
         super().__init__()
+        if lanes < 1:
+            raise InputError("lanes", f"must be at least 1, not {lanes}")
         self._executor = executor
         self._prepare = prepare
+        self.lanes = lanes if sys.platform.startswith("linux") else 1
         self._process: Any = None
-        self._conn: Any = None
-        self._pending = 0
+        self._conns: list[Any] = []
+        self._order: list[int] = []  # the lane of each call not yet answered, in submission order
+        self._submitted = 0
 
     def start(self) -> None:
         if self._process is not None:
@@ -467,30 +511,38 @@ class SideProcess(InlineCalls):
         if self._prepare is not None:
             _check_picklable(self._prepare)
         with self._executor._server() as ctx:
-            here, there = ctx.Pipe()
-            process = ctx.Process(target=_side_main, args=(there, self._prepare), name="fourbar-side",
-                                  daemon=True)
+            pipes = [ctx.Pipe() for _ in range(self.lanes)]
+            process = ctx.Process(target=_side_main, args=([there for _, there in pipes], self._prepare),
+                                  name="fourbar-side", daemon=True)
             process.start()
-        there.close()  # only the side process holds that end now: its death ends the pipe here
-        self._process, self._conn = process, here
+        for _, there in pipes:
+            there.close()  # only the side process (or its lane) holds that end now: its death ends the pipe
+        self._process, self._conns = process, [here for here, _ in pipes]
+
+    @property
+    def _pending(self) -> int:
+        return len(self._order)
 
     def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> int:
         _check_picklable(fn)
         self.start()
-        self._conn.send((fn, args, kwargs))
-        self._pending += 1
-        return self._pending - 1
+        lane = self._submitted % self.lanes
+        self._conns[lane].send((fn, args, kwargs))
+        self._order.append(lane)
+        self._submitted += 1
+        return len(self._order) - 1
 
     def results(self) -> list[Any]:
         out = []
-        while self._pending:
+        while self._order:
+            lane = self._order[0]
             try:
-                ok, value, tb, seconds = self._conn.recv()
+                ok, value, tb, seconds = self._conns[lane].recv()
             except (EOFError, OSError):
                 self._process.join(PARENT_POLL_S)
-                raise WorkerLost(f"the side process died (exit code {self._process.exitcode}) with "
-                                 f"{self._pending} call(s) unanswered") from None
-            self._pending -= 1
+                raise WorkerLost(f"the side process died (exit code {self._process.exitcode}; lane {lane}) "
+                                 f"with {len(self._order)} call(s) unanswered") from None
+            self._order.pop(0)
             self.seconds += seconds
             if not ok:
                 value.__cause__ = _RemoteTraceback(tb)
@@ -499,29 +551,32 @@ class SideProcess(InlineCalls):
         return out
 
     def close(self, stop: bool = False) -> None:
-        """End the side process: ``stop`` (or calls still running) terminates it; else it is told to
-        end. Either way this returns when it has ended."""
+        """End the side process: ``stop`` (or calls still running) terminates it (the kernel kills its
+        lanes with it); else it and its lanes are told to end. Either way this returns when it has
+        ended."""
         process, self._process = self._process, None
         if process is None:
             return
-        if not (stop or self._pending):  # idle: told to end, it ends at once (or after its prepare)
-            try:
-                self._conn.send(None)
-            except OSError:  # the pipe is gone: so is the process
-                pass
+        if not (stop or self._order):  # idle: told to end, it ends at once (or after its prepare)
+            for conn in self._conns:
+                try:
+                    conn.send(None)
+                except OSError:  # the pipe is gone: so is that lane
+                    pass
             process.join(PARENT_POLL_S)
         if process.is_alive():  # calls still running, or this process is failing: stop it
             process.terminate()
             process.join()
-        self._conn.close()
-        self._pending = 0
+        for conn in self._conns:
+            conn.close()
+        self._order = []
 
 
-def side_calls(executor: Executor, prepare: Callable[[], Any] | None = None) -> InlineCalls:
-    """Where side work of a run goes: a :class:`SideProcess` next to the workers of local processes,
-    else :class:`InlineCalls` here (``prepare`` is then left to the caller)."""
+def side_calls(executor: Executor, prepare: Callable[[], Any] | None = None, lanes: int = 1) -> InlineCalls:
+    """Where side work of a run goes: a :class:`SideProcess` (of ``lanes``) next to the workers of
+    local processes, else :class:`InlineCalls` here (``prepare`` is then left to the caller)."""
     if isinstance(executor, ProcessExecutor):
-        return SideProcess(executor, prepare)
+        return SideProcess(executor, prepare, lanes)
     return InlineCalls()
 
 

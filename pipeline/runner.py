@@ -65,6 +65,10 @@ TMP_PREFIX = ".tmp-"
 DEFAULT_STARTS = 32
 #: Default seed of the multi-start.
 DEFAULT_SEED = 0
+#: Figures drawn at once beside local workers (:class:`pipeline.executors.SideProcess` lanes): after
+#: the synthesis the workers' cores are free, and the figures (about 0.6 s of drawing in all) are
+#: independent of each other.
+FIGURE_LANES = 2
 #: Largest number of starts accepted.
 MAX_STARTS = 10_000
 
@@ -247,7 +251,7 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
 
     # the figures are drawn beside the stages that follow the synthesis: in a process of their own next
     # to local worker processes (which imports matplotlib while the multi-start runs), else here
-    with side_calls(executor or SerialExecutor(), prepare=warm_up) as figures:
+    with side_calls(executor or SerialExecutor(), prepare=warm_up, lanes=FIGURE_LANES) as figures:
         log.on_first_start = partial(_prepare_outputs, figures)
         return _stages(task, tmp, n_starts=n_starts, seed=seed, settings=settings, executor=executor,
                        log=log, t0=t0, t_load=t_load, figures=figures)

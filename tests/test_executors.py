@@ -6,6 +6,7 @@ import argparse
 import functools
 import os
 import signal
+import sys
 import time
 
 import numpy as np
@@ -347,3 +348,78 @@ def test_a_side_process_stopped_while_busy_writes_nothing_more(processes, tmp_pa
         raise KeyboardInterrupt  # the run fails while the side call still runs: it is stopped at once
     time.sleep(1.5)
     assert not late.exists()
+
+
+# --- lanes: side calls at once, in processes forked from the side process after its prepare ----------
+def wait_for(path: str, timeout: float) -> bool:
+    """Wait until ``path`` exists (another call creates it): true if it did within ``timeout``."""
+    end = time.time() + timeout
+    while time.time() < end:
+        if os.path.exists(path):
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def prepared_pid() -> int:
+    """The pid of the process whose prepare ran (inherited by the lanes forked after it)."""
+    return _PREPARED[0]
+
+
+_PREPARED: list[int] = [0]
+
+
+def remember_pid() -> None:
+    _PREPARED[0] = os.getpid()
+
+
+def fail_prepare() -> None:
+    raise ArithmeticError("prepare failed")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="lanes fork (Linux)")
+def test_lanes_run_their_calls_at_once_and_answer_in_submission_order(processes, tmp_path):
+    flag = str(tmp_path / "flag")
+    with side_calls(processes, prepare=remember_pid, lanes=2) as side:
+        side.submit(wait_for, flag, 30.0)  # lane 0: waits for lane 1's file
+        side.submit(write_after, flag, "made", 0.0)  # lane 1
+        side.submit(side_pid)  # lane 0
+        side.submit(side_pid)  # lane 1
+        side.submit(prepared_pid)  # lane 0
+        side.submit(prepared_pid)  # lane 1
+        found, made, pid0, pid1, prep0, prep1 = side.results()
+    assert found is True and made == "made", "the first call could only end once the second had run"
+    assert len({pid0, pid1, os.getpid()}) == 3, "two lanes, in two processes other than this one"
+    assert prep0 == prep1 == pid0, "the prepare ran once, in the first lane's process, before the fork"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="lanes fork (Linux)")
+def test_a_dead_lane_is_a_lost_worker_and_a_failed_prepare_fails_every_lane(processes):
+    with side_calls(processes, lanes=2) as side:
+        side.submit(side_pid)
+        side.submit(kill_self)
+        with pytest.raises(WorkerLost, match="lane 1"):
+            side.results()
+    with side_calls(processes, prepare=fail_prepare, lanes=2) as side:
+        for _ in range(2):
+            side.submit(side_pid)
+            with pytest.raises(ArithmeticError, match="prepare failed"):
+                side.results()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="lanes fork (Linux)")
+def test_lanes_stopped_while_busy_write_nothing_more(processes, tmp_path):
+    late = [tmp_path / "late0", tmp_path / "late1"]
+    pids = []
+    with pytest.raises(KeyboardInterrupt), side_calls(processes, lanes=2) as side:
+        side.submit(side_pid)
+        side.submit(side_pid)
+        pids = side.results()
+        side.submit(write_after, str(late[0]), "too late", 1.0)
+        side.submit(write_after, str(late[1]), "too late", 1.0)
+        raise KeyboardInterrupt
+    time.sleep(1.5)
+    assert not any(p.exists() for p in late)
+    for pid in pids:  # both lanes are gone (the second killed by the kernel with its parent)
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)

@@ -64,6 +64,8 @@ LAYERS: dict[str, int] = {
     "bench": 10,
     "cli": 10,
     "__main__": 10,
+    # the build backend (pip loads it outside the package; it runs pipeline.compiled in a child)
+    "build_backend": 10,
 }
 
 
