@@ -21,3 +21,16 @@ def test_a_whole_run_is_timed_from_outside_and_split_by_its_report():
 def test_iteration_times_are_measured_for_both_settings():
     pen, off = iteration_times(1)
     assert math.isfinite(pen) and math.isfinite(off) and pen > 0 and off > 0
+
+
+def test_the_built_copy_is_the_package_without_caches_compiled_by_the_build_step(tmp_path, monkeypatch):
+    from pipeline import build_backend
+    from pipeline.bench import run
+
+    seen: list[str] = []
+    monkeypatch.setattr(build_backend, "compile_kernels", lambda root: seen.append(root) or True)
+    root, seconds, ok = run._built_copy(str(tmp_path))
+    assert ok and seen == [str(tmp_path)] and root == str(tmp_path) and seconds >= 0
+    assert (tmp_path / "pipeline" / "compiled.py").is_file()
+    assert (tmp_path / "mjcf_templates" / "fourbar.xml").is_file()
+    assert not list(tmp_path.rglob("__pycache__")), "the copy starts without any compiled cache"

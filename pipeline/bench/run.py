@@ -7,8 +7,12 @@ from outside, so imports, the kernels' loading, the worker pool and every stage 
 * ``run warm``: the median wall time of ``repeats`` runs after one run that fills numba's cache,
   against the bare evolution: the same 32 starts with no penalties, serial, in this process (the
   issue: a whole run at most 1.6 times its synthesis);
-* ``run cold``: one run with a fresh numba cache folder (``NUMBA_CACHE_DIR``), as after an install,
-  against the warm run (the issue: at most twice the warm run);
+* ``run after build``: the first run of a copy of the package whose kernels were compiled as the
+  build backend compiles them at install (:func:`pipeline.build_backend.compile_kernels`, its time in
+  the note), against the warm run (the issue: the first run after an install at most twice a warm
+  one);
+* ``run cold``: one run with a fresh numba cache folder (``NUMBA_CACHE_DIR``): a run that compiles
+  (another numba than the build's, a kernel's source changed), against the warm run;
 * ``stage …``: the split of the last warm run by stage (its report.json timings), each against the
   run's total: the stages of the main process one after the other (``figures wait``: what it waited
   for the figures after its own stages), so that they add up to about the total;
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import statistics
 import subprocess
 import sys
@@ -52,6 +57,20 @@ ITERATION_REPEATS = 5
 #: The report's stages of the main process, in the order of a run (one after the other: they add up to
 #: about the total).
 STAGES = ("load", "compile", "synthesis", "analysis", "simulation", "recording", "figures_wait", "html")
+
+
+def _built_copy(tree: str) -> tuple[str, float, bool]:
+    """A copy of the package (``pipeline/`` and ``mjcf_templates/``, without compiled caches) under
+    ``tree``, its kernels compiled as the build backend does: ``(root, seconds, compiled)``."""
+    from ..build_backend import compile_kernels
+
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    for name in ("pipeline", "mjcf_templates"):
+        shutil.copytree(os.path.join(here, name), os.path.join(tree, name),
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    t0 = time.perf_counter()
+    ok = compile_kernels(tree)
+    return tree, time.perf_counter() - t0, ok
 
 
 def _run_once(env: dict[str, str]) -> tuple[float, dict[str, Any]]:
@@ -102,6 +121,11 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     warm = [_run_once(env) for _ in range(REPEATS_QUICK if quick else REPEATS)]
     walls = [w for w, _ in warm]
     timings = warm[-1][1]
+    say("the kernels compiled as at install, then the first run …")
+    with tempfile.TemporaryDirectory(prefix="fourbar-bench-build-") as tree:
+        root, build_s, built = _built_copy(tree)
+        clean = {k: v for k, v in env.items() if k != "NUMBA_CACHE_DIR"}
+        after_build, _ = _run_once({**clean, "PYTHONPATH": root})
     say("cold run (a fresh numba cache folder) …")
     with tempfile.TemporaryDirectory(prefix="fourbar-bench-numba-") as cache:
         cold, cold_timings = _run_once({**env, "NUMBA_CACHE_DIR": cache})
@@ -112,6 +136,10 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         BenchLine("run warm", "s", warm_s, bare, "bare evolution (32 starts, no penalties, serial)",
                   note=f"median of {len(walls)}; min {min(walls):.2f}, max {max(walls):.2f}; "
                   f"run / bare = {warm_s / bare:.2f}"),
+        BenchLine("run after build", "s", after_build, warm_s, "run warm",
+                  note=f"kernels compiled by the build step in {build_s:.1f} s"
+                  f"{'' if built else ' (FAILED: the run compiled them)'}; "
+                  f"first run / warm = {after_build / warm_s:.2f}"),
         BenchLine("run cold", "s", cold, warm_s, "run warm",
                   note=f"fresh NUMBA_CACHE_DIR; compile {cold_timings.get('compile', 0.0):.2f} s; "
                   f"cold / warm = {cold / warm_s:.2f}"),
