@@ -421,5 +421,14 @@ def test_lanes_stopped_while_busy_write_nothing_more(processes, tmp_path):
     time.sleep(1.5)
     assert not any(p.exists() for p in late)
     for pid in pids:  # both lanes are gone (the second killed by the kernel with its parent)
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+        assert _state(pid) in ("gone", "Z"), f"lane process {pid} is {_state(pid)}"
+
+
+def _state(pid: int) -> str:
+    """A process's state letter from /proc (``Z``: dead, not yet reaped by whoever adopted it), or
+    ``gone``."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return "gone"
