@@ -380,11 +380,11 @@ def _side_main(conns: list[Any], prepare: Callable[[], Any] | None) -> None:
             prepare()
         except Exception as e:  # noqa: BLE001 - answered to every call
             failed = e
-    children = []
+    children, parent = [], os.getpid()
     for k in range(1, len(conns)):
         pid = os.fork()
         if pid == 0:  # a lane of its own: only its end of the pipe open, dead with its parent
-            _die_with_parent()
+            _die_with_parent(parent)
             for j, c in enumerate(conns):
                 if j != k:
                     c.close()
@@ -424,15 +424,16 @@ def _serve(conn: Any, failed: BaseException | None) -> None:
             conn.send((False, RuntimeError(f"the result of {fn!r} does not pickle: {e}"), reply[2], reply[3]))
 
 
-def _die_with_parent() -> None:
-    """Have the kernel kill this process when its parent dies (Linux's ``PR_SET_PDEATHSIG``)."""
+def _die_with_parent(parent: int) -> None:
+    """Have the kernel kill this process when its parent (pid ``parent``) dies (Linux's
+    ``PR_SET_PDEATHSIG``)."""
     import ctypes
 
     PR_SET_PDEATHSIG = 1
     libc = ctypes.CDLL(None, use_errno=True)
     libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    if os.getppid() == 1:  # the parent died before the call
-        os._exit(0)
+    if os.getppid() != parent:  # it died before the call: this process was adopted (by init or a
+        os._exit(0)  # subreaper) already
 
 
 class InlineCalls:
@@ -518,10 +519,6 @@ class SideProcess(InlineCalls):
         for _, there in pipes:
             there.close()  # only the side process (or its lane) holds that end now: its death ends the pipe
         self._process, self._conns = process, [here for here, _ in pipes]
-
-    @property
-    def _pending(self) -> int:
-        return len(self._order)
 
     def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> int:
         _check_picklable(fn)
