@@ -4,7 +4,6 @@ cache and compiles nothing; its hooks compile before they build; a failed compil
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,14 +15,6 @@ build_backend = pytest.importorskip("pipeline.build_backend")  # (needs setuptoo
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _tree(tmp_path: Path) -> Path:
-    """A copy of the package's source tree, without any compiled cache."""
-    root = tmp_path / "src"
-    for name in ("pipeline", "mjcf_templates"):
-        shutil.copytree(ROOT / name, root / name, ignore=shutil.ignore_patterns("__pycache__"))
-    return root
-
-
 def _env(root: Path) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "FOURBAR_NO_PRECOMPILE")}
     env["PYTHONPATH"] = str(root)
@@ -32,10 +23,13 @@ def _env(root: Path) -> dict[str, str]:
 
 @pytest.mark.slow
 def test_a_run_after_the_build_compiles_nothing(tmp_path, monkeypatch):
-    root = _tree(tmp_path)
+    from pipeline.bench.run import _built_copy  # the tree copied without caches, then compiled
+
     monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
     monkeypatch.delenv("FOURBAR_NO_PRECOMPILE", raising=False)
-    assert build_backend.compile_kernels(str(root))
+    tree, _, compiled = _built_copy(str(tmp_path / "src"))
+    assert compiled
+    root = Path(tree)
     assert list((root / "pipeline" / "__pycache__").glob("*.nbi")), "the cache is in the tree"
     env = {**_env(root), "NUMBA_DEBUG_CACHE": "1"}
     p = subprocess.run([sys.executable, "-m", "pipeline", "run", "--out", str(tmp_path / "out")],
