@@ -330,14 +330,18 @@ class Recorder:
                                   enable_crcs=True, enable_data_crcs=True)
             self._writer.start(profile="", library=self.library)
             for topic, schema in TOPIC_SCHEMAS.items():
-                if schema not in self._schemas:
-                    self._schemas[schema] = self._writer.register_schema(schema, "jsonschema",
-                                                                         schema_bytes(schema))
-                self._channels[topic] = self._writer.register_channel(topic, "json", self._schemas[schema])
+                self._register(topic, schema)
         except BaseException:
             self._fh.close()
             raise
         return self
+
+    def _register(self, topic: str, schema: str, metadata: dict[str, str] | None = None) -> None:
+        """The channel of ``topic`` (JSON messages of ``schema``, registered once for all its topics)."""
+        if schema not in self._schemas:
+            self._schemas[schema] = self.writer.register_schema(schema, "jsonschema", schema_bytes(schema))
+        self._channels[topic] = self.writer.register_channel(topic, "json", self._schemas[schema],
+                                                             metadata=metadata or {})
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
@@ -412,15 +416,11 @@ class Recorder:
                      torque: float, power: float, pin_forces: Sequence[Sequence[float]]) -> None:
         """One step of the dynamics sweep on ``/fourbar/dynamics`` at ``ns`` (registered on first use,
         with :data:`DYNAMICS_UNITS` as channel metadata): ``pin_forces (4, 2)`` N for the pins A0, A, B,
-        B0. Non-finite values raise :class:`InputError` (JSON has no NaN)."""
+        B0. A non-finite value is written as ``null`` (:func:`dumps`); :func:`_log_dynamics` ends the
+        log before the first step that has one."""
         topic = TOPIC_DYNAMICS
         if topic not in self._channels:
-            schema = OPTIONAL_TOPIC_SCHEMAS[topic]
-            if schema not in self._schemas:
-                self._schemas[schema] = self.writer.register_schema(schema, "jsonschema",
-                                                                    schema_bytes(schema))
-            self._channels[topic] = self.writer.register_channel(topic, "json", self._schemas[schema],
-                                                                 metadata=dict(DYNAMICS_UNITS))
+            self._register(topic, OPTIONAL_TOPIC_SCHEMAS[topic], metadata=dict(DYNAMICS_UNITS))
         pins = {}
         for name, f in zip(("A0", "A", "B", "B0"), pin_forces, strict=True):
             x, y = float(f[0]), float(f[1])
@@ -428,13 +428,8 @@ class Recorder:
         payload = {"timestamp": stamp(ns), "step": int(step), "time": float(time),
                    "crank_angle": float(crank_angle), "crank_speed": float(crank_speed),
                    "torque": float(torque), "power": float(power), "pins": pins}
-        try:
-            data = dumps(payload)
-        except ValueError:
-            raise InputError("log_dynamics", f"step {step} has a non-finite value (JSON has no NaN)"
-                             ) from None
         self.writer.add_message(self._channels[topic], log_time=ns, publish_time=ns,
-                                sequence=(step + 1) & 0xFFFFFFFF, data=data)
+                                sequence=(step + 1) & 0xFFFFFFFF, data=dumps(payload))
 
     def checkpoint(self) -> None:
         """Close the open chunk and flush the file (what is written survives a crash)."""
@@ -458,20 +453,29 @@ def _finite_prefix(traj: Trajectory) -> tuple[int, str]:
         "coupler_pose": traj.coupler_pose, "gap": traj.gap, "body_pos": traj.body_pos,
         "body_quat": traj.body_quat, "time": traj.time,
     }
-    T = traj.steps
-    bad = np.zeros(T, dtype=bool)
+    k, names = _finite_steps(arrays, traj.steps)
+    if k == traj.steps:
+        return k, ""
+    return k, f"non-finite {', '.join(names)} at step index {k}: the log ends before it"
+
+
+def _finite_steps(arrays: Mapping[str, Any], steps: int) -> tuple[int, list[str]]:
+    """Number of leading steps (the first axis of every array) whose values are all finite, and the
+    names of the arrays with a non-finite value at the first step that has one."""
+    if steps == 0:
+        return 0, []
+    bad = np.zeros(steps, dtype=bool)
     first_field = {}
     for name, a in arrays.items():
-        a = np.asarray(a, dtype=float).reshape(T, -1)
+        a = np.asarray(a, dtype=float).reshape(steps, -1)
         nf = ~np.all(np.isfinite(a), axis=1)
         if nf.any():
             first_field[name] = int(np.argmax(nf))
         bad |= nf
     if not bad.any():
-        return T, ""
+        return steps, []
     k = int(np.argmax(bad))
-    names = ", ".join(n for n, i in first_field.items() if i == k)
-    return k, f"non-finite {names} at step index {k}: the log ends before it"
+    return k, [n for n, i in first_field.items() if i == k]
 
 
 def _check_shapes(traj: Trajectory) -> None:
@@ -593,8 +597,7 @@ def _log_dynamics(rec: Recorder, dyn: Any) -> None:
     cols = [np.asarray(getattr(dyn, k), dtype=float) for k in ("time", "crank_angle", "crank_speed",
                                                                 "torque", "power")]
     forces = np.asarray(dyn.pin_forces, dtype=float)
-    ok = np.all(np.isfinite(np.column_stack(cols)), axis=1) & np.all(np.isfinite(forces), axis=(1, 2))
-    n = int(np.argmin(ok)) if not np.all(ok) else len(ok)
+    n, _ = _finite_steps({"columns": np.column_stack(cols), "pin_forces": forces}, len(forces))
     rec.add_metadata("fourbar.dynamics", {"summary": dyn.to_json(), "steps": n,
                                           "timestep_ns": dt_ns, "units": DYNAMICS_UNITS})
     rows = zip(*(c.tolist() for c in cols), forces.tolist(), strict=True)
