@@ -63,6 +63,7 @@ from .fourbar import FourBar, configuration, loops
 from .mjcf import COUPLER, CRANK, DRIVE, FOLLOWER, LOOP, MOTOR, START, Inertial, build_mjcf, compile_model
 from .se2 import Array
 from .simulate import DEAD_POINT_STOP, crank_stops
+from .trajectory import PINS
 
 #: Fewest steps of a dynamics sweep; the step is at most :data:`MAX_TIMESTEP` (the template's 2 ms).
 MIN_STEPS = 2000
@@ -84,8 +85,6 @@ MIN_SPEED = 1e-12
 #: The x, y force entries of a spatial force in MuJoCo's ``[rotation(3), translation(3)]`` layout
 #: (``cfrc_int``).
 FORCE_XY = slice(3, 5)
-#: Pins, in the order of :attr:`DynamicsResult.pin_forces`.
-PINS = ("A0", "A", "B", "B0")
 #: Columns of ``dynamics.csv``.
 CSV_COLUMNS = ("time_s", "crank_angle_deg", "crank_speed_rad_s", "torque_Nm", "power_W", "pin_A0_N",
                "pin_A_N", "pin_B_N", "pin_B0_N")

@@ -52,6 +52,7 @@ from .errors import InputError
 from .recording import CHUNK_SIZE, TOPIC_CLOSEST, TOPIC_DYNAMICS, TOPIC_STATE, TOPIC_TARGETS
 from .report import dumps
 from .se2 import Array, to_affine, wrap
+from .trajectory import PINS
 
 MAGIC = b"\x89MCAP0\r\n"
 #: Bytes of the record header: opcode (1) + length (8).
@@ -535,7 +536,7 @@ def dynamics_summary(c: Contents) -> dict[str, Any] | None:
         try:
             m = json.loads(data, parse_constant=_no_constants)
             rows.append((log_ns, float(m["crank_angle"]), float(m["torque"]), float(m["power"]),
-                         [float(m["pins"][p]["norm"]) for p in ("A0", "A", "B", "B0")]))
+                         [float(m["pins"][p]["norm"]) for p in PINS]))
         except (ValueError, KeyError, TypeError):
             bad += 1
     if not rows:
@@ -549,7 +550,7 @@ def dynamics_summary(c: Contents) -> dict[str, Any] | None:
             "torque_peak_Nm": float(tau[kt]), "torque_peak_crank_angle_deg": float(phi[kt]),
             "torque_rms_Nm": float(np.sqrt(np.mean(tau**2))), "power_peak_W": float(power[kp]),
             "power_peak_crank_angle_deg": float(phi[kp]),
-            "pin_peak_N": dict(zip(("A0", "A", "B", "B0"), np.max(pins, axis=0).tolist(), strict=True))}
+            "pin_peak_N": dict(zip(PINS, np.max(pins, axis=0).tolist(), strict=True))}
 
 
 # --- the report ------------------------------------------------------------------------------------

@@ -58,7 +58,7 @@ from .errors import InputError
 from .fourbar import FourBar, configuration, grashof
 from .report import dumps as strict_dumps
 from .se2 import Array
-from .trajectory import BODIES, JOINTS, Trajectory
+from .trajectory import BODIES, JOINTS, PINS, Trajectory
 
 #: Schema files shipped in ``pipeline/schemas/`` (official Foxglove ones, plus ours).
 SCHEMA_DIR = Path(__file__).with_name("schemas")
@@ -422,7 +422,7 @@ class Recorder:
         if topic not in self._channels:
             self._register(topic, OPTIONAL_TOPIC_SCHEMAS[topic], metadata=dict(DYNAMICS_UNITS))
         pins = {}
-        for name, f in zip(("A0", "A", "B", "B0"), pin_forces, strict=True):
+        for name, f in zip(PINS, pin_forces, strict=True):
             x, y = float(f[0]), float(f[1])
             pins[name] = {"x": x, "y": y, "norm": math.hypot(x, y)}
         payload = {"timestamp": stamp(ns), "step": int(step), "time": float(time),

@@ -14,6 +14,9 @@ from .se2 import Array
 BODIES = ("crank", "coupler", "follower")
 #: Joint names, in the order of ``joint_angles``.
 JOINTS = ("crank", "coupler", "follower")
+#: The four pins, in the order of a dynamics sweep's pin forces (``DynamicsResult.pin_forces``) and of
+#: their log and summary.
+PINS = ("A0", "A", "B", "B0")
 
 
 @dataclass(frozen=True, eq=False)
