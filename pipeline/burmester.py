@@ -91,6 +91,9 @@ SLIDER_RADIUS = 1e6
 #: Two polished dyads whose circle points and centres differ by less than this fraction of ``L`` are
 #: one (two roots polished to the same point).
 DISTINCT_TOL = 1e-7
+#: The note of poses with two orientations only (one quadratic; the status ``two-orientations`` when it
+#: gives fewer than four dyads).
+TWO_ORIENTATIONS = "the poses take two orientations only: one quadratic, at most two points"
 #: The (s, t) plane is turned by this fixed angle before eliminating t, so that two intersection
 #: points rarely share an s (a double root of the eliminant) for a special reason such as symmetry.
 _GENERIC_TURN = 0.5170937
@@ -180,13 +183,6 @@ def _normalised(poses: Array) -> _Frame:
     M[:, 2, 0], M[:, 2, 1] = -g.real, -g.imag
     M[:, 2, 2] = -0.5 * np.abs(t) ** 2
     return _Frame(pose0=q[0].copy(), scale=scale, M=M)
-
-
-def _residuals(M: Array, x: Array) -> Array:
-    """``F_j`` of (B) at points ``x (p, 4) = (c, m)``: ``(p, k)``."""
-    u = np.concatenate([x[:, :2], np.ones((len(x), 1))], axis=1)
-    v = np.concatenate([x[:, 2:], np.ones((len(x), 1))], axis=1)
-    return np.einsum("pa,kab,pb->pk", u, M, v)
 
 
 def _newton(M: Array, x: Array) -> Array:
@@ -326,7 +322,7 @@ def _candidates(frame: _Frame) -> tuple[Array, int, str, list[str], Array | None
     if r == 2:
         y, missing = _conic_points(Q[0], Q[1])
     else:
-        notes.append("the poses take two orientations only: one quadratic, at most two points")
+        notes.append(TWO_ORIENTATIONS)
         coef = np.array([Q[0][0, 0], 2 * Q[0][0, 1], Q[0][1, 1]])
         roots = np.roots(coef) if np.any(coef) else np.zeros(0)
         y, missing = roots.reshape(-1, 1).astype(complex), 2 - len(roots)
@@ -434,7 +430,7 @@ def burmester(poses: ArrayLike) -> BurmesterResult:
             notes.append(f"{infinite} of the {found} Burmester points at infinity"
                          + (f"; {len(sliders)} slider(s) (centre point at infinity), not revolute dyads"
                             if sliders else ""))
-        if len(dyads) < 4 and notes and notes[0].startswith("the poses take two orientations"):
+        if len(dyads) < 4 and TWO_ORIENTATIONS in notes:
             status = "two-orientations"
         elif len(dyads) < 4:
             if status == "ok":
@@ -517,7 +513,7 @@ def curves(poses: ArrayLike, lines: int = CURVE_LINES, half_width: float | None 
 
 # --- the four-bars ------------------------------------------------------------------------------
 @dataclass(frozen=True, eq=False)
-class Drivability:
+class PivotDrivability:
     """Drivability of a four-bar for the five poses with each ground pivot driven: ``by_pivot[k]``
     (pivot ``ground[k]`` driven) and its reason; ``driver`` the first pivot that drives it or None."""
 
@@ -534,23 +530,22 @@ class Drivability:
 
 
 def _drivable(fourbar: FourBar, task: Task, analysis: Analysis | None = None,
-              min_deg: float | None = None) -> tuple[bool, int | None, Drivability]:
+              min_deg: float | None = None) -> PivotDrivability:
     """Drivability of ``fourbar`` for ``task`` with either ground pivot driven (SPEC §6, the
     whole-range rule of :func:`pipeline.drivable.judge`): with pivot k driven (k = 1:
     :func:`pipeline.drivable.swapped`) it is drivable when the closest poses lie on one drivable arc,
     the transmission angle within ``[min_deg, 180° − min_deg]`` everywhere between the first and the
     last target (default: the task's bound, :func:`pipeline.penalties.default_settings`, 30° unless it
-    says otherwise), in order for an ordered task. Returns ``(drivable, driver, details)``."""
+    says otherwise), in order for an ordered task."""
     a0 = analysis if analysis is not None else analyse(fourbar, task)
     mu = (math.radians(min_deg) if min_deg is not None
           else default_settings(task.penalties).transmission_bound)
     if not a0.closest.assembled:
         why = "the four-bar does not assemble at every target"
-        return False, None, Drivability(by_pivot=(False, False), reasons=(why, why))
+        return PivotDrivability(by_pivot=(False, False), reasons=(why, why))
     by = drivability_by_pivot(fourbar, a0.closest.pose, mu, bool(task.ordered))
     r = [(by[p].drivable, by[p].reason or _range_text(by[p])) for p in PIVOTS]
-    dr = Drivability(by_pivot=(r[0][0], r[1][0]), reasons=(r[0][1], r[1][1]))
-    return dr.drivable, dr.driver, dr
+    return PivotDrivability(by_pivot=(r[0][0], r[1][0]), reasons=(r[0][1], r[1][1]))
 
 
 def _range_text(dv: Any) -> str:
@@ -568,7 +563,7 @@ class ExactFourBar:
     fourbar: FourBar
     grashof: Grashof
     analysis: Analysis
-    drivability: Drivability
+    drivability: PivotDrivability
     residual: float
     residual_other: float | None
 
@@ -655,12 +650,13 @@ def exact_fourbars(task: Task, indices: ArrayLike | None = None) -> ExactSynthes
     sols = []
     for pair, fb in fourbars_of(res.dyads, res.scale):
         a = analyse(fb, sub)
-        _, driver, dr = _drivable(fb, sub, a)
-        if driver == 1 and not dr.by_pivot[0]:
+        dr = _drivable(fb, sub, a)
+        if dr.driver == 1 and not dr.by_pivot[0]:
             fb, pair = swapped(fb), (pair[1], pair[0])
             a = analyse(fb, sub)
-            dr = Drivability(by_pivot=(True, False), reasons=(dr.reasons[1], dr.reasons[0]))
-        d = closest_poses(fb, task.poses, task.metric).distance
+            dr = PivotDrivability(by_pivot=(True, False), reasons=(dr.reasons[1], dr.reasons[0]))
+        # over every target: the analysis' closest poses already when the five are the whole task
+        d = (closest_poses(fb, task.poses, task.metric) if others else a.closest).distance
         rms = float(np.sqrt(np.mean(d**2)))
         rest = float(np.sqrt(np.mean(d[others] ** 2))) if others else None
         sols.append(ExactFourBar(pair=pair, fourbar=fb, grashof=grashof(fb), analysis=a, drivability=dr,

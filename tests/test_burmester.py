@@ -254,10 +254,10 @@ def test_drivability_judges_each_ground_pivot_and_the_exact_list_puts_the_crank_
         plain = bm.burmester
         monkeypatch.setattr(bm, "burmester",
                             lambda q: dataclasses.replace(plain(q), dyads=plain(q).dyads[::-1]))
-    ok, driver, dr = _drivable(fb, task)
-    assert ok and driver == 1 and dr.by_pivot == (False, True)
-    ok, driver, _ = _drivable(swapped(fb), task)
-    assert ok and driver == 0
+    dr = _drivable(fb, task)
+    assert dr.drivable and dr.driver == 1 and dr.by_pivot == (False, True)
+    dr = _drivable(swapped(fb), task)
+    assert dr.drivable and dr.driver == 0
     ex = exact_fourbars(task)
     hit = [s for s in ex.solutions
            if np.abs(s.fourbar.params - swapped(fb).params).max() < 1e-8 * fb.size]
@@ -300,6 +300,6 @@ def test_drivability_bounds_the_transmission_angle_on_both_sides():
     task = task_from_json({"name": "mu", "poses": configuration(fb, phi, sig).pose.tolist()})
     mu = np.degrees(transmission_angles(fb, phi, sig))
     assert 92.0 < mu.max() < 94.0 and mu.min() > 88.0
-    assert _drivable(fb, task, min_deg=86.0)[2].by_pivot[0]
-    assert not _drivable(fb, task, min_deg=87.0)[2].by_pivot[0]  # 93.7° > 180° − 87°
-    assert not _drivable(fb, task, min_deg=89.0)[2].by_pivot[0]  # below 89°
+    assert _drivable(fb, task, min_deg=86.0).by_pivot[0]
+    assert not _drivable(fb, task, min_deg=87.0).by_pivot[0]  # 93.7° > 180° − 87°
+    assert not _drivable(fb, task, min_deg=89.0).by_pivot[0]  # below 89°
