@@ -86,7 +86,10 @@ class DynamicsSpec:
     payload_inertia: float
     gravity: tuple[float, float] | None
     unit: str
-    metres: float
+
+    @property
+    def metres(self) -> float:
+        return LENGTH_UNITS[self.unit]
 
     def to_json(self) -> dict[str, Any]:
         """The block as a task file gives it (every default resolved)."""
@@ -271,7 +274,7 @@ def dynamics_from_json(obj: Any, units: Any) -> DynamicsSpec:
         payload_inertia=_scalar(pay["inertia"], "dynamics.payload.inertia", "kg·m²"),
         gravity=None if gravity is None else _vector(gravity, "dynamics.gravity",
                                                      "[gx, gy] in m/s², or null"),
-        unit=units, metres=LENGTH_UNITS[units])
+        unit=units)
 
 
 def _known(obj: dict[str, Any], keys: dict[str, Any], fld: str) -> None:
