@@ -28,7 +28,7 @@ pose of the arc; an ordered task: the best assignment in order, by dynamic progr
 ``ARC_SAMPLES`` samples of the arc in either direction, O(n·K)); each pose is refined by Newton's method
 on the crank angle, bounded by the arc's ends; the arc of least total squared distance wins. A target
 whose best pose is an end of the arc is flagged (``at_end``): it moves with that end when the shape
-changes (:func:`pipeline.evolution.end_constraint` gives the equation that bounds it, for the
+changes (:func:`pipeline.evolution.end_gradient` gives the equation that bounds it, for the
 evolution's rows).
 """
 
@@ -330,7 +330,7 @@ class ArcPoses:
 
     def held(self) -> tuple[Array, list[str]]:
         """The targets held at an end of the arc (indices) and the equation that bounds each end
-        (:attr:`Arc.lo_end` or :attr:`Arc.hi_end`, for :func:`pipeline.evolution.end_constraint`)."""
+        (:attr:`Arc.lo_end` or :attr:`Arc.hi_end`, for :func:`pipeline.evolution.end_gradient`)."""
         idx = np.nonzero(self.at_end)[0]
         return idx, [self.arc.lo_end if self.at_end[j] < 0 else self.arc.hi_end for j in idx]
 

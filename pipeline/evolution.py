@@ -191,30 +191,17 @@ def _rows(fourbar: FourBar, X: Array, Yq: Array, L: Array, Linv_T: Array) -> tup
     return A, b, Q
 
 
-def end_constraint(fb: FourBar, X: ArrayLike, kind: str, mu_min: float) -> tuple[Array, Array]:
-    """The sixth constraint that fixes a configuration at an end of a drivable arc, for affine poses
-    ``X (m, 2, 3)`` of ``fb`` (driven at A0): its gradient with respect to ``X`` ``(m, 2, 3)`` and to
-    the shape parameters ``s`` ``(m, 10)``.
-
-    ``kind`` ``"min"``/``"max"``: ``F6 = |A − B0|² − (h² + ρ2² ∓ 2 h ρ2 cos μ_min)`` (μ = μ_min or
-    π − μ_min); ``"dead"``: ``F6 = (B0 − A) × (B − A)`` (A, B0 and B collinear: a crank dead point,
-    where the first form is stationary along the motion). ``A = X m1``, ``B = X m2`` with
-    ``m_i = [a_i, b_i, 1]``. Compiled (:func:`end_gradient`, which the evolution's rows call too).
-    """
-    if kind not in END_KINDS[1:]:
-        raise ValueError(f"kind must be one of {END_KINDS[1:]}, not {kind!r}")
-    X = np.ascontiguousarray(X, dtype=float).reshape(-1, 2, 3)
-    dX, ds = np.empty((len(X), 2, 3)), np.empty((len(X), 10))
-    for j in range(len(X)):
-        end_gradient(fb.params, X[j], END_KINDS.index(kind), math.cos(mu_min), dX[j], ds[j])
-    return dX, ds
-
-
 @njit(cache=True, error_model="numpy")
 def end_gradient(s: Array, X: Array, code: int, cos_mu: float, gX: Array, gs: Array) -> None:
-    """:func:`end_constraint` at one affine pose ``X (2, 3)`` of the four-bar of shape parameters
-    ``s (10,)``; ``code`` the index of the end's kind in :data:`END_KINDS`, ``cos_mu = cos μ_min``.
-    Fills ``gX (2, 3)`` and ``gs (10,)``."""
+    """The sixth constraint that fixes a configuration at an end of a drivable arc, at one affine pose
+    ``X (2, 3)`` of the four-bar of shape parameters ``s (10,)`` (driven at A0): its gradient with
+    respect to ``X`` (into ``gX (2, 3)``) and to ``s`` (into ``gs (10,)``). ``code`` is the index of
+    the end's kind in :data:`END_KINDS`, ``cos_mu = cos μ_min``.
+
+    ``"min"``/``"max"``: ``F6 = |A − B0|² − (h² + ρ2² ∓ 2 h ρ2 cos μ_min)`` (μ = μ_min or
+    π − μ_min); ``"dead"``: ``F6 = (B0 − A) × (B − A)`` (A, B0 and B collinear: a crank dead point,
+    where the first form is stationary along the motion). ``A = X m1``, ``B = X m2`` with
+    ``m_i = [a_i, b_i, 1]``."""
     for r in range(2):  # (loops: slice assignments are slow to compile)
         for c in range(3):
             gX[r, c] = 0.0
@@ -263,7 +250,7 @@ def end_rows(fourbar: FourBar, X: Array, kinds: list[str], Yq: Array, L: Array, 
     """Rows for targets matched at an end of their drivable arc (:mod:`pipeline.drivable`).
 
     There the closest pose cannot slide along the motion: it is the configuration fixed by the five
-    constraints and the sixth equation that bounds the arc (:func:`end_constraint`,
+    constraints and the sixth equation that bounds the arc (:func:`end_gradient`,
     ``kinds`` per target). Differentiating all six, ``N6 ṗ = −F_s ṡ`` with ``N6 (6×6)`` their gradients
     in the metric's coordinates, so ``J = −N6⁻¹ F_s`` is the whole motion of the pose and the rows are
     ``J ṡ ≈ q − p`` in all six coordinates. ``X (m, 2, 3)`` closest poses, ``Yq (m, 6)`` targets.

@@ -67,7 +67,6 @@ lengths within bounds when given.
 from __future__ import annotations
 
 import math
-import weakref
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -76,10 +75,10 @@ import numpy as np
 from numba import njit
 
 from .circuits import defects, transmission_angles
-from .closest import ClosestPoses
+from .closest import ClosestPoses, metric_constants
 from .drivable import crank_labels, judge
 from .errors import InputError
-from .fourbar import DEAD_POINT_TOL, FourBar, configuration, crank_turns_fully, loops
+from .fourbar import DEAD_POINT_TOL, FourBar, crank_turns_fully, loops
 from .metric import Metric
 from .se2 import Array
 
@@ -326,13 +325,8 @@ def _crank_distance(fb: FourBar, phi: Array) -> tuple[Array, Array]:
 
 def folding_quantities(fb: FourBar) -> tuple[Array, Array]:
     """``C (3,)`` of eq. (4) and ``∂C/∂s (3, 10)`` (compiled: :func:`_folding_kernel`)."""
-    return _folding(fb, fb.params)
-
-
-def _folding(fb: FourBar, s: Array) -> tuple[Array, Array]:
-    """:func:`folding_quantities` with the shape vector ``s = fb.params`` given."""
     C, dC = np.empty(3), np.empty((3, 10))
-    _folding_kernel(s, fb.ground_length, fb.coupler_length, C, dC)
+    _folding_kernel(fb.params, fb.ground_length, fb.coupler_length, C, dC)
     return C, dC
 
 
@@ -380,46 +374,19 @@ def dead_point_quantity(fb: FourBar, phi: Array) -> tuple[Array, Array]:
 
 
 # --- quantities that follow the closest poses -----------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class _Chart:
-    """Per target, the chart the configuration is held in: the crank angle φ (``crank`` True, side σ)
-    or, near a crank dead point, the follower angle ψ (side τ), whichever is better conditioned (as in
-    :mod:`pipeline.closest`)."""
-
-    crank: Array
-    angle: Array
-    side: Array
-
-
-def closest_chart(fb: FourBar, closest: ClosestPoses, idx: Array) -> _Chart:
-    """The chart of each closest pose ``idx (n,)``."""
-    phi = np.asarray(closest.crank_angle, dtype=float)[idx]
-    sig = np.asarray(closest.sigma, dtype=float)[idx]
-    cfg = configuration(fb, phi, np.where(sig == 0, 1.0, sig))
-    A0, B0 = complex(*fb.ground[0]), complex(*fb.ground[1])
-    A, B = cfg.A, cfg.B
-    sin_mu = np.abs(np.imag(np.conj(B - A) * (B - B0))) / fb.follower
-    sin_la = np.abs(np.imag(np.conj(A - B) * (A - A0))) / fb.crank
-    crank = ~(sin_mu < sin_la)
-    tau = np.sign(np.imag(np.conj(A0 - B) * (A - B)))
-    return _Chart(crank=crank, angle=np.where(crank, phi, np.angle(B - B0)),
-                  side=np.where(crank, np.where(sig == 0, 1.0, sig), np.where(tau == 0, 1.0, tau)))
-
-
 def following_quantities(fb: FourBar, closest: ClosestPoses, idx: Array, metric: Metric | None = None
                          ) -> tuple[Array, Array, Array, Array]:
     """The transmission angle ``μ_j ∈ [0, π]`` and the signed crank-pin sine at the closest poses
-    ``idx (n,)``, with their
-    gradients ``(n, 10)`` *following the closest pose*: the configuration slides along the motion as s
-    changes, to first order as the closest point to the current closest pose ``p_j``,
-    ``da_j/ds = −⟨∂p/∂s, ∂p/∂a⟩ / ⟨∂p/∂a, ∂p/∂a⟩`` (a the chart angle of :func:`closest_chart`, inner
-    products of the metric), so ``dC/ds = ∂C/∂s + ∂C/∂a · da/ds``. Partial derivatives by central
-    differences (step ``FD_STEP`` times the four-bar's size in s, ``FD_STEP`` radians in a) of the
-    closed-form chart functions: the pose embedded by :meth:`Metric.embed`, the signed transmission
-    angle ``arg((A − B)/(B0 − B))`` (μ is its magnitude) and ``sin ∠(A→B0, A→B)`` (σ times the
-    dead-point sine), at chart parameters held fixed. ``metric`` defaults to
-    :meth:`Metric.default_for` the closest poses (the task's default metric, to first order, when the
-    task gives no feature points).
+    ``idx (n,)``, with their gradients ``(n, 10)`` *following the closest pose*: the configuration slides
+    along the motion as s changes, to first order as the closest point to the current closest pose ``p_j``,
+    ``da_j/ds = −⟨∂p/∂s, ∂p/∂a⟩ / ⟨∂p/∂a, ∂p/∂a⟩`` (a the chart angle: the crank angle φ, side σ, or near a
+    crank dead point the follower angle ψ, side τ, whichever is better conditioned, as in
+    :mod:`pipeline.closest`; inner products of the metric), so ``dC/ds = ∂C/∂s + ∂C/∂a · da/ds``. Partial
+    derivatives by central differences (step ``FD_STEP`` times the four-bar's size in s, ``FD_STEP`` radians
+    in a) of the closed-form chart functions: the pose embedded by :meth:`Metric.embed`, the signed
+    transmission angle ``arg((A − B)/(B0 − B))`` (μ is its magnitude) and ``sin ∠(A→B0, A→B)`` (σ times the
+    dead-point sine), at chart parameters held fixed. ``metric`` defaults to :meth:`Metric.default_for` the
+    closest poses (the task's default metric, to first order, when the task gives no feature points).
 
     μ is not differentiable where it is 0 or π (a crank dead point); elsewhere its gradient is that of
     the signed angle times its sign, which stays finite as the dead point is approached (the gradient
@@ -431,33 +398,16 @@ def following_quantities(fb: FourBar, closest: ClosestPoses, idx: Array, metric:
     Returns ``(mu, d_mu, sin_a, d_sin_a)``."""
     if metric is None:
         metric = Metric.default_for(np.asarray(closest.pose, dtype=float)[np.isfinite(closest.distance)])
-    return _following(fb, fb.params, closest, np.asarray(idx, dtype=np.int64).reshape(-1), metric)
-
-
-def _following(fb: FourBar, s: Array, closest: ClosestPoses, idx: Array, metric: Metric
-               ) -> tuple[Array, Array, Array, Array]:
-    """:func:`following_quantities` with the shape vector ``s = fb.params`` given."""
+    idx = np.asarray(idx, dtype=np.int64).reshape(-1)
     phi = np.asarray(closest.crank_angle, dtype=float)[idx]
     sig = np.asarray(closest.sigma, dtype=float)[idx]
     n = len(idx)
     mu, sa, dmu, dsa = np.empty(n), np.empty(n), np.empty((n, 10)), np.empty((n, 10))
-    sm, sj, bx, by = _embedding_constants(metric)
-    _following_kernel(s, fb.coupler_length, FD_STEP * fb.size, phi, sig, bx, by, sm, sj, mu, dmu, sa, dsa)
+    M, J, cbar = metric_constants(metric)
+    sm, sj, bx, by = math.sqrt(M), math.sqrt(J), cbar.real, cbar.imag  # the constants of Metric.embed
+    _following_kernel(fb.params, fb.coupler_length, FD_STEP * fb.size, phi, sig, bx, by, sm, sj, mu, dmu,
+                      sa, dsa)
     return mu, dmu, sa, dsa
-
-
-_EMBEDDING: weakref.WeakKeyDictionary[Metric, tuple[float, float, float, float]] = \
-    weakref.WeakKeyDictionary()
-
-
-def _embedding_constants(metric: Metric) -> tuple[float, float, float, float]:
-    """``(√M, √J, c̄x, c̄y)`` of :meth:`Metric.embed` (cached per metric)."""
-    got = _EMBEDDING.get(metric)
-    if got is None:
-        c = metric.barycenter
-        got = (float(np.sqrt(metric.mass)), float(np.sqrt(metric.polar_moment)), float(c[0]), float(c[1]))
-        _EMBEDDING[metric] = got
-    return got
 
 
 def length_quantities(fb: FourBar, lo: dict[str, float] | None, hi: dict[str, float] | None
@@ -550,7 +500,6 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
     if not any(on.values()):  # (drivable mode's default: nothing to add, in every iteration)
         return PenaltyRows.empty()
     size = fourbar.size
-    s = fourbar.params
     phi = np.asarray(closest.crank_angle, dtype=float)
     idx = np.nonzero(np.isfinite(phi))[0]
     lp = loops(fourbar) if on["branch"] and len(idx) else []
@@ -558,11 +507,9 @@ def penalty_rows(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetti
     # the per-target quantities do not depend on which targets are asked for: computed once for both
     follow = None
     if (on["transmission"] or branch) and len(idx):
-        if metric is None:
-            metric = Metric.default_for(np.asarray(closest.pose, dtype=float)[np.isfinite(closest.distance)])
-        follow = _following(fourbar, s, closest, idx, metric)
+        follow = following_quantities(fourbar, closest, idx, metric)
     if on["folding"]:
-        C, dC = _folding(fourbar, s)
+        C, dC = folding_quantities(fourbar)
         g = gr["folding"]
         add(_rows(C, dC, g["delta"], g["offset"], g, ["folding:C1", "folding:C2", "folding:C3"], scale,
                    size, power=2))
@@ -744,7 +691,7 @@ def _following_kernel(s0: Array, h: float, es: float, phi: Array, sig: Array, bx
     cms, sas, da = np.empty(10), np.empty(10), np.empty(10)
     two_es, two_fd = 2 * es, 2 * FD_STEP
     for j in range(len(phi)):
-        # the chart of the closest pose (closest_chart)
+        # the chart of the closest pose: the crank angle, or the follower angle near a dead point
         sg = 1.0 if sig[j] == 0 else sig[j]
         Ar, Ai, Br, Bi = _dyad(a0r, a0i, r1, b0r, b0i, r2, h, math.cos(phi[j]), math.sin(phi[j]), sg)
         sin_mu = abs((Br - Ar) * (Bi - b0i) + (-(Bi - Ai)) * (Br - b0r)) / r2
