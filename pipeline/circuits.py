@@ -314,7 +314,6 @@ class Analysis:
     folding: Array  # (3,)
     n_circuits: int
     crank_turns_fully: bool
-    mu_min: float = 0.0  # the transmission bound of the drivability judgement (radians)
     drivability: Drivability | None = None  # of the closest poses, the crank at A0
     assembly: Assembly | None = None  # None: computed from ``closest`` (see :func:`assembly`)
 
@@ -446,6 +445,5 @@ def analyse(fourbar: FourBar, task: Any, closest: ClosestPoses | None = None, mu
         folding=folding_margins(fourbar),
         n_circuits=len(lp),
         crank_turns_fully=bool(lp) and lp[0].kind == "full",
-        mu_min=mu_min,
         drivability=drv,
     )

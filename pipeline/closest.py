@@ -192,15 +192,16 @@ def _fallback(fourbar: FourBar, lp: list[Loop], q: Array, metric: Metric, idx: A
         ok = cfg.valid & np.all(np.isfinite(cfg.pose), axis=1)
         if not np.any(ok):
             continue
-        Y = metric.coords(to_affine(cfg.pose[ok])).reshape(-1, 6)
+        P, PH, SG = cfg.pose[ok], ph[ok], sg[ok]  # the assembled samples
+        Y = metric.coords(to_affine(P)).reshape(-1, 6)
         D2 = np.sum((Yq[:, None, :] - Y[None]) ** 2, axis=-1)
         j = np.argmin(D2, axis=1)
         d = np.sqrt(D2[np.arange(len(idx)), j])
         for target, dj, jj in zip(idx, d, j, strict=True):
             if not dj < dist[target]:
                 continue
-            pose[target] = cfg.pose[ok][jj]
-            phi[target], sigma[target], circuit[target], dist[target] = ph[ok][jj], sg[ok][jj], k, dj
+            pose[target] = P[jj]
+            phi[target], sigma[target], circuit[target], dist[target] = PH[jj], SG[jj], k, dj
 
 
 # --- the kernel -----------------------------------------------------------------------------------

@@ -525,16 +525,8 @@ def evolve(
     the crank, and the result comes back with the crank at A0 (the dyads swapped if B0 won). A target
     held at an end of its arc moves with that end (:func:`end_rows`).
     """
-    q = np.asarray(targets, dtype=float).reshape(-1, 3)
+    q, scale, dscale, L, Linv_T, Yq, limit = _problem(targets, metric, scale)
     settings = penalties if penalties is not None else PenaltySettings.off()
-    if scale is None:
-        spread = float(np.max(np.ptp(q[:, :2], axis=0))) if len(q) else 0.0
-        scale = spread if spread > 0 else 1.0
-    dscale = float(np.sqrt(metric.mass) * scale)
-    L = metric.L
-    Linv_T = np.linalg.inv(L).T
-    Yq = metric.coords(to_affine(q))
-    limit = MAX_SIZE_FACTOR * (scale + float(np.max(np.abs(q[:, :2]))))
     history: list[IterationRecord] = []
 
     def finish(fb: FourBar, cl: ClosestPoses, status: Status, msg: str, derr: float | None = None
@@ -681,6 +673,22 @@ def evolve(
     return finish(fb, cl, status, msg, derr)
 
 
+def _problem(targets: ArrayLike, metric: Metric, scale: float | None
+             ) -> tuple[Array, float, float, Array, Array, Array, float]:
+    """What :func:`evolve` and :func:`polish` work with: the targets ``q (n, 3)``, the length scale
+    (``scale``, default the spread of the targets' positions, 1 if none), the distance scale
+    ``√M · scale``, the metric's factor ``L`` and ``L⁻ᵀ``, the targets' coordinates ``Yq (n, 6)``,
+    and the size beyond which a four-bar has diverged (:data:`MAX_SIZE_FACTOR`)."""
+    q = np.asarray(targets, dtype=float).reshape(-1, 3)
+    if scale is None:
+        spread = float(np.max(np.ptp(q[:, :2], axis=0))) if len(q) else 0.0
+        scale = spread if spread > 0 else 1.0
+    L = metric.L
+    limit = MAX_SIZE_FACTOR * (scale + float(np.max(np.abs(q[:, :2]))))
+    return (q, scale, float(np.sqrt(metric.mass) * scale), L, np.linalg.inv(L).T,
+            metric.coords(to_affine(q)), limit)
+
+
 def _nowhere(n: int) -> ClosestPoses:
     nan = np.full(n, np.nan)
     return ClosestPoses(np.full((n, 3), np.nan), nan, nan.copy(), np.full(n, -1), np.full(n, np.inf))
@@ -706,22 +714,14 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
     """
     from scipy.optimize import least_squares
 
-    q = np.asarray(targets, dtype=float).reshape(-1, 3)
     fb0, cl0 = result.fourbar, result.closest
     extra = [g for g in ("crank", "lengths") if penalties.on(g)]
     if not penalties.drivable or extra or not (cl0.assembled and fb0.is_finite()):
         return result
-    if scale is None:
-        spread = float(np.max(np.ptp(q[:, :2], axis=0))) if len(q) else 0.0
-        scale = spread if spread > 0 else 1.0
-    dscale = float(np.sqrt(metric.mass) * scale)
+    q, scale, dscale, L, Linv_T, Yq, limit = _problem(targets, metric, scale)
     if result.residual <= RESIDUAL_TOL * dscale:
         return result
     mu_min = penalties.transmission_bound
-    L = metric.L
-    Linv_T = np.linalg.inv(L).T
-    Yq = metric.coords(to_affine(q)).reshape(-1, 6)
-    limit = MAX_SIZE_FACTOR * (scale + float(np.max(np.abs(q[:, :2]))))
     big = np.full(Yq.size, POLISH_PENALTY * dscale)
     cache: dict[bytes, ArcPoses | None] = {}
 
@@ -738,13 +738,13 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
         ac = locate(s)
         if ac is None:
             return big
-        return (Yq - metric.coords(to_affine(ac.closest.pose)).reshape(-1, 6)).reshape(-1)
+        return (Yq - metric.coords(to_affine(ac.closest.pose))).reshape(-1)
 
     def jac(s: Array) -> Array:
         ac = locate(s)
         if ac is None:
             return np.zeros((Yq.size, 10))
-        fb = FourBar.from_params(s)
+        fb = ac.fourbar  # (the four-bar of s: arc_closest driven at A0 keeps it)
         X = to_affine(ac.closest.pose)
         A5, _, Q = _rows(fb, X, Yq, L, Linv_T)
         J = -np.einsum("nik,nkl->nil", Q, A5)  # (n, 6, 10): the normal part of −∂p/∂s
@@ -767,7 +767,7 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
         return result
     rec = IterationRecord(iteration=len(result.history), residual=result.residual, step=1.0, H=0.0,
                           max_delta=0.0, accepted=True, penalties=("polish",))
-    return EvolutionResult(fourbar=FourBar.from_params(ls.x), closest=ac.closest, status=result.status,
+    return EvolutionResult(fourbar=ac.fourbar, closest=ac.closest, status=result.status,
                            history=result.history + (rec,), residual=res,
                            message=f"{result.message}; polished on the drivable arc (trust-region "
                                    f"least squares, {ls.nfev} evaluations): metric RMS "
