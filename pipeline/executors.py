@@ -414,14 +414,14 @@ def _serve(conn: Any, failed: BaseException | None) -> None:
         try:
             if failed is not None:
                 raise failed
-            reply: tuple[Any, ...] = (True, fn(*args, **kwargs), "", 0.0)
+            ok, value, tb = True, fn(*args, **kwargs), ""
         except Exception as e:  # noqa: BLE001 - sent back and raised there
-            reply = (False, e, traceback.format_exc(), 0.0)
-        reply = (*reply[:3], time.perf_counter() - t0)
+            ok, value, tb = False, e, traceback.format_exc()
+        seconds = time.perf_counter() - t0
         try:
-            conn.send(reply)
+            conn.send((ok, value, tb, seconds))
         except (pickle.PicklingError, AttributeError, TypeError) as e:  # an unpicklable value or error
-            conn.send((False, RuntimeError(f"the result of {fn!r} does not pickle: {e}"), reply[2], reply[3]))
+            conn.send((False, RuntimeError(f"the result of {fn!r} does not pickle: {e}"), tb, seconds))
 
 
 def _die_with_parent(parent: int) -> None:

@@ -36,7 +36,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import UTC, datetime
-from functools import partial
 from typing import Any
 
 import numpy as np
@@ -252,22 +251,19 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     # the figures are drawn beside the stages that follow the synthesis: in a process of their own next
     # to local worker processes (which imports matplotlib while the multi-start runs), else here
     with side_calls(executor or SerialExecutor(), prepare=warm_up, lanes=FIGURE_LANES) as figures:
-        log.on_first_start = partial(_prepare_outputs, figures)
+        if not isinstance(figures, SideProcess):  # (a figures' process starts with the workers)
+            log.on_first_start = _prepare_outputs
         return _stages(task, tmp, n_starts=n_starts, seed=seed, settings=settings, executor=executor,
                        log=log, t0=t0, t_load=t_load, figures=figures)
 
 
-def _prepare_outputs(figures: InlineCalls) -> None:
-    """While the multi-start runs: start the figures' process (if it is not yet); or, when the figures
-    are drawn here, import in a thread what the stages after the synthesis load (matplotlib, MuJoCo,
-    the MCAP writer, the page), so that they load while this process waits for the workers. (Beside a
-    figures' process this process imports them after the synthesis: the drawing takes longer than its
-    own stages, so that costs no time, whereas importing during the multi-start takes a core from the
-    workers.)"""
-    if isinstance(figures, SideProcess):
-        figures.start()
-    else:
-        threading.Thread(target=_import_outputs, name="fourbar-import-outputs", daemon=True).start()
+def _prepare_outputs() -> None:
+    """While the multi-start runs, when the figures are drawn here: import in a thread what the stages
+    after the synthesis load (matplotlib, MuJoCo, the MCAP writer, the page), so that they load while
+    this process waits for the workers. (Beside a figures' process this process imports them after
+    the synthesis: the drawing takes longer than its own stages, so that costs no time, whereas
+    importing during the multi-start takes a core from the workers.)"""
+    threading.Thread(target=_import_outputs, name="fourbar-import-outputs", daemon=True).start()
 
 
 def _import_outputs() -> None:
@@ -315,7 +311,6 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
     # 2. analysis at the closest poses of the best four-bar
     t = time.perf_counter()
     mu_min = settings.transmission_bound
-    on_arc = None
     if fb.is_finite():
         warm = result.closest if result.closest.assembled else None
         # drivable mode: the closest poses are those on the four-bar's best drivable arc (its crank at

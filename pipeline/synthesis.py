@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
 from .compiled import prepare_workers, warm_up
-from .drivable import arc_closest, arcs, best_pivot, drivability_by_pivot, driven, swapped
+from .drivable import PIVOTS, arc_closest, arcs, best_pivot, drivability_by_pivot, driven, swapped
 from .errors import InputError
 from .evolution import MAX_ITERATIONS, RESIDUAL_TOL, EvolutionResult, IterationRecord, Status, evolve, polish
 from .executors import Executor, Outcome, SerialExecutor, WorkerLost
@@ -259,7 +259,7 @@ class StartPlan:
     initial: Array | None = None
     explore: bool = False
     mu_min: float | None = None
-    pivots: tuple[str, ...] = ("A0", "B0")
+    pivots: tuple[str, ...] = PIVOTS
 
 
 def plan_starts(task: Task, starts: int, seed: int, initial: FourBar | None = None,
@@ -267,7 +267,7 @@ def plan_starts(task: Task, starts: int, seed: int, initial: FourBar | None = No
     """The plans of :func:`make_starts` (its doc), one seed each; only the exact dyads are computed
     here (they are drawn jointly, from ``seed``)."""
     seeds = np.random.SeedSequence(seed).spawn(starts)
-    pivots = ("A0", "B0") if task.driver == "either" else (task.driver,)
+    pivots = PIVOTS if task.driver == "either" else (task.driver,)
     exact = [] if initial is not None else exact_starts(  # ≥ 5 poses: from exact five-pose dyads
         task.poses, task.metric, task.scale, np.random.default_rng([seed, EXACT_STREAM]),
         _exact_count(task, starts))
@@ -362,9 +362,6 @@ def synthesize(
         raise InputError("initial", "must be a FourBar (see pipeline.load_fourbar)")
     settings = penalties if penalties is not None else default_settings(task.penalties)
     executor = executor if executor is not None else SerialExecutor()
-    # the kernels: compiled (or loaded) here before any worker process starts; but with a cache to
-    # load them from and workers to do the work, the workers' server starts at once and loads them
-    # while this process draws the starts and then loads its own
     # the kernels: compiled (or loaded) here before any worker process starts, so that they are
     # compiled once and the workers fork with them loaded (:func:`pipeline.compiled.prepare_workers`)
     t_compile = warm_up(progress)
@@ -433,20 +430,23 @@ class StartLine(str):
 
 def _reporter(progress: Callable[[str], None], total: int) -> Callable[[int, Outcome], None]:
     """The executor's ``on_done``: a :class:`StartLine` as each start ends (in the order they end)."""
-    done: list[Candidate] = []
+    done = 0
+    best: Candidate | None = None  # the first of the best ranked so far (as min over them)
 
     def on_done(i: int, o: Outcome) -> None:
+        nonlocal done, best
         if not o.ok:
             progress(f"start {i}: {o.error}")
             return
         c: Candidate = o.value
-        done.append(c)
-        best = min(done, key=_rank)
+        done += 1
+        if best is None or _rank(c) < _rank(best):
+            best = c
         progress(StartLine(
-            f"start {c.index} ({len(done)}/{total}): {c.status} after {c.result.iterations} iterations, "
+            f"start {c.index} ({done}/{total}): {c.status} after {c.result.iterations} iterations, "
             f"metric RMS {c.errors.metric_rms:.4g}{'' if c.feasible else ' (infeasible)'}, "
             f"{c.seconds:.3f} s; best so far start {best.index}, metric RMS {best.errors.metric_rms:.4g}"
-            f"{'' if best.feasible else ' (infeasible)'}", c, len(done), total, best))
+            f"{'' if best.feasible else ' (infeasible)'}", c, done, total, best))
 
     return on_done
 
