@@ -109,9 +109,14 @@ def fit_dyads(poses: ArrayLike, pivots: ArrayLike) -> tuple[Array, Array, Array]
         centres = -0.5 * coef[:, :2]
         r2 = (centres**2).sum(-1) - coef[:, 2]
         radii = np.sqrt(np.where(r2 > 0, r2, np.nan))
-        err = np.sqrt(np.mean((np.linalg.norm(w - centres[:, None, :], axis=-1) - radii[:, None]) ** 2,
-                              axis=1))
+        err = _radial_rms(w, centres, radii)
     return centres, radii, err
+
+
+def _radial_rms(w: Array, centres: Array, radii: Array) -> Array:
+    """Per circle ``k``, the RMS over the poses of the radial error ``|w − c| − r`` of its pivot's
+    images ``w (k, n, 2)`` (centres ``(k, 2)``, radii ``(k,)``)."""
+    return np.sqrt(np.mean((np.linalg.norm(w - centres[:, None, :], axis=-1) - radii[:, None]) ** 2, axis=1))
 
 
 def refine_dyads(poses: ArrayLike, pivots: ArrayLike, centres: ArrayLike, radii: ArrayLike,
@@ -273,8 +278,7 @@ def exact_starts(poses: ArrayLike, metric: Metric, scale: float, rng: np.random.
         return []
     piv, cen, rad = np.array(P), np.array(C), np.array(R)
     q = q[np.unique(np.linspace(0, len(q) - 1, min(len(q), EXACT_RANK_POSES)).round().astype(int))]
-    w = apply(q[None, :, :], piv[:, None, :])
-    err = np.sqrt(np.mean((np.linalg.norm(w - cen[:, None, :], axis=2) - rad[:, None]) ** 2, axis=1))
+    err = _radial_rms(apply(q[None, :, :], piv[:, None, :]), cen, rad)
     best: list[int] = []
     for i in _ranked(piv, cen, rad, err, scale, EXACT_MAX_RADIUS):
         if all(np.linalg.norm(piv[i] - piv[j]) > EXACT_DISTINCT * scale or np.linalg.norm(cen[i] - cen[j])
