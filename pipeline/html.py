@@ -42,8 +42,9 @@ import numpy as np
 
 from .animation import frame_indices
 from .closest import closest_poses
-from .fourbar import DEAD_POINT_TOL, FourBar, circuit_of, configuration, loops, pins_of_pose, sigma_of
-from .plots import CURVE_SAMPLES, RESIDUAL_FLOOR, outline
+from .drivable import PIVOTS, crank_labels, driven
+from .fourbar import DEAD_POINT_TOL, FourBar, circuit_of, configuration, loops, pins_of_pose
+from .plots import RESIDUAL_FLOOR, coupler_curves, outline
 from .report import dumps
 from .se2 import Array, apply, wrap
 from .task import Task
@@ -58,8 +59,6 @@ MAX_PAGE_BYTES = 2 * 2**20
 MAX_FRAMES = 720
 #: Wall-clock seconds the page takes to play the whole embedded motion once.
 PLAY_SECONDS = 8.0
-#: Pivot names: the crank (driven link) is at A0 (``ground[0]``) or at B0 (``ground[1]``).
-PIVOTS = ("A0", "B0")
 #: Margin around the drawing, as a fraction of its extent.
 MARGIN = 0.06
 #: Size of the ground-pivot triangles and of the joint circles, as fractions of the drawing's extent.
@@ -86,22 +85,12 @@ def driver_pivot(report: Mapping[str, Any]) -> str:
     return "B0" if isinstance(driver, Mapping) and driver.get("pivot") == "B0" else "A0"
 
 
-def driven(fb: FourBar, pivot: str) -> FourBar:
-    """``fb`` with its crank at ``pivot``: as it is for ``"A0"``; for ``"B0"`` the two dyads
-    exchanged (ground pivots, moving pivots, link lengths), the same motion with the other input."""
-    if pivot == "A0":
-        return fb
-    return FourBar(fb.ground[::-1].copy(), fb.coupler[::-1].copy(), fb.follower, fb.crank)
-
-
 def crank_state(dfb: FourBar, poses: Array) -> tuple[Array, Array]:
     """Crank angle (radians, wrapped) and assembly sign (±1; +1 at a dead point) of the driven
-    four-bar ``dfb`` at coupler poses ``(..., 3)``: the angle of ``A0 → A`` and
-    ``sign(cross(B0 − A, B − A))`` (the conventions of :mod:`pipeline.fourbar`)."""
-    A, B = pins_of_pose(dfb, poses)
-    A0 = complex(*dfb.ground[0])
-    sign = sigma_of(dfb, A, B)
-    return np.angle(A - A0), np.where(sign < 0, -1.0, 1.0)
+    four-bar ``dfb`` at coupler poses ``(..., 3)``: :func:`pipeline.drivable.crank_labels`, the sign
+    made ±1."""
+    phi, sign = crank_labels(dfb, poses)
+    return phi, np.where(sign < 0, -1.0, 1.0)
 
 
 def slider_range(dfb: FourBar, working: tuple[float, float] | None) -> tuple[float, float, list[list[float]]]:
@@ -161,17 +150,6 @@ def working_range(report: Mapping[str, Any], dfb: FourBar, angles: Array, circui
     i = int(np.argmax(gaps))
     start = s[(i + 1) % len(s)]
     return float(start), float(start + 2.0 * np.pi - gaps[i]), "closest poses"
-
-
-def coupler_curves(fb: FourBar, samples: int = CURVE_SAMPLES) -> list[Array]:
-    """The path of the coupler origin on every circuit, ``(samples + 1, 2)`` each (NaN where the
-    sampled configuration does not assemble), as :func:`pipeline.plots.plot_coupler_curve` draws it."""
-    out = []
-    for lp in loops(fb):
-        phi, sig = lp.crank(np.arange(samples + 1) / samples)
-        cfg = configuration(fb, phi, sig)
-        out.append(np.where(cfg.valid[:, None], cfg.pose[:, :2], np.nan))
-    return out
 
 
 def _finite(v: Any) -> bool:

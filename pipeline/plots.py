@@ -175,10 +175,7 @@ def plot_coupler_curve(path: str | os.PathLike[str], fourbar: FourBar, task: Tas
     given, the closest poses' positions. Returns ``path``."""
     fig, ax = pyplot().subplots(figsize=FIGSIZE)
     colors = ("tab:blue", "tab:orange")
-    for k, lp in enumerate(loops(fourbar)):
-        phi, sig = lp.crank(np.arange(CURVE_SAMPLES + 1) / CURVE_SAMPLES)
-        cfg = configuration(fourbar, phi, sig)
-        xy = np.where(cfg.valid[:, None], cfg.pose[:, :2], np.nan)
+    for k, xy in enumerate(coupler_curves(fourbar)):
         ax.plot(xy[:, 0], xy[:, 1], "-", color=colors[k % 2], lw=1.2, label=f"circuit {k}")
     ax.plot(task.poses[:, 0], task.poses[:, 1], "ks", ms=5, label="targets")
     for i, p in enumerate(task.poses):
@@ -192,6 +189,17 @@ def plot_coupler_curve(path: str | os.PathLike[str], fourbar: FourBar, task: Tas
     ax.set_title(title or f"{task.name}: coupler curve (path of the coupler origin)", fontsize=9)
     ax.legend(fontsize=7, loc="best")
     return _save(fig, path)
+
+
+def coupler_curves(fb: FourBar, samples: int = CURVE_SAMPLES) -> list[Array]:
+    """The path of the coupler origin on every circuit, ``(samples + 1, 2)`` each (NaN where the
+    sampled configuration does not assemble): what :func:`plot_coupler_curve` draws (and the page)."""
+    out = []
+    for lp in loops(fb):
+        phi, sig = lp.crank(np.arange(samples + 1) / samples)
+        cfg = configuration(fb, phi, sig)
+        out.append(np.where(cfg.valid[:, None], cfg.pose[:, :2], np.nan))
+    return out
 
 
 def residual_curve(data: Any) -> Array:

@@ -395,7 +395,7 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
                                                                      "assembly")}
         if analysis else None,
         "simulation": simulation,
-        "dynamics": None if task.dynamics is None else _dynamics_json(dyn),
+        "dynamics": None if task.dynamics is None else dynamics_json(dyn),
         "synthesis": _synthesis_summary(result, n_starts, seed, settings),
         "published": published,
         "timings": timings,
@@ -497,7 +497,7 @@ def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min
     return dyn
 
 
-def _dynamics_json(dyn: Any) -> dict[str, Any]:
+def dynamics_json(dyn: Any) -> dict[str, Any]:
     """The report's ``dynamics`` object: the result's, or a failed status saying why there is none."""
     if isinstance(dyn, dict):
         return dyn

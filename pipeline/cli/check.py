@@ -28,7 +28,8 @@ from ..paths import output_file
 from ..penalties import default_settings
 from ..report import dumps
 from ..task import load_fourbar, load_task
-from .run import task_path
+from .run import number as _f  # (short: the summary formats many numbers)
+from .run import range_text, task_path
 
 
 def add_parser(sub: Any) -> argparse.ArgumentParser:
@@ -63,6 +64,7 @@ def _simulate(fourbar: Any, task: Any, closest: Any, mjcf: str | None) -> dict[s
 
 def _dynamics(fourbar: Any, task: Any, closest: Any, mu_min: float) -> dict[str, Any]:
     from ..dynamics import arc_working_range, simulate_dynamics
+    from ..runner import dynamics_json
     from ..task import dynamics_from_json
 
     spec = task.dynamics
@@ -72,11 +74,7 @@ def _dynamics(fourbar: Any, task: Any, closest: Any, mu_min: float) -> dict[str,
         except InputError as e:
             raise InputError("--dynamics", f"the task has no dynamics block, and {e}") from None
     wr = arc_working_range(fourbar, closest, mu_min, task.ordered)
-    dyn = simulate_dynamics(fourbar, spec, closest, ordered=task.ordered, working=wr)
-    if dyn is None:
-        return {"status": "failed", "reason": "no working range: the four-bar does not assemble or its "
-                "closest poses span no crank angle"}
-    return dyn.to_json()
+    return dynamics_json(simulate_dynamics(fourbar, spec, closest, ordered=task.ordered, working=wr))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -145,10 +143,6 @@ def _on_arc(task: Any, ac: Any) -> dict[str, Any]:
             "at_end": ac.at_end.tolist()}
 
 
-def _f(x: Any, fmt: str = ".4g") -> str:
-    return "—" if x is None else format(x, fmt)
-
-
 def _assembly_line(asm: dict[str, Any] | None) -> str:
     """``"assembles at every target"`` or ``"does not assemble at targets 0–8: <reason>"``."""
     asm = asm or {}
@@ -201,14 +195,11 @@ def summary(out: dict[str, Any], name: str) -> str:
                      + ("on one drivable arc" if drv.get("drivable") else f"not on one drivable arc "
                         f"({drv.get('reason')})") + f" ({rule})")
         if arc:
-            wr = arc.get("working_range_deg") or [None, None]
-            mu = arc.get("transmission_over_range_deg") or {}
             e = arc.get("errors") or {}
             lines.append(f"       driven on its best drivable arc: position RMS {_f(e.get('position_rms'))}, "
                          f"angle max {_f(e.get('angle_max_deg'), '.3g')}°, "
                          f"metric RMS {_f(e.get('metric_rms'))}; "
-                         f"working range {_f(wr[0], '.1f')}° to {_f(wr[1], '.1f')}°, transmission "
-                         f"{_f(mu.get('min_deg'), '.1f')}°–{_f(mu.get('max_deg'), '.1f')}° over it")
+                         + range_text(arc))
         else:
             lines.append(f"       no drivable arc at all: NOT drivable ({rule})")
         o = drv.get("other_pivot") or {}

@@ -146,8 +146,18 @@ class ProgressDisplay:
         self._open = False
 
 
-def _num(x: Any, fmt: str = ".4g") -> str:
+def number(x: Any, fmt: str = ".4g") -> str:
+    """``x`` formatted, or a dash for a missing value (the summaries of ``run`` and ``check``)."""
     return "—" if x is None else format(x, fmt)
+
+
+def range_text(drv: dict[str, Any]) -> str:
+    """The working range and the transmission over it of a drivability record (report's ``drivable``
+    or its ``on_arc``), for the summaries."""
+    wr = drv.get("working_range_deg") or [None, None]
+    mu = drv.get("transmission_over_range_deg") or {}
+    return (f"working range {number(wr[0], '.1f')}° to {number(wr[1], '.1f')}°, transmission "
+            f"{number(mu.get('min_deg'), '.1f')}°–{number(mu.get('max_deg'), '.1f')}° over it")
 
 
 def drive_line(drv: dict[str, Any] | None, driver: dict[str, Any] | None) -> str:
@@ -156,15 +166,12 @@ def drive_line(drv: dict[str, Any] | None, driver: dict[str, Any] | None) -> str
     drv = drv or {}
     where = (driver or {}).get("position")
     pivot = (driver or {}).get("pivot", drv.get("driver", "A0"))
-    head = f"  drive       crank at {pivot}" + (f" ({_num(where[0])}, {_num(where[1])})" if where else "")
+    head = f"  drive       crank at {pivot}" + (f" ({number(where[0])}, {number(where[1])})" if where else "")
     if not drv.get("drivable"):
         return head + f"; NOT drivable: {drv.get('reason') or 'unknown'}"
-    wr = drv.get("working_range_deg") or [None, None]
-    mu = drv.get("transmission_over_range_deg") or {}
     other = drv.get("other_pivot") or {}
-    return (head + f"; drivable, working range {_num(wr[0], '.1f')}° to {_num(wr[1], '.1f')}°, "
-            f"transmission {_num(mu.get('min_deg'), '.1f')}°–{_num(mu.get('max_deg'), '.1f')}° over it"
-            + (f"; driving B0 instead: metric RMS {_num(other.get('metric_rms'))} at best"
+    return (head + f"; drivable, {range_text(drv)}"
+            + (f"; driving B0 instead: metric RMS {number(other.get('metric_rms'))} at best"
                if other.get("drivable") else "; B0 not drivable"))
 
 
@@ -178,18 +185,18 @@ def summary(report: dict[str, Any], run_dir: str) -> list[str]:
     found = [k for k in ("circuit", "branch", "order") if d.get(k)]
     lines = [
         f"task {t.get('name')}: {t.get('poses')} poses; status {report.get('status')}",
-        f"  errors      position RMS {_num(e.get('position_rms'))}, max {_num(e.get('position_max'))} "
-        f"({units}); angle max {_num(e.get('angle_max_deg'), '.3g')}°; "
-        f"metric RMS {_num(e.get('metric_rms'))}",
+        f"  errors      position RMS {number(e.get('position_rms'))}, max {number(e.get('position_max'))} "
+        f"({units}); angle max {number(e.get('angle_max_deg'), '.3g')}°; "
+        f"metric RMS {number(e.get('metric_rms'))}",
         f"  linkage     {report.get('grashof')}; defects: {', '.join(found) if found else 'none'}",
         drive_line(report.get("drivable"), report.get("driver")),
         f"  simulation  {sim.get('verdict', 'not run')}"
-        + (f" ({sim.get('steps')} steps, max loop gap {_num(sim.get('max_gap'), '.2g')})" if sim else ""),
+        + (f" ({sim.get('steps')} steps, max loop gap {number(sim.get('max_gap'), '.2g')})" if sim else ""),
     ]
     dyn = report.get("dynamics")
     if dyn is not None:
-        what = (f"peak torque {_num(dyn.get('torque_peak_Nm'))} N·m, peak power "
-                f"{_num(dyn.get('power_peak_W'))} W at {_num(dyn.get('rpm'))} rpm")
+        what = (f"peak torque {number(dyn.get('torque_peak_Nm'))} N·m, peak power "
+                f"{number(dyn.get('power_peak_W'))} W at {number(dyn.get('rpm'))} rpm")
         lines.append(f"  dynamics    {dyn.get('status')}: "
                      + (what if dyn.get("status") == "ok" else str(dyn.get("reason"))))
     if report.get("reasons"):
