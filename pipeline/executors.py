@@ -265,11 +265,11 @@ class ProcessExecutor(_Base):
                                        initargs=(os.getpid(),))
 
     @contextlib.contextmanager
-    def _server(self) -> Iterator[Any]:
-        """The context that starts this executor's processes: this process forked (:attr:`fork`, while
-        no other thread runs), or the fork server running (started now with :attr:`preload` if it is
-        not); :data:`WORKER_ENV` set while processes start."""
-        method = FORK if self.fork and fork_is_safe() else START_METHOD
+    def _server(self, fork: bool | None = None) -> Iterator[Any]:
+        """The context that starts this executor's processes: this process forked (``fork``, by default
+        :attr:`fork`, while no other thread runs), or the fork server running (started now with
+        :attr:`preload` if it is not); :data:`WORKER_ENV` set while processes start."""
+        method = FORK if (self.fork if fork is None else fork) and fork_is_safe() else START_METHOD
         ctx = multiprocessing.get_context(method)
         if method == FORK:  # a child would write out what this process still buffers
             for stream in (sys.stdout, sys.stderr):
@@ -506,12 +506,15 @@ class SideProcess(InlineCalls):
         self._order: list[int] = []  # the lane of each call not yet answered, in submission order
         self._submitted = 0
 
-    def start(self) -> None:
+    def start(self, fork: bool | None = None) -> None:
+        """Start the side process now (else on the first call): forked from this process if ``fork``
+        (by default the executor's :attr:`ProcessExecutor.fork`) and no other thread runs, else from
+        the executor's fork server."""
         if self._process is not None:
             return
         if self._prepare is not None:
             _check_picklable(self._prepare)
-        with self._executor._server() as ctx:
+        with self._executor._server(fork) as ctx:
             pipes = [ctx.Pipe() for _ in range(self.lanes)]
             process = ctx.Process(target=_side_main, args=([there for _, there in pipes], self._prepare),
                                   name="fourbar-side", daemon=True)
@@ -519,6 +522,15 @@ class SideProcess(InlineCalls):
         for _, there in pipes:
             there.close()  # only the side process (or its lane) holds that end now: its death ends the pipe
         self._process, self._conns = process, [here for here, _ in pipes]
+
+    def start_forked(self) -> bool:
+        """Start the side process now by forking this process, if no other thread runs; whether it
+        started. It can start before this process loads anything for its workers (the kernels): its
+        ``prepare`` loads what its calls use. (With threads running it is left to :meth:`start`,
+        so that a fork server is started once, with the workers' preload.)"""
+        if self._process is None and fork_is_safe():
+            self.start(fork=True)
+        return self._process is not None
 
     def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> int:
         _check_picklable(fn)

@@ -13,11 +13,11 @@ hidden ``.tmp-*`` folder, which never counts as a run.
 
 The figures need the synthesis (the residual), the analysis (the poses, the coupler curve) or the
 simulation (the animation): each is sent to :func:`pipeline.executors.side_calls` as soon as its inputs
-exist. With local worker processes they are drawn in a process of their own, started with the workers
-(forked from this process once its kernels are loaded; it imports matplotlib while the multi-start
-runs), while this process simulates, records
-and writes the report; the run waits for them before it lists its files, and a figure that fails fails
-the run as it would here (the side process is ended before the temporary folder is removed). With any
+exist. With local worker processes they are drawn in a process of their own, forked from this process
+before its kernels load (it imports matplotlib meanwhile, on the core that the loading leaves idle),
+while this process simulates, records and writes the report; the run waits for them before it lists
+its files, and a figure that fails fails the run as it would here (the side process is ended before the
+temporary folder is removed). With any
 other executor they are drawn here, in that order, after the recording. ``timings`` in the report:
 each stage of this process, ``figures`` the seconds spent drawing (wherever), ``figures_wait`` what this
 process waited for them after its own stages (the drawing that the overlap did not hide), ``total`` the
@@ -249,9 +249,9 @@ def _run(task: Task, tmp: str, *, n_starts: int, seed: int, settings: PenaltySet
     from .plots import warm_up
 
     # the figures are drawn beside the stages that follow the synthesis: in a process of their own next
-    # to local worker processes (which imports matplotlib while the multi-start runs), else here
+    # to local worker processes (which imports matplotlib while the kernels load here), else here
     with side_calls(executor or SerialExecutor(), prepare=warm_up, lanes=FIGURE_LANES) as figures:
-        if not isinstance(figures, SideProcess):  # (a figures' process starts with the workers)
+        if not isinstance(figures, SideProcess):  # (a figures' process starts before the kernels load)
             log.on_first_start = _prepare_outputs
         return _stages(task, tmp, n_starts=n_starts, seed=seed, settings=settings, executor=executor,
                        log=log, t0=t0, t_load=t_load, figures=figures)
@@ -290,9 +290,12 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
     path = lambda role: os.path.join(tmp, FILES[role])  # noqa: E731
     write_json(path("task"), task.to_json())
 
-    # 0. the compiled kernels, compiled or loaded here before any worker process starts; then the
-    # figures' process and the workers, forked with them loaded
+    # 0. the figures' process, forked first (it loads matplotlib while the other core would be idle);
+    # the compiled kernels, compiled or loaded here before any worker process starts; then the
+    # workers, forked with them loaded
     t = time.perf_counter()
+    if isinstance(figures, SideProcess):
+        figures.start_forked()
     compiled.warm_up(log)
     if executor is not None:
         compiled.prepare_workers(executor, side=figures)

@@ -325,6 +325,44 @@ def test_a_side_process_runs_its_calls_in_order_in_another_process(processes, tm
     assert inline.results() == [seeded_work(11)]
 
 
+SIDE_FORKED = """
+import os, threading
+from pipeline.executors import ProcessExecutor, side_calls
+
+def parent():
+    return os.getppid()
+
+if __name__ == "__main__":
+    ex = ProcessExecutor(workers=1)  # (ex.fork false: its workers would start from the fork server)
+    with side_calls(ex) as side:
+        started = side.start_forked()
+        side.submit(parent)
+        print(started, side.results() == [os.getpid()], side.start_forked())
+    stop = threading.Event()
+    t = threading.Thread(target=stop.wait)
+    t.start()
+    with side_calls(ex) as side:
+        started = side.start_forked()
+        idle = side._process is None
+        side.submit(parent)
+        print(started, idle, side.results() != [os.getpid()])
+    stop.set()
+    t.join()
+"""
+
+
+def test_a_side_process_forks_early_from_here_only_while_no_other_thread_runs(tmp_path):
+    import subprocess
+
+    script = tmp_path / "side.py"
+    script.write_text(SIDE_FORKED)
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    forked, threaded = p.stdout.splitlines()
+    assert forked == "True True True", "forked from this process (not a fork server), started once"
+    assert threaded == "False True True", "a thread runs: left to the first call, through the fork server"
+
+
 def test_a_failed_side_call_raises_its_own_exception_with_the_remote_traceback(processes):
     with side_calls(processes) as side:
         side.submit(fails_on_three, 1)
