@@ -16,6 +16,7 @@ with other threads running, from a fork server that loads them from the cache on
 
 from __future__ import annotations
 
+import importlib
 import os
 import subprocess
 import sys
@@ -49,6 +50,9 @@ _ALL_GROUPS: dict[str, Any] = {
 
 #: The module a fork server of worker processes imports to load the kernels once for all its workers.
 WORKER_PRELOAD = "pipeline.warm"
+#: Modules that every start imports on its first call (the polish's least squares, about 0.2 s):
+#: imported once before the workers start (:func:`import_worker_modules`), not once in each.
+WORKER_MODULES = ("scipy.optimize",)
 
 _done: float | None = None
 
@@ -98,19 +102,28 @@ def warm_up(progress: Callable[[str], None] | None = None) -> float:
 
 
 def prepare_workers(executor: Executor, side: InlineCalls | None = None) -> None:
-    """Start a process executor's workers now with the kernels loaded: forked from this process once
-    :func:`warm_up` has run here (and no other thread runs; they start at once), otherwise forked
-    from a server that loads them (from the cache :func:`warm_up` filled) once for all of them.
+    """Start a process executor's workers now with the kernels and :data:`WORKER_MODULES` loaded:
+    forked from this process once :func:`warm_up` has run here (and no other thread runs; they start
+    at once), otherwise forked from a server that loads them (from the cache :func:`warm_up` filled)
+    once for all of them.
     ``side`` (:func:`pipeline.executors.side_calls` of the executor), unless it started already
     (:meth:`pipeline.executors.SideProcess.start_forked`), is started first, the same way. Other
     executors start on first use."""
     if isinstance(executor, ProcessExecutor):
         executor.fork = _done is not None
+        if executor.fork:
+            import_worker_modules()
         if WORKER_PRELOAD not in executor.preload:
             executor.preload = (*executor.preload, WORKER_PRELOAD)
         if side is not None:  # before the pool, whose first submission starts a thread here
             side.start()
         executor.start()
+
+
+def import_worker_modules() -> None:
+    """Import :data:`WORKER_MODULES` here (before workers fork from this process or its fork server)."""
+    for name in WORKER_MODULES:
+        importlib.import_module(name)
 
 
 def _metric() -> Metric:

@@ -73,6 +73,39 @@ def _kernels_loaded(_: int) -> bool:
     return compiled._done is not None
 
 
+PRELOADED = """
+import sys, threading
+from pipeline import compiled
+from pipeline.executors import ProcessExecutor
+
+def loaded(_):
+    return compiled._done is not None and all(m in sys.modules for m in compiled.WORKER_MODULES)
+
+if __name__ == "__main__":
+    if sys.argv[1] == "thread":  # the fork server's workers (pipeline.warm loads them there)
+        stop = threading.Event()
+        threading.Thread(target=stop.wait, daemon=True).start()
+    else:
+        compiled.warm_up()
+    ex = ProcessExecutor(workers=2)
+    compiled.prepare_workers(ex)
+    print(ex._forked, all(ex.map(loaded, range(4))))
+    ex.close()
+"""
+
+
+@pytest.mark.parametrize(("how", "forked"), [("fork", "True"), ("thread", "False")])
+def test_workers_start_with_the_kernels_and_the_modules_of_a_start_loaded(tmp_path, how, forked):
+    """Forked from the parent, or from the fork server when a thread runs: either way every worker has
+    the kernels and :data:`pipeline.compiled.WORKER_MODULES` before its first call (loaded once, not
+    by each worker)."""
+    script = tmp_path / "preloaded.py"
+    script.write_text(PRELOADED)
+    p = subprocess.run([sys.executable, str(script), how], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == [forked, "True"]
+
+
 def _cli(args: list[str]) -> tuple[int, str, str]:
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
