@@ -105,10 +105,9 @@ def prepare_workers(executor: Executor, side: InlineCalls | None = None) -> None
     """Start a process executor's workers now with the kernels and :data:`WORKER_MODULES` loaded:
     forked from this process once :func:`warm_up` has run here (and no other thread runs; they start
     at once), otherwise forked from a server that loads them (from the cache :func:`warm_up` filled)
-    once for all of them.
-    ``side`` (:func:`pipeline.executors.side_calls` of the executor), unless it started already
-    (:meth:`pipeline.executors.SideProcess.start_forked`), is started first, the same way. Other
-    executors start on first use."""
+    once for all of them. ``side`` (:func:`pipeline.executors.side_calls` of the executor), unless it
+    started already (:meth:`pipeline.executors.SideProcess.start_forked`), is started first, the same
+    way. Other executors start on first use."""
     if isinstance(executor, ProcessExecutor):
         executor.fork = _done is not None
         if executor.fork:

@@ -17,8 +17,8 @@ exist. With local worker processes they are drawn in a process of their own, for
 before its kernels load (it imports matplotlib meanwhile, on the core that the loading leaves idle),
 while this process simulates, records and writes the report; the run waits for them before it lists
 its files, and a figure that fails fails the run as it would here (the side process is ended before the
-temporary folder is removed). With any
-other executor they are drawn here, in that order, after the recording. ``timings`` in the report:
+temporary folder is removed). With any other executor they are drawn here, in that order, after the
+recording. ``timings`` in the report:
 each stage of this process, ``figures`` the seconds spent drawing (wherever), ``figures_wait`` what this
 process waited for them after its own stages (the drawing that the overlap did not hide), ``total`` the
 run's wall time from the start of :func:`execute` to the report written.
