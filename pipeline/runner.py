@@ -15,13 +15,13 @@ The figures need the synthesis (the residual), the analysis (the poses, the coup
 simulation (the animation): each is sent to :func:`pipeline.executors.side_calls` as soon as its inputs
 exist. With local worker processes they are drawn in a process of their own, forked from this process
 before its kernels load (it imports matplotlib meanwhile, on the core that the loading leaves idle),
-while this process simulates, records and writes the report; the run waits for them before it lists
-its files, and a figure that fails fails the run as it would here (the side process is ended before the
+while this process simulates, records and writes the report; the run waits for them before it lists its
+files, and a figure that fails fails the run as it would here (the side process is ended before the
 temporary folder is removed). With any other executor they are drawn here, in that order, after the
-recording. ``timings`` in the report:
-each stage of this process, ``figures`` the seconds spent drawing (wherever), ``figures_wait`` what this
-process waited for them after its own stages (the drawing that the overlap did not hide), ``total`` the
-run's wall time from the start of :func:`execute` to the report written.
+recording. ``timings`` in the report: each stage of this process, ``figures`` the seconds spent drawing
+(wherever), ``figures_wait`` what this process waited for them after its own stages (the drawing that
+the overlap did not hide), ``total`` the run's wall time from the start of :func:`execute` to the report
+written.
 """
 
 from __future__ import annotations
