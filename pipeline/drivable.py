@@ -533,21 +533,30 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
         # non-decreasing along the sequence k = 0 … K−1 of angles start + d·k·dphi
         best_total = np.inf
         n_cuts = cuts if closed else 1
+        sample = back[0]  # (row 0 of back is never read: work space for the sample indices)
         for ci in range(n_cuts):
             for d in (1, -1):
                 if closed:
                     c0 = (ci * K) // n_cuts
                 else:
                     c0 = 0 if d == 1 else K - 1
+                at = c0  # the sample at step k: (c0 + d·k) mod K, stepped (no division per element)
                 for k in range(K):
-                    cost[k] = D2[0, (c0 + d * k) % K]
+                    sample[k] = at
+                    at += d
+                    if at == K:
+                        at = 0
+                    elif at < 0:
+                        at = K - 1
+                for k in range(K):
+                    cost[k] = D2[0, sample[k]]
                 for j in range(1, n):
                     run, arg = np.inf, 0
                     for k in range(K):
                         if cost[k] < run:
                             run, arg = cost[k], k
                         back[j, k] = arg
-                        cost[k] = run + D2[j, (c0 + d * k) % K]
+                        cost[k] = run + D2[j, sample[k]]
                 kb = 0
                 for k in range(1, K):
                     if cost[k] < cost[kb]:
