@@ -16,6 +16,9 @@ def test_a_whole_run_is_timed_from_outside_and_split_by_its_report():
     # follow one another (the figures are drawn beside them: their own seconds are not in the sum)
     assert wall >= timings["total"] >= sum(timings[s] for s in STAGES) * 0.99
     assert timings["figures"] > 0 and timings["figures_wait"] >= 0
+    # the CPU time of every process of the run: more than the main process's own stages (the workers
+    # evolve the starts, the figures' process draws), and at most every core for the whole wall time
+    assert timings["synthesis"] < timings["cpu"] <= wall * (os.cpu_count() or 1) * 1.05
 
 
 def test_iteration_times_are_measured_for_both_settings():

@@ -21,6 +21,10 @@ from outside, so imports, the kernels' loading, the worker pool and every stage 
   drawing the overlap hid);
 * ``outside the run``: the process's wall time less the report's total (the interpreter, the imports
   before the run starts, the worker pool's shutdown, the exit), against the wall time;
+* ``run CPU``: the median CPU time of the warm runs (user and system seconds of the run's process and
+  of every process it waited for: the workers, the figures' process and its lanes) against their
+  median wall time: how many cores the run keeps busy, and the CPU time over the cores, below which
+  no run of the same work can go;
 * ``run / synthesis``: the last warm run's total against its synthesis stage (and against the
   synthesis with the ``compile`` stage before it: the kernels loaded and the workers forked);
 * ``iteration penalized``: the time of one evolution iteration with the default run's penalties
@@ -32,6 +36,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import statistics
 import subprocess
@@ -73,16 +78,24 @@ def _built_copy(tree: str) -> tuple[str, float, bool]:
     return tree, time.perf_counter() - t0, ok
 
 
+def _children_cpu() -> float:
+    """User and system seconds of this process's waited-for children (and theirs) so far."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
 def _run_once(env: dict[str, str]) -> tuple[float, dict[str, Any]]:
-    """One whole ``fourbar run`` process: its wall time (s) and its report's timings."""
+    """One whole ``fourbar run`` process: its wall time (s) and its report's timings, with ``"cpu"``
+    added: the user and system seconds of the process and every process it waited for (the workers,
+    the figures' process and its lanes)."""
     with tempfile.TemporaryDirectory(prefix="fourbar-bench-run-") as out:
-        t0 = time.perf_counter()
+        cpu0, t0 = _children_cpu(), time.perf_counter()
         subprocess.run([sys.executable, "-m", "pipeline", "run", "--out", out, "--quiet"], env=env,
                        check=True, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
         (run_dir,) = (d for d in os.listdir(out) if not d.startswith("."))
         with open(os.path.join(out, run_dir, "report.json"), encoding="utf-8") as fh:
-            return wall, json.load(fh)["timings"]
+            return wall, {**json.load(fh)["timings"], "cpu": cpu}
 
 
 def iteration_times(repeats: int = ITERATION_REPEATS) -> tuple[float, float]:
@@ -156,6 +169,12 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
     wall = walls[-1]
     lines.append(BenchLine("outside the run", "s", wall - total, wall, "the process's wall time",
                            note="interpreter, imports before the run, pool shutdown, exit"))
+    cpus = [float(t["cpu"]) for _, t in warm]
+    cpu, cores = statistics.median(cpus), os.cpu_count() or 1
+    lines.append(BenchLine("run CPU", "s", cpu, warm_s, "run warm (wall)",
+                           note=f"user + system of every process, median of {len(cpus)}; "
+                           f"{cpu / warm_s:.2f} of the {cores} cores busy on average; on {cores} cores "
+                           f"no run of this much work takes less than {cpu / cores:.2f} s"))
     prepared = float(timings["synthesis"]) + float(timings.get("compile", 0.0))
     lines.append(BenchLine("run / synthesis", "s", total, float(timings["synthesis"]), "its synthesis",
                            note=f"total / synthesis = {total / float(timings['synthesis']):.2f}; "
