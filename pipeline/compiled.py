@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from . import closest, drivable, evolution, penalties
-from .executors import Executor, InlineCalls, ProcessExecutor
+from .executors import Executor, InlineCalls, ProcessExecutor, fork_is_safe
 from .fourbar import FourBar, configuration
 from .metric import Metric
 from .se2 import to_affine
@@ -110,7 +110,7 @@ def prepare_workers(executor: Executor, side: InlineCalls | None = None) -> None
     way. Other executors start on first use."""
     if isinstance(executor, ProcessExecutor):
         executor.fork = _done is not None
-        if executor.fork:
+        if executor.fork and fork_is_safe():  # (the fork server's preload imports them otherwise)
             import_worker_modules()
         if WORKER_PRELOAD not in executor.preload:
             executor.preload = (*executor.preload, WORKER_PRELOAD)
