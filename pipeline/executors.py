@@ -481,8 +481,9 @@ class SideProcess(InlineCalls):
     """Calls run in a process of their own while this process goes on. The process is started like the
     workers of ``executor`` (forked from this process or from its fork server, which has the
     executor's preload, with :data:`WORKER_ENV`), by :meth:`start` or on the first call: start it
-    after the executor's pool, so that the server has the preload. ``prepare`` (a picklable function)
-    runs there first, e.g. imports that the calls need, while nothing is sent yet.
+    after the executor's pool, so that the server has the preload; or, before anything is loaded for
+    the workers, by :meth:`start_forked`. ``prepare`` (a picklable function) runs there first, e.g.
+    imports that the calls need, while nothing is sent yet.
 
     ``lanes`` (Linux; one elsewhere) is how many calls may run at once: the side process forks a
     child per further lane once ``prepare`` has run (each child has what it loaded), and the calls

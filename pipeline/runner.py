@@ -261,8 +261,8 @@ def _prepare_outputs() -> None:
     """While the multi-start runs, when the figures are drawn here: import in a thread what the stages
     after the synthesis load (matplotlib, MuJoCo, the MCAP writer, the page), so that they load while
     this process waits for the workers. (Beside a figures' process this process imports them after
-    the synthesis: the drawing takes longer than its own stages, so that costs no time, whereas
-    importing during the multi-start takes a core from the workers.)"""
+    the synthesis: the two workers and that process keep both cores busy in both phases, so that
+    importing during the multi-start only takes the time from the workers: measured, no gain.)"""
     threading.Thread(target=_import_outputs, name="fourbar-import-outputs", daemon=True).start()
 
 
