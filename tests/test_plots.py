@@ -105,3 +105,28 @@ def test_matplotlib_loads_with_the_first_drawing_not_with_the_modules() -> None:
             "assert 'matplotlib.pyplot' in sys.modules and matplotlib.get_backend().lower() == 'agg'\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
+
+
+def test_a_figure_is_drawn_once_when_saved_and_as_the_layout_engine_would_draw_it(tmp_path, run,
+                                                                                   monkeypatch) -> None:
+    """``tight_layout`` leaves a placeholder engine that makes ``savefig`` draw the figure twice; the
+    figures are saved with one drawing and the same pixels as with the engine left in place."""
+    from matplotlib.figure import Figure
+
+    task, _, res = run
+    plot_poses(tmp_path / "lean.png", res.fourbar, task, res.closest)
+    draws = []
+    real_draw = Figure.draw
+    monkeypatch.setattr(Figure, "draw", lambda self, renderer: (draws.append(1), real_draw(self, renderer)))
+    plot_poses(tmp_path / "counted.png", res.fourbar, task, res.closest)
+    assert len(draws) == 1
+    real_set = Figure.set_layout_engine
+
+    def keep_engine(self, layout=None, **kwargs):  # the placeholder engine stays
+        return None if layout is None else real_set(self, layout, **kwargs)
+
+    monkeypatch.setattr(Figure, "set_layout_engine", keep_engine)
+    draws.clear()
+    plot_poses(tmp_path / "engine.png", res.fourbar, task, res.closest)
+    assert len(draws) == 2  # the check above can fail
+    assert np.array_equal(mpimg.imread(tmp_path / "lean.png"), mpimg.imread(tmp_path / "engine.png"))
