@@ -35,7 +35,9 @@ the pins are at ``a`` and ``b``); the ``follower`` frame has its origin at B0 an
 Times. Step ``k`` is the integer ``n_k = round(time[k] / timestep)``; its log time, publish time and
 ``timestamp`` field are all ``n_k · dt_ns`` with ``dt_ns = round(timestep · 1e9)``: integer
 nanoseconds of simulation time, never a float. The once-only messages carry the first step's time.
-Files are byte-for-byte deterministic (no wall clock anywhere).
+The dynamics steps keep their own clock (step ``k`` at ``k · dt_ns`` of the dynamics sweep) and are
+merged with the motion's steps by log time: the file is in log-time order, as streaming readers and
+``mcap doctor`` expect. Files are byte-for-byte deterministic (no wall clock anywhere).
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
+from itertools import islice
 from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
@@ -416,7 +419,7 @@ class Recorder:
                      torque: float, power: float, pin_forces: Sequence[Sequence[float]]) -> None:
         """One step of the dynamics sweep on ``/fourbar/dynamics`` at ``ns`` (registered on first use,
         with :data:`DYNAMICS_UNITS` as channel metadata): ``pin_forces (4, 2)`` N for the pins A0, A, B,
-        B0. A non-finite value is written as ``null`` (:func:`dumps`); :func:`_log_dynamics` ends the
+        B0. A non-finite value is written as ``null`` (:func:`dumps`); :func:`_dynamics_rows` ends the
         log before the first step that has one."""
         topic = TOPIC_DYNAMICS
         if topic not in self._channels:
@@ -578,21 +581,29 @@ def write_motion(
         rec.log_poses(TOPIC_TARGETS, tgt, t0)
         rec.log_poses(TOPIC_CLOSEST, cls, t0)
         rec.checkpoint()  # schemas, channels and the once-only messages in their own first chunk
-        log_step = rec.log_step
+        # the dynamics sweep's steps (their own clock from 0) merged with the motion's by log time, so
+        # that the file is in log-time order for streaming readers (a message at the same time as a
+        # step follows it)
+        pending = _dynamics_rows(rec, dynamics) if dynamics is not None else []
+        log_step, log_dynamics, j = rec.log_step, rec.log_dynamics, 0
         for k, (step, t_ns, time, phi, q, pose, gap, pos, quat) in enumerate(zip(*cols, strict=True)):
             if k >= n_ok:
                 break
+            while j < len(pending) and pending[j][1] < t_ns:
+                log_dynamics(*pending[j])
+                j += 1
             log_step(step, t_ns, time, phi, q, pose, gap, pos, quat)
-        if dynamics is not None:
-            _log_dynamics(rec, dynamics)
+        for row in pending[j:]:
+            log_dynamics(*row)
         rec.stopped = stopped
     return RecordingSummary(path=Path(path), steps=rec.steps, steps_given=trajectory.steps, stopped=stopped,
                             bytes=Path(path).stat().st_size)
 
 
-def _log_dynamics(rec: Recorder, dyn: Any) -> None:
-    """The dynamics sweep's steps on ``/fourbar/dynamics`` (its own clock: step k at ``k · dt_ns``) and
-    its summary as the metadata record ``fourbar.dynamics``."""
+def _dynamics_rows(rec: Recorder, dyn: Any) -> list[tuple[Any, ...]]:
+    """The dynamics sweep's summary as the metadata record ``fourbar.dynamics``, and its steps as the
+    arguments of :meth:`Recorder.log_dynamics` (its own clock: step k at ``k · dt_ns``), up to the first
+    non-finite one."""
     dt_ns = timestep_ns(float(dyn.timestep))
     cols = [np.asarray(getattr(dyn, k), dtype=float) for k in ("time", "crank_angle", "crank_speed",
                                                                 "torque", "power")]
@@ -601,10 +612,7 @@ def _log_dynamics(rec: Recorder, dyn: Any) -> None:
     rec.add_metadata("fourbar.dynamics", {"summary": dyn.to_json(), "steps": n,
                                           "timestep_ns": dt_ns, "units": DYNAMICS_UNITS})
     rows = zip(*(c.tolist() for c in cols), forces.tolist(), strict=True)
-    for k, (t, phi, w, tau, p, f) in enumerate(rows):
-        if k >= n:
-            break
-        rec.log_dynamics(k, k * dt_ns, t, phi, w, tau, p, f)
+    return [(k, k * dt_ns, *row) for k, row in enumerate(islice(rows, n))]
 
 
 def analytic_trajectory(fb: FourBar, crank_angles: ArrayLike, sigma: float = 1.0, timestep: float = 1e-3,

@@ -439,6 +439,17 @@ def test_run_writes_dynamics_outputs_and_the_mcap_channel(tmp_path):
     assert msgs[0][0].metadata["torque"] == "N·m"
     peak = max(abs(m["torque"]) for _, m in msgs)
     assert peak == pytest.approx(abs(d["torque_peak_Nm"]))
+    # in log-time order as written (a streaming reader reads the file front to back), so that every
+    # chunk spans a short stretch of time, not the whole log
+    from mcap.stream_reader import StreamReader
+
+    with open(run / "motion.mcap", "rb") as fh:
+        written = [r.log_time for r in StreamReader(fh).records if type(r).__name__ == "Message"]
+    with open(run / "motion.mcap", "rb") as fh:
+        chunks = make_reader(fh).get_summary().chunk_indexes
+    assert len(written) > 2 * d["steps"] and written == sorted(written)
+    assert len(chunks) > 2 and all(c.message_end_time - c.message_start_time < written[-1] / 2
+                                   for c in chunks)
     # fourbar inspect lists the channel and summarises it from the file alone
     from pipeline.inspection import format_report, inspect_mcap
 
