@@ -580,6 +580,13 @@ class Inspection:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
+    def no_motion(self) -> str:
+        """Why there is no motion summary (when ``motion`` is None): no ``/fourbar/state`` message at
+        all, or that many that do not decode."""
+        n = sum(ch["messages"] for ch in self.channels if ch["topic"] == TOPIC_STATE)
+        return (f"none of the {n} /fourbar/state messages decodes as fourbar.State JSON" if n else
+                "the file holds no /fourbar/state messages")
+
 
 def inspect_mcap(path: str | Path) -> tuple[Inspection, Contents]:
     """Inspect an MCAP file (module doc); returns the report and the salvaged contents."""
@@ -638,7 +645,8 @@ def format_report(rep: Inspection) -> str:
     lines = [f"file:        {rep.path} ({rep.size} bytes)",
              f"status:      {'intact' if rep.intact else 'DAMAGED'}"]
     lines += [f"  problem:   {q}" for q in rep.problems]
-    lines += [f"library:     {rep.library}", f"profile:     {rep.profile!r}",
+    lines += [f"library:     {'—' if rep.library is None else rep.library}",
+              f"profile:     {'—' if rep.profile is None else repr(rep.profile)}",
               f"messages:    {rep.message_count}",
               f"time range:  {t(rep.start_ns)} .. {t(rep.end_ns)}"
               + ("" if rep.start_ns is None or rep.end_ns is None
@@ -669,7 +677,7 @@ def format_report(rep: Inspection) -> str:
                   f"  pin loads: peak {pins} N"]
     m = rep.motion
     if m is None:
-        lines.append("motion:      no readable /fourbar/state messages")
+        lines.append(f"motion:      none ({rep.no_motion()})")
         return "\n".join(lines)
     lines += [f"motion:      {m.steps} steps, {m.time_range[0]:.6g} .. {m.time_range[1]:.6g} s"
               + (f" ({m.undecodable} undecodable)" if m.undecodable else ""),

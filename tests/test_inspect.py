@@ -199,7 +199,8 @@ def test_not_an_mcap_file_and_missing_file(tmp_path, capsys):
     junk.write_text("hello, this is not an MCAP file\n" * 20)
     rc, out, err = run_cli(capsys, junk)
     assert rc == 2 and "Traceback" not in err and "magic" in err
-    assert "DAMAGED" in out
+    assert "DAMAGED" in out and "library:     —" in out and "None" not in out
+    assert "the file holds no /fourbar/state messages" in out
     rc, out, err = run_cli(capsys, tmp_path / "missing.mcap")
     assert rc == 2 and err.count("\n") == 1 and "does not exist" in err
 
@@ -232,5 +233,10 @@ def test_foreign_mcap_with_lz4_and_nan_state_is_reported_without_crashing(tmp_pa
     assert rc == 0 and rep["intact"] and rep["library"] == "other"
     assert rep["chunks"]["compression"] == {"lz4": 1} and rep["message_count"] == 2
     assert rep["motion"] is None  # the one state message is not valid JSON (NaN): nothing to summarise
+    rc, out, err = run_cli(capsys, path)  # the text says why there is no motion
+    assert rc == 0 and "none of the 1 /fourbar/state messages decodes" in out
+    rc, out, err = run_cli(capsys, path, "--plot", tmp_path / "motion.png")
+    assert rc == 2 and err.count("\n") == 1 and "--plot" in err and "none of the 1" in err
+    assert not (tmp_path / "motion.png").exists()
     rc, out, err = run_cli(capsys, path, "--recover", tmp_path / "no" / "such" / "dir.mcap")
     assert rc == 2 and err.count("\n") == 1 and "--recover" in err

@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     out: dict[str, Any] = rep.to_json()
     notes = []
     if args.plot and rep.motion is None and rep.intact:  # before --recover writes anything
-        raise InputError("--plot", "the file holds no /fourbar/state messages to plot")
+        raise InputError("--plot", f"nothing to plot: {rep.no_motion()}")
     if args.recover:
         try:
             n = recover(contents, args.recover)
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
         notes.append(f"recovered {n} messages to {args.recover}")
     if args.plot:
         if rep.motion is None:
-            notes.append("no plot: no /fourbar/state message could be read")
+            notes.append(f"no plot: {rep.no_motion()}")
         else:
             try:
                 plot_motion(contents, args.plot)
