@@ -464,17 +464,17 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
     dt = max(round(duration / steps * 1e9), 1) * 1e-9  # whole nanoseconds (the MCAP log's clock)
     pre = _preroll(fourbar, wr, abs(omega) * dt, stop)
     phi_sim = wr.start - wr.direction * pre * abs(omega) * dt
+    rate = kinematics(mm, np.array([phi_sim]), wr.sigma, omega).rate[0]
+    # the joints' speeds at the start (the coupler joint is relative to the crank), in the keyframe so
+    # that the file opened alone moves as simulated here
+    qvel = (omega, rate[1] - omega, rate[2], omega)
     xml = build_mjcf(mm.fourbar, phi_sim, wr.sigma, inertials=mm.inertials, gravity=mm.gravity,
-                     motor_inertia=MOTOR_INERTIA_RATIO * mm.inertia_scale, timestep=dt)
+                     motor_inertia=MOTOR_INERTIA_RATIO * mm.inertia_scale, timestep=dt, qvel=qvel)
     model = compile_model(xml)
     data = mujoco.MjData(model)
     mujoco.mj_resetDataKeyframe(model, data, model.key(START).id)
-    k0 = kinematics(mm, np.array([phi_sim]), wr.sigma, omega)
-    rate = k0.rate[0]
-    data.joint(CRANK).qvel[0] = omega
-    data.joint(COUPLER).qvel[0] = rate[1] - omega  # the coupler joint is relative to the crank
-    data.joint(FOLLOWER).qvel[0] = rate[2]
-    data.joint(MOTOR).qvel[0] = omega
+    for joint, speed in zip((CRANK, COUPLER, FOLLOWER, MOTOR), qvel, strict=True):
+        data.joint(joint).qvel[0] = speed  # as loaded (the text round-trips), whatever the joints' order
     if progress is not None:
         progress(f"dynamics: {steps} steps of {dt * 1e3:.4g} ms at {spec.rpm:g} rpm "
                  f"{'counter-clockwise' if omega > 0 else 'clockwise'}, {math.degrees(wr.span):.1f}° "

@@ -167,6 +167,7 @@ def build_mjcf(
     gravity: ArrayLike | None = None,
     motor_inertia: float | None = None,
     timestep: float | None = None,
+    qvel: ArrayLike | None = None,
 ) -> str:
     """MJCF text of ``fourbar`` drawn assembled at crank angle φ0 = ``crank_angle`` on sign σ0.
 
@@ -178,7 +179,9 @@ def build_mjcf(
     than the linkage turns the crank at its own, constant speed; the solver then starts cold at every
     step (its warm start is accepted at once when the flywheel dominates the mean inertia, which scales
     the convergence test). ``timestep`` (s) replaces the template's, and the equalities' time constant
-    becomes ``SOLREF_TIMESTEPS`` of it. The text loads with
+    becomes ``SOLREF_TIMESTEPS`` of it. ``qvel`` (rad/s, one per joint in the order crank, coupler,
+    follower, motor) gives the keyframe ``start`` its joint speeds, so that the model opened alone
+    starts moving as the simulation did. The text loads with
     ``mujoco.MjModel.from_xml_path`` and opens in ``python -m mujoco.viewer --mjcf=FILE``.
     Raises :class:`InputError` for a four-bar that is not finite or does not assemble at φ0.
     """
@@ -290,7 +293,8 @@ def build_mjcf(
 
     key = ET.SubElement(root, "keyframe")
     qpos = asm.qpos if motor_inertia is None else np.append(asm.qpos, phi0)
-    ET.SubElement(key, "key", name=START, qpos=_num(*qpos))
+    speeds = {} if qvel is None else {"qvel": _num(*np.asarray(qvel, dtype=float).reshape(len(qpos)))}
+    ET.SubElement(key, "key", name=START, qpos=_num(*qpos), **speeds)
     ET.indent(root, "  ")
     return ET.tostring(root, encoding="unicode") + "\n"
 

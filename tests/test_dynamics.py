@@ -431,7 +431,18 @@ def test_run_writes_dynamics_outputs_and_the_mcap_channel(tmp_path):
         assert rep["files"][role] == name and (run / name).stat().st_size > 0
     rows = (run / "dynamics.csv").read_text().splitlines()
     assert rows[0] == ",".join(CSV_COLUMNS) and len(rows) == d["steps"] + 1
-    compile_model((run / "dynamics.xml").read_text())
+    # the model opened alone starts at the simulated speeds (keyframe qvel) and turns the crank
+    import mujoco
+
+    model = compile_model((run / "dynamics.xml").read_text())
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("start").id)
+    assert data.joint("crank").qvel[0] == data.joint("motor").qvel[0] == d["crank_speed_rad_s"]
+    phi0 = float(data.joint("crank").qpos[0])
+    n = d["steps"] - 1
+    mujoco.mj_step(model, data, nstep=n)
+    assert float(data.joint("crank").qpos[0]) - phi0 == pytest.approx(
+        d["crank_speed_rad_s"] * n * d["timestep_s"], rel=1e-3)
     with open(run / "motion.mcap", "rb") as fh:
         msgs = [(ch, json.loads(m.data)) for _s, ch, m in make_reader(fh).iter_messages(
             topics=[TOPIC_DYNAMICS])]
