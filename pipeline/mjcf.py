@@ -293,8 +293,9 @@ def build_mjcf(
 
     key = ET.SubElement(root, "keyframe")
     qpos = asm.qpos if motor_inertia is None else np.append(asm.qpos, phi0)
-    speeds = {} if qvel is None else {"qvel": _num(*np.asarray(qvel, dtype=float).reshape(len(qpos)))}
-    ET.SubElement(key, "key", name=START, qpos=_num(*qpos), **speeds)
+    start = ET.SubElement(key, "key", name=START, qpos=_num(*qpos))
+    if qvel is not None:
+        start.set("qvel", _num(*np.asarray(qvel, dtype=float).reshape(len(qpos))))
     ET.indent(root, "  ")
     return ET.tostring(root, encoding="unicode") + "\n"
 
