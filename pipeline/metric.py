@@ -18,6 +18,7 @@ distance; the closest-pose search works there.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -27,13 +28,43 @@ from numpy.typing import ArrayLike
 from .errors import InputError
 from .se2 import Array, apply, to_affine
 
-#: Feature points whose Gram matrix has a smallest eigenvalue below this fraction of its largest
-#: are rejected as collinear.
+#: Feature points whose weighted scatter about their barycenter has a smallest eigenvalue below this
+#: fraction of its largest are rejected as collinear (a test of their shape alone: the same for every
+#: scale and placement).
 COLLINEAR_TOL = 1e-10
+#: Feature points so far from the coupler origin, for their spread, that ``G`` (lengths measured in
+#: that spread) has a smallest eigenvalue below this fraction of its largest are rejected (about 3000
+#: spreads away): its Cholesky factor would carry few digits of the points' rotation.
+CONDITION_TOL = 1e-14
 
 #: The default feature points form a square centred at the coupler origin whose side is this
 #: fraction of the spread of the target positions.
 DEFAULT_SQUARE_FRACTION = 0.25
+
+
+def _check_shape(m: Array, w: Array, G: Array) -> None:
+    """Raise :class:`InputError` unless the points ``m`` with weights ``w`` span the plane. ``G`` is
+    singular exactly when their weighted scatter ``S`` about the barycenter is (``S`` is the Schur
+    complement of the total weight in ``G``); ``S`` is tested, not ``G``, whose eigenvalues mix
+    lengths² with the weight and so would refuse a set of small points (say 1e-5 wide) that a set of
+    the same shape 1 wide passes. ``G`` is then tested in units of the points' spread (its
+    conditioning: the barycenter's distance from the coupler origin against the spread)."""
+    total = float(np.sum(w))
+    collinear = "are collinear (or carry no weight); give at least 3 points not on one line"
+    if not total > 0:
+        raise InputError("feature_points", collinear)
+    d = m - (w @ m) / total
+    ev = np.linalg.eigvalsh((d * w[:, None]).T @ d)
+    if not ev[-1] > 0 or ev[0] <= COLLINEAR_TOL * ev[-1]:
+        raise InputError("feature_points", collinear)
+    spread = math.sqrt(ev[-1] / total)  # RMS distance from the barycenter along the longer axis
+    unit = np.array([1.0, 1.0, spread])  # G in lengths of the spread, times the spread
+    evG = np.linalg.eigvalsh(G * unit[:, None] * unit[None, :])
+    if not evG[0] > CONDITION_TOL * evG[-1]:
+        far = float(np.linalg.norm((w @ m) / total))
+        raise InputError("feature_points", f"lie {far:.3g} from the coupler origin, {far / spread:.3g} "
+                         f"times their spread {spread:.3g}: too far for their rotation to be measured; "
+                         "give points nearer the coupler frame's origin")
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,12 +108,7 @@ class Metric:
                 raise InputError("feature_weights", "must be finite and ≥ 0")
         h = np.concatenate([m, np.ones((len(m), 1))], axis=1)
         G = (h * w[:, None]).T @ h
-        ev = np.linalg.eigvalsh(G)
-        if ev[-1] <= 0 or ev[0] <= COLLINEAR_TOL * ev[-1]:
-            raise InputError(
-                "feature_points",
-                "are collinear (or carry no weight); give at least 3 points not on one line",
-            )
+        _check_shape(m, w, G)
         return Metric(G=G, points=m, weights=w)
 
     @staticmethod

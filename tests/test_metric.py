@@ -118,6 +118,22 @@ def test_degenerate_feature_points_are_rejected(points, weights, field):
     assert field in str(e.value)
 
 
+@pytest.mark.parametrize("unit", [1e-9, 1e-5, 1.0, 1e5, 1e9])
+def test_the_shape_test_of_feature_points_does_not_depend_on_the_length_unit(unit):
+    """A triangle is accepted and a line refused at every scale; so is the default square of a task
+    1e-5 wide (the test on G's own eigenvalues, which mix lengths² with the weight, refused it)."""
+    tri = np.array([[0.0, 0.0], [1.0, 0.2], [0.3, 0.8]])
+    assert Metric.from_points(tri * unit).mass == 3
+    with pytest.raises(InputError, match="collinear"):
+        Metric.from_points(np.array([[0.0, 0.0], [1.0, 1.0], [3.0, 3.0 + 1e-12]]) * unit)
+    poses = np.array([[0.0, 0.0, 0.0], [8.0, 1.0, 1.0], [3.0, 4.0, 2.0]]) * [unit, unit, 1.0]
+    assert np.allclose(np.ptp(Metric.default_for(poses).points, axis=0), 2.0 * unit)
+    # points far from the coupler origin for their spread: refused at every scale, saying how far
+    with pytest.raises(InputError, match="from the coupler origin"):
+        Metric.from_points((tri + 1e4) * unit)
+    Metric.from_points((tri + 1e2) * unit)
+
+
 def test_default_metric_is_a_square_scaled_to_the_targets():
     poses = np.array([[0, 0, 0], [8, 1, 1], [3, 4, 2.0]])
     m = Metric.default_for(poses)
