@@ -26,7 +26,8 @@ Model (``shared/notes/mujoco.md`` §2):
 * Mass (optional, for :mod:`pipeline.dynamics`): with ``inertials`` each body gets an ``<inertial>``
   (mass, centre, full inertia tensor in the body frame), which replaces the geoms' mass, and
   ``gravity`` sets the option's gravity in the x–y plane. Without them the text is what it always was
-  (capsule masses from a size-scaled density, no gravity: a kinematic check).
+  (capsule masses from a size-scaled density, heavier below 1e-3 so that MuJoCo accepts the
+  inertias; no gravity: a kinematic check).
 
 Compile errors name the element (``Element name 'coupler', line …``), and an XML comment before each
 body says which link it is.
@@ -59,6 +60,12 @@ SITE_RADIUS = 0.02
 TEMPLATE_SIZE = 0.35
 #: Link density scaled so that masses do not depend on the length unit: ``DENSITY · (TEMPLATE_SIZE/size)³``.
 DENSITY = 1000.0
+#: Below this linkage size the density grows by a further ``(MIN_INERTIA_SIZE/size)²``, so that the links'
+#: smallest moment of inertia (about 1e-5 · size² at constant mass) stays near 1e-11 instead of falling
+#: under MuJoCo's ``mjMINVAL`` (1e-15, refused at compile: a linkage 1e-5 long). Masses scaled alike do
+#: not change a kinematic check's motion (no damping, no armature, no gravity): the solver's forces
+#: scale with them.
+MIN_INERTIA_SIZE = 1e-3
 #: With an explicit ``timestep``, the equalities' time constant in timesteps. MuJoCo's ``refsafe``
 #: floor is 2 steps; at 2 the virtual-work error of a dynamics sweep was 5–15× that at 4 (notes of
 #: :mod:`pipeline.dynamics`), at 4 it is within 1e-3 of the peak torque.
@@ -196,7 +203,8 @@ def build_mjcf(
     # design-dependent defaults: sizes, density and the solimp width scale with the linkage
     default = root.find("default")
     assert default is not None, "template has no <default>"
-    default.find("geom").set("density", _num(DENSITY * (TEMPLATE_SIZE / size) ** 3))  # type: ignore[union-attr]
+    density = DENSITY * (TEMPLATE_SIZE / size) ** 3 * max(1.0, MIN_INERTIA_SIZE / size) ** 2
+    default.find("geom").set("density", _num(density))  # type: ignore[union-attr]
     default.find("site").set("size", _num(SITE_RADIUS * size))  # type: ignore[union-attr]
     eqd = default.find("equality")
     assert eqd is not None, "template has no <default><equality>"

@@ -49,12 +49,16 @@ def test_full_sweep_of_a_crank_rocker_matches_the_analytic_motion(sigma):
     assert np.all(sigma_of(fb, A, B) == sigma)
 
 
-def test_accuracy_does_not_depend_on_the_length_unit():
-    mm = FourBar(ground=np.asarray(CRANK_ROCKER.ground) * 1000,
-                 coupler=np.asarray(CRANK_ROCKER.coupler) * 1000, crank=100.0, follower=300.0)
-    tr = simulate(mm, 0.7, 1.0, steps=1000)
+@pytest.mark.parametrize("unit", [1e3, 1e-4, 1e-5, 1e6])
+def test_accuracy_does_not_depend_on_the_length_unit(unit):
+    """Millimetres, and linkages micrometres long in metres (whose links MuJoCo would
+    refuse with the size-scaled density alone: inertia under mjMINVAL) or kilometres long."""
+    fb = CRANK_ROCKER
+    scaled = FourBar(ground=np.asarray(fb.ground) * unit, coupler=np.asarray(fb.coupler) * unit,
+                     crank=fb.crank * unit, follower=fb.follower * unit)
+    tr = simulate(scaled, 0.7, 1.0, steps=1000)
     assert tr.warnings == {}
-    assert _pin_error(mm, tr, 1.0) <= POSE_TOL * mm.size
+    assert _pin_error(scaled, tr, 1.0) <= POSE_TOL * scaled.size
 
 
 @pytest.mark.parametrize("sigma", [1.0, -1.0])
