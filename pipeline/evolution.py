@@ -286,6 +286,7 @@ def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv
                     N[i, 3 * r + c] = acc
             for c in range(10):
                 F[i, c] = -(Fs[i, c] if i < 5 else gs[c])
+        _equilibrate(N, F)
         for k in range(6):
             p = k
             for r in range(k + 1, 6):
@@ -312,6 +313,38 @@ def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv
             for c in range(3):
                 b[j, 3 * r + c] = Yq[j, 3 * r + c] - (X[j, r, 0] * L[0, c] + X[j, r, 1] * L[1, c]
                                                       + X[j, r, 2] * L[2, c])
+
+
+#: Rows of ``N6`` whose largest entries differ by more than this factor are scaled before the
+#: elimination (:func:`_equilibrate`).
+ROW_SCALE_RATIO = 2.0**36
+
+
+@njit(cache=True, error_model="numpy")
+def _equilibrate(N: Array, F: Array) -> None:
+    """Scale each equation of ``N x = F`` (a row of both) by a power of two to a largest entry of
+    ``N`` in [1/2, 1) when the rows' largest entries differ by more than :data:`ROW_SCALE_RATIO`. The
+    rows of the pin constraints grow as the linkage's length² and the rotation rows do not: for a
+    linkage 1e6 long the first swamp the second in the elimination (zero pivots, non-finite rows).
+    Scaling by powers of two is exact; systems that are not so badly scaled are left as they are, so
+    that their elimination and its rounding are unchanged."""
+    lo, hi = math.inf, 0.0
+    for i in range(N.shape[0]):
+        big = 0.0
+        for c in range(N.shape[1]):
+            big = max(big, abs(N[i, c]))
+        lo, hi = min(lo, big), max(hi, big)
+    if not (lo > 0.0 and hi < math.inf and hi > ROW_SCALE_RATIO * lo):
+        return
+    for i in range(N.shape[0]):
+        big = 0.0
+        for c in range(N.shape[1]):
+            big = max(big, abs(N[i, c]))
+        f = math.ldexp(1.0, -math.frexp(big)[1])
+        for c in range(N.shape[1]):
+            N[i, c] *= f
+        for c in range(F.shape[1]):
+            F[i, c] *= f
 
 
 @njit(cache=True, error_model="numpy")
@@ -558,6 +591,10 @@ def evolve(
         held, kinds = ac.held()
         inner = np.nonzero(ac.at_end == 0)[0]
         A6, b6 = end_rows(f, X[held], kinds, Yq[held], L, Linv_T, mu_min)
+        ok = np.all(np.isfinite(A6), axis=(1, 2)) & np.all(np.isfinite(b6), axis=1)
+        if not np.all(ok):  # a singular end system: the target keeps its five normal rows
+            inner = np.sort(np.concatenate([inner, held[~ok]]))
+            held, A6, b6 = held[ok], A6[ok], b6[ok]
         return (np.concatenate([A5[inner].reshape(-1, 10), A6.reshape(-1, 10)]),
                 np.concatenate([b5[inner].reshape(-1), b6.reshape(-1)]),
                 np.concatenate([np.repeat(inner, 5), np.repeat(held, 6)]))
@@ -751,7 +788,8 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
         held, kinds = ac.held()
         if len(held):
             A6, _ = end_rows(fb, X[held], kinds, Yq[held], L, Linv_T, mu_min)
-            J[held] = -A6
+            ok = np.all(np.isfinite(A6), axis=(1, 2))  # else a singular end system: the normal rows
+            J[held[ok]] = -A6[ok]
         return J.reshape(-1, 10)
 
     try:

@@ -221,21 +221,26 @@ def test_an_out_of_order_or_two_branch_set_is_not_drivable():
     assert not judge(fb, x, np.array([1, 1, -1, 1, 1.0]) * a.sigma, mu0, False).drivable
 
 
-def test_end_rows_move_the_pose_with_the_end_of_its_arc():
-    """``end_rows`` against central differences of the end configuration of the perturbed arc."""
+@pytest.mark.parametrize("unit", [1.0, 1e6, 1e8])
+def test_end_rows_move_the_pose_with_the_end_of_its_arc(unit):
+    """``end_rows`` against central differences of the end configuration of the perturbed arc; also
+    for a linkage 1e8 long, where the rows of the pin constraints (lengths²) swamped the rotation rows
+    in the elimination (non-finite rows) before the rows were scaled."""
     rng = np.random.default_rng(7)
     for mu_deg in (30.0, 0.0):
         mu0 = math.radians(mu_deg)
         for _ in range(12):
             fb, a = _with_open_arc(rng, mu0)
-            m = Metric.from_points(rng.normal(size=(4, 2)))
+            fb = FourBar.from_params(fb.params * unit)  # every parameter is a length
+            m = Metric.from_points(rng.normal(size=(4, 2)) * unit)
             L = m.L
             for end in ("lo", "hi"):
                 phi = getattr(a, end)
                 kind = a.lo_end if end == "lo" else a.hi_end
                 X = to_affine(_end_pose(fb, phi, a.sigma, kind))
                 J, _ = end_rows(fb, X, [kind], m.coords(X).reshape(1, 6), L, np.linalg.inv(L).T, mu0)
-                s, eps = fb.params, 1e-6
+                assert np.all(np.isfinite(J))
+                s, eps = fb.params, 1e-6 * unit
                 fd = np.zeros((6, 10))
                 for k in range(10):
                     ys = []

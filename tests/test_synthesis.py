@@ -173,3 +173,27 @@ def test_a_start_whose_worker_died_is_dropped_and_counted(hsieh) -> None:
     assert res.timings["lost_starts"] == [0]
     assert [c.index for c in res.all] == [c.index for c in full.all][1:]
     assert res.errors.metric_rms >= full.errors.metric_rms - 1e-12
+
+
+def test_a_singular_end_system_falls_back_to_the_normal_rows(hsieh, monkeypatch) -> None:
+    """Where the six equations of a target held at an arc end are singular (``end_rows`` not finite),
+    the evolution and the polish use that target's five normal rows: no NaN reaches the least squares
+    (scipy's warnings are errors here), and no start diverges (with NaN rows two of these four did)."""
+    import warnings
+
+    from pipeline import evolution
+
+    real = evolution.end_rows
+    calls = []
+
+    def singular(*args, **kwargs):
+        A, b = real(*args, **kwargs)
+        calls.append(len(A))
+        return np.full_like(A, np.nan), np.full_like(b, np.nan)
+
+    monkeypatch.setattr(evolution, "end_rows", singular)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        res = synthesize(hsieh, starts=4, seed=0, executor=SerialExecutor())
+    assert calls and res.fourbar.is_finite() and np.isfinite(res.errors.metric_rms)
+    assert all(c.result.status != "diverged" for c in res.all)
