@@ -36,6 +36,8 @@ motion) included.
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -105,7 +107,13 @@ def fit_dyads(poses: ArrayLike, pivots: ArrayLike) -> tuple[Array, Array, Array]
     MtM = np.swapaxes(M, -1, -2) @ M
     Mtr = np.einsum("kni,kn->ki", M, rhs)
     with np.errstate(all="ignore"):
-        coef = np.linalg.solve(MtM + 1e-300 * np.eye(3), Mtr[..., None])[..., 0]
+        try:
+            coef = np.linalg.solve(MtM + 1e-300 * np.eye(3), Mtr[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # some pivot's images exactly collinear: its fit is NaN
+            coef = np.full(Mtr.shape, np.nan)
+            for k in range(len(MtM)):
+                with contextlib.suppress(np.linalg.LinAlgError):
+                    coef[k] = np.linalg.solve(MtM[k], Mtr[k])
         centres = -0.5 * coef[:, :2]
         r2 = (centres**2).sum(-1) - coef[:, 2]
         radii = np.sqrt(np.where(r2 > 0, r2, np.nan))

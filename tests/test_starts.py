@@ -121,3 +121,18 @@ def test_a_perturbed_start_moves_each_parameter_by_at_most_the_fraction() -> Non
         d = np.abs(p.params - fb.params)
         assert np.max(d) <= 0.1 * fb.size + 1e-12 and np.max(d) > 0
         assert p.crank > 0 and p.follower > 0
+
+
+def test_poses_translating_along_a_line_fit_no_circle_and_still_give_a_start() -> None:
+    """A pure translation along a line: every pivot's images are collinear, and for some pivots the
+    circle fit's normal equations are exactly singular (numpy raised LinAlgError out of the
+    synthesis); those fits are NaN, a pivot with a real circle beside them keeps its fit, and a start
+    is still generated."""
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [2.0, 2.0, 0.0]])
+    _, radii, _ = fit_dyads(poses, np.array([[0.0, 0.0]]))  # images (0, 0), (1, 1), (2, 2)
+    assert np.isnan(radii[0])
+    turning = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5], [0.0, 0.0, 1.2]])  # about the origin
+    centres, radii, _ = fit_dyads(turning, np.array([[0.0, 0.0], [1.0, 0.0]]))  # a fixed point, a circle
+    assert np.isnan(radii[0]) and radii[1] == pytest.approx(1.0) and np.allclose(centres[1], 0.0, atol=1e-12)
+    start = generated_start(poses, 2.0, np.random.default_rng(0))
+    assert start.is_finite()
