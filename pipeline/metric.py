@@ -37,6 +37,9 @@ COLLINEAR_TOL = 1e-10
 #: spreads away): its Cholesky factor would carry few digits of the points' rotation.
 CONDITION_TOL = 1e-14
 
+#: Largest feature weight (a weight's square root scales distances: 1e308 overflows their squares).
+MAX_WEIGHT = 1e9
+
 #: The default feature points form a square centred at the coupler origin whose side is this
 #: fraction of the spread of the target positions.
 DEFAULT_SQUARE_FRACTION = 0.25
@@ -54,7 +57,11 @@ def _check_shape(m: Array, w: Array, G: Array) -> None:
     if not total > 0:
         raise InputError("feature_points", collinear)
     d = m - (w @ m) / total
-    ev = np.linalg.eigvalsh((d * w[:, None]).T @ d)
+    with np.errstate(over="ignore", invalid="ignore"):
+        S = (d * w[:, None]).T @ d
+    if not (np.all(np.isfinite(S)) and np.all(np.isfinite(G))):
+        raise InputError("feature_points", "are too far apart for their weights (the squares overflow)")
+    ev = np.linalg.eigvalsh(S)
     if not ev[-1] > 0 or ev[0] <= COLLINEAR_TOL * ev[-1]:
         raise InputError("feature_points", collinear)
     spread = math.sqrt(ev[-1] / total)  # RMS distance from the barycenter along the longer axis
@@ -104,10 +111,11 @@ class Metric:
                 raise InputError("feature_weights", "must be a list of numbers") from None
             if w.shape != (len(m),):
                 raise InputError("feature_weights", f"needs one weight per feature point ({len(m)})")
-            if not np.all(np.isfinite(w)) or np.any(w < 0):
-                raise InputError("feature_weights", "must be finite and ≥ 0")
+            if not np.all(np.isfinite(w)) or np.any(w < 0) or np.any(w > MAX_WEIGHT):
+                raise InputError("feature_weights", f"must be finite, ≥ 0 and at most {MAX_WEIGHT:g}")
         h = np.concatenate([m, np.ones((len(m), 1))], axis=1)
-        G = (h * w[:, None]).T @ h
+        with np.errstate(over="ignore", invalid="ignore"):  # (overflow is refused by the check)
+            G = (h * w[:, None]).T @ h
         _check_shape(m, w, G)
         return Metric(G=G, points=m, weights=w)
 

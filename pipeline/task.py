@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,6 +37,10 @@ MIN_POSES = 3
 DUPLICATE_TOL = 1e-9
 #: Largest task file read.
 MAX_FILE_BYTES = 16 * 1024 * 1024
+#: Most poses in a task (a synthesis costs about a millisecond a pose per start).
+MAX_POSES = 10_000
+#: Longest length-unit string (it labels every figure's axes).
+MAX_UNITS_CHARS = 40
 
 TASK_KEYS = {
     "name": "a short name (string)",
@@ -151,14 +156,18 @@ class Task:
 def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
     """Parse a JSON or TOML file; unreadable, empty or malformed files raise :class:`InputError`."""
     p = os.fspath(path)
+    too_big = InputError(what, f"{p} is larger than {MAX_FILE_BYTES // 2**20} MiB")
     try:
         if os.path.isdir(p):
             raise InputError(what, f"{p} is a directory, not a file")
-        size = os.path.getsize(p)
-        if size > MAX_FILE_BYTES:
-            raise InputError(what, f"{p} is larger than {MAX_FILE_BYTES // 2**20} MiB")
+        if not stat.S_ISREG(os.stat(p).st_mode):  # a fifo would block, /dev/zero never end
+            raise InputError(what, f"{p} is not a regular file (a device, fifo or socket)")
+        if os.path.getsize(p) > MAX_FILE_BYTES:
+            raise too_big
         with open(p, "rb") as fh:
-            raw = fh.read()
+            raw = fh.read(MAX_FILE_BYTES + 1)  # (a file that grows while it is read)
+        if len(raw) > MAX_FILE_BYTES:
+            raise too_big
     except InputError:
         raise
     except OSError as e:
@@ -171,16 +180,40 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
         raise InputError(what, f"{p} is not UTF-8 text") from None
     if p.endswith(".toml"):
         try:
-            return tomllib.loads(text)
-        except tomllib.TOMLDecodeError as e:
+            return _check_text(tomllib.loads(text), what)
+        except (tomllib.TOMLDecodeError, ValueError, RecursionError) as e:  # ValueError: a huge integer
             raise InputError(what, f"{p} is not valid TOML ({e})") from None
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        obj = json.loads(text, parse_constant=_reject_constant)
     except InputError:
         raise
-    except (json.JSONDecodeError, RecursionError) as e:
-        msg = f"line {e.lineno} column {e.colno}: {e.msg}" if isinstance(e, json.JSONDecodeError) else str(e)
+    except (ValueError, RecursionError) as e:  # (JSONDecodeError is a ValueError; so is an integer
+        # of more digits than Python converts)
+        msg = (f"line {e.lineno} column {e.colno}: {e.msg}" if isinstance(e, json.JSONDecodeError)
+               else str(e) if isinstance(e, RecursionError) else "an integer of more than 4300 digits")
         raise InputError(what, f"{p} is not valid JSON ({msg})") from None
+    return _check_text(obj, what)
+
+
+def _check_text(obj: Any, what: str) -> Any:
+    """``obj`` if every string in it (keys too) is Unicode text that UTF-8 can write: JSON's ``\ud800``
+    escapes decode to lone surrogates, which no output file can hold."""
+    stack = [(obj, what)]
+    while stack:
+        v, path = stack.pop()
+        items: Any = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, list) else ()
+        for k, x in items:
+            where = f"{path}.{k}" if isinstance(k, str) else f"{path}[{k}]"
+            for t, name in ((k, f"{path} key"), (x, where)):
+                if isinstance(t, str):
+                    try:
+                        t.encode("utf-8")
+                    except UnicodeEncodeError:
+                        raise InputError(name.removeprefix(f"{what}."), "must be valid Unicode text (it "
+                                         "holds a lone surrogate such as \\ud800)") from None
+            if isinstance(x, (dict, list)):
+                stack.append((x, where))
+    return obj
 
 
 def _reject_constant(name: str) -> float:
@@ -211,8 +244,8 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
     if not isinstance(ordered, bool):
         raise InputError("ordered", "must be true or false")
     units = obj.get("units", "")
-    if not isinstance(units, str):
-        raise InputError("units", "must be a string such as \"mm\"")
+    if not isinstance(units, str) or len(units) > MAX_UNITS_CHARS:
+        raise InputError("units", f"must be a string of at most {MAX_UNITS_CHARS} characters such as \"mm\"")
     if "poses" not in obj:
         raise InputError("poses", "is missing; give a list of at least 3 poses [x, y, angle]")
     poses = _poses(obj["poses"], unit)
@@ -288,7 +321,7 @@ def _scalar(v: Any, fld: str, unit: str, positive: bool = False) -> float:
     want = f"a {'positive' if positive else 'non-negative'} finite number ({unit})"
     if isinstance(v, bool) or not isinstance(v, (int, float)):
         raise InputError(fld, f"must be {want}, not {v!r}"[:160])
-    x = float(v)
+    x = _float(v)
     if not math.isfinite(x) or abs(x) > MAX_MAGNITUDE:
         raise InputError(fld, f"must be {want} of at most {MAX_MAGNITUDE:g}")
     if x < 0 or (positive and x == 0):
@@ -306,9 +339,17 @@ def _vector(v: Any, fld: str, what: str, unit: str | None = None) -> tuple[float
     for c in v:
         if isinstance(c, bool) or not isinstance(c, (int, float)):
             raise InputError(fld, f"must be a list of 2 numbers: {what}")
-        if not math.isfinite(float(c)) or abs(float(c)) > MAX_MAGNITUDE:
+        if not math.isfinite(_float(c)) or abs(_float(c)) > MAX_MAGNITUDE:
             raise InputError(fld, f"must be finite numbers of at most {MAX_MAGNITUDE:g}: {what}")
     return float(v[0]), float(v[1])
+
+
+def _float(v: int | float) -> float:
+    """``float(v)``, infinite for an integer beyond any float (refused by the magnitude checks)."""
+    try:
+        return float(v)
+    except OverflowError:
+        return math.inf
 
 
 def _flag(obj: dict[str, Any], fld: str, default: bool) -> bool:
@@ -337,6 +378,8 @@ def _numbers(value: Any, fld: str, width: int) -> Array:
 
 
 def _poses(value: Any, unit: str) -> Array:
+    if isinstance(value, list) and len(value) > MAX_POSES:
+        raise InputError("poses", f"has {len(value)}; a task has at most {MAX_POSES} poses")
     p = _numbers(value, "poses", 3)
     if len(p) < MIN_POSES:
         raise InputError("poses", f"has {len(p)}; a task needs at least {MIN_POSES} poses")
@@ -344,12 +387,15 @@ def _poses(value: Any, unit: str) -> Array:
         p[:, 2] = np.deg2rad(p[:, 2])
     p[:, 2] = wrap(p[:, 2])
     spread = float(np.max(np.ptp(p[:, :2], axis=0))) or 1.0
-    for i in range(len(p)):
-        dt = np.max(np.abs(p[i + 1:, :2] - p[i, :2]), axis=1) / spread if i + 1 < len(p) else np.zeros(0)
-        da = np.abs(wrap(p[i + 1:, 2] - p[i, 2]))
-        same = np.nonzero((dt <= DUPLICATE_TOL) & (da <= DUPLICATE_TOL))[0]
-        if len(same):
-            raise InputError(f"poses[{i + 1 + same[0]}]", f"duplicates poses[{i}]; every pose must differ")
+    block = 64  # poses compared with all later ones at a time: memory ~ 64 · n, not n²
+    for i0 in range(0, len(p), block):
+        rows = np.arange(i0, min(i0 + block, len(p)))
+        dt = np.max(np.abs(p[None, :, :2] - p[rows, None, :2]), axis=2) / spread
+        da = np.abs(wrap(p[None, :, 2] - p[rows, None, 2]))
+        same = (dt <= DUPLICATE_TOL) & (da <= DUPLICATE_TOL) & (np.arange(len(p))[None, :] > rows[:, None])
+        if np.any(same):
+            i, j = np.argwhere(same)[0]  # the first pose with a later duplicate, and its first one
+            raise InputError(f"poses[{j}]", f"duplicates poses[{rows[i]}]; every pose must differ")
     return p
 
 

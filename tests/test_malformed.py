@@ -68,6 +68,26 @@ def test_directory_as_task(capsys: pytest.CaptureFixture[str], tmp_path: Path) -
     assert "directory" in _bad_run(capsys, tmp_path, str(d))
 
 
+def test_a_fifo_or_a_device_as_task_is_refused_without_reading(capsys: pytest.CaptureFixture[str],
+                                                                 tmp_path: Path) -> None:
+    """A fifo would block the read until a writer comes, ``/dev/zero`` never ends."""
+    import os
+
+    fifo = tmp_path / "task.json"
+    os.mkfifo(fifo)
+    for path in (str(fifo), "/dev/zero"):
+        assert "not a regular file" in _bad_run(capsys, tmp_path, path)
+
+
+def test_a_late_duplicate_among_many_poses_is_named(capsys: pytest.CaptureFixture[str],
+                                                     tmp_path: Path) -> None:
+    poses = [[i * 0.01, (i * 37 % 101) * 0.01, 0.001 * i] for i in range(3000)]
+    poses.append(list(poses[1234]))
+    task = tmp_path / "many.json"
+    task.write_text(json.dumps({"poses": poses}))
+    assert "poses[3000]: duplicates poses[1234]" in _bad_run(capsys, tmp_path, str(task))
+
+
 def test_missing_file(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     assert "no such file" in _bad_run(capsys, tmp_path, str(tmp_path / "nowhere.json")).lower()
 
