@@ -352,7 +352,12 @@ def crank_interval_cosines(fb: FourBar) -> tuple[float, float, float]:
     g, r1, h, r2 = fb.ground_length, fb.crank, fb.coupler_length, fb.follower
     (x1, y1), (x2, y2) = fb.ground.tolist()
     gamma = math.atan2(y2 - y1, x2 - x1)
+    if not 0.0 < 2 * g * r1 < math.inf:  # lengths whose products under- or overflow: in units of the
+        unit = max(g, r1, h, r2)  # longest link (the same cosines)
+        g, r1, h, r2 = g / unit, r1 / unit, h / unit, r2 / unit
     e_lo, e_hi = abs(h - r2), h + r2
+    if g * r1 == 0.0:  # coincident ground pivots: |A − B0| = ρ1 at every crank angle
+        return (gamma, -2.0, 2.0) if e_lo <= r1 <= e_hi else (gamma, 2.0, -2.0)
     c_hi = (g * g + r1 * r1 - e_lo * e_lo) / (2 * g * r1)
     c_lo = (g * g + r1 * r1 - e_hi * e_hi) / (2 * g * r1)
     return gamma, c_lo, c_hi

@@ -239,3 +239,20 @@ def test_a_four_bar_comes_back_from_a_worker_read_only():
     back = pickle.loads(pickle.dumps(fb, protocol=4))
     assert back.to_json() == fb.to_json() and np.array_equal(back.params, fb.params)
     assert not (back.params.flags.writeable or back.ground.flags.writeable or back.coupler.flags.writeable)
+
+
+def test_loops_of_a_four_bar_too_small_or_too_large_for_products_of_its_lengths() -> None:
+    """``2 g ρ1`` underflows for lengths of 1e-300 (ZeroDivisionError out of ``fourbar check``) and
+    overflows for 1e200: the cosines are then taken in units of the longest link, the same loops as
+    the four-bar at unit size. Coincident ground pivots assemble everywhere or nowhere."""
+    from pipeline.fourbar import loops
+
+    unit = FourBar(ground=[[0.0, 0.0], [1.0, 0.2]], coupler=[[0.3, 0.5], [0.9, 0.1]], crank=0.4, follower=0.9)
+    for scale in (1e-300, 1e200):
+        fb = FourBar.from_params(unit.params * scale)
+        got, want = loops(fb), loops(unit)
+        assert [(lp.kind, lp.sigma) for lp in got] == [(lp.kind, lp.sigma) for lp in want]
+        assert np.allclose([(lp.start, lp.half) for lp in got], [(lp.start, lp.half) for lp in want])
+    same = dict(ground=[[0.0, 0.0], [0.0, 0.0]], coupler=[[0.0, 0.0], [1.0, 0.0]], crank=1.0)
+    assert [lp.kind for lp in loops(FourBar(**same, follower=1.0))] == ["full", "full"]
+    assert loops(FourBar(**same, follower=3.0)) == []
