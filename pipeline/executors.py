@@ -196,10 +196,20 @@ def _gone(pid: int) -> bool:
         return False
 
 
+def reset_terminating_signals() -> None:
+    """In a process forked from the command's: SIGTERM and SIGHUP end it at once again (the command
+    turns them into interrupts for its own clean-up, :mod:`pipeline.cli`), so that a pool's
+    ``terminate`` and a kill do what they say."""
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, signal.SIG_DFL)
+
+
 def _watch_parent(pid: int) -> None:
     """In a worker: exit when the process that made the pool is gone. A parent killed outright (SIGKILL)
     cannot shut its pool down, and its workers would wait on the task queue for ever (they hold its
     write end themselves), keeping the fork server alive too."""
+
+    reset_terminating_signals()
 
     def watch() -> None:
         while not _gone(pid):
@@ -374,6 +384,7 @@ def _side_main(conns: list[Any], prepare: Callable[[], Any] | None) -> None:
     answered with ``(ok, value or exception, traceback text, seconds)``, until ``None`` or the end of
     the pipe (the process that made it is gone). Ctrl-C is left to that process, which ends this one."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    reset_terminating_signals()
     failed: BaseException | None = None
     if prepare is not None:
         try:

@@ -6,8 +6,8 @@ every folder in the output directory is either
 
 * a complete run (every file of :data:`pipeline.runner.FILES` present and ``report.json`` valid JSON
   with a status), when the signal came after the rename, or
-* a hidden ``.tmp-*`` folder, which never counts as a run, and only after SIGKILL: on SIGINT the run
-  removes its temporary folder itself.
+* a hidden ``.tmp-*`` folder, which never counts as a run, and only after SIGKILL: on SIGINT and
+  SIGTERM the run removes its temporary folder itself.
 """
 
 from __future__ import annotations
@@ -76,7 +76,8 @@ def full_duration(task: Path, tmp_path_factory: pytest.TempPathFactory) -> float
     return duration
 
 
-@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT], ids=["SIGKILL", "SIGINT"])
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT, signal.SIGTERM],
+                         ids=["SIGKILL", "SIGINT", "SIGTERM"])
 def test_killed_runs_never_look_complete(sig: signal.Signals, task: Path, full_duration: float,
                                          tmp_path: Path) -> None:
     rng = np.random.default_rng(SEED + int(sig))
@@ -93,8 +94,56 @@ def test_killed_runs_never_look_complete(sig: signal.Signals, task: Path, full_d
         except subprocess.TimeoutExpired:
             proc.send_signal(sig)
         _, err = proc.communicate(timeout=TIMEOUT_S)
-        if sig == signal.SIGINT and proc.returncode not in (0, 1):
+        if sig != signal.SIGKILL and proc.returncode not in (0, 1):
             assert b"Traceback" not in err or b"KeyboardInterrupt" in err
         outcomes.append((float(delay), proc.returncode, _check(out, hidden_allowed=sig == signal.SIGKILL)))
     # the trials are not all trivially before start-up or after the end
     assert any(code not in (0, 1) for _, code, _ in outcomes), outcomes
+
+
+def _descendants(pid: int) -> set[int]:
+    out, stack = set(), [pid]
+    while stack:
+        p = stack.pop()
+        try:
+            for t in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{t}/children") as fh:
+                    kids = [int(c) for c in fh.read().split()]
+                out.update(kids)
+                stack += kids
+        except OSError:
+            pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_a_terminated_run_ends_its_workers_and_removes_its_folder(sig: signal.Signals, task: Path,
+                                                                  tmp_path: Path) -> None:
+    """``kill`` (SIGTERM, also what ``timeout`` sends) or a closed terminal (SIGHUP) during the
+    multi-start: the same clean-up as Ctrl-C, exit status 128 + the signal, one line on stderr, and
+    no process of the run left (the workers were left running, adopted by init)."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "pipeline", "run", str(task), "--out", str(out), "--starts", "64", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline, kids = time.monotonic() + TIMEOUT_S, set()
+    while proc.poll() is None and time.monotonic() < deadline and len(kids) < 3:  # figures, 2 workers
+        time.sleep(0.05)
+        kids = _descendants(proc.pid)
+    assert len(kids) >= 3, "the run ended before its workers started"
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=TIMEOUT_S)
+    assert proc.returncode == 128 + sig, err
+    assert err.decode().splitlines() == [f"fourbar run: terminated ({sig.name})"]
+    assert not out.exists() or not os.listdir(out)
+    t = time.monotonic()
+    while any(_alive(p) for p in kids) and time.monotonic() - t < 10.0:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in kids)

@@ -10,8 +10,12 @@ import argparse
 import atexit
 import importlib
 import os
+import signal
 import sys
-from typing import NoReturn
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Any, NoReturn
 
 from ..errors import InputError
 
@@ -48,6 +52,39 @@ def build_parser() -> argparse.ArgumentParser:
 MUJOCO_GL = "disable"
 
 
+#: Signals that end a command the way Ctrl-C does (its clean-up: no temporary folder left, the
+#: worker processes shut down), with the exit status ``128 + signal``.
+TERMINATING = (signal.SIGTERM, signal.SIGHUP)
+
+
+class Terminated(KeyboardInterrupt):
+    """A :data:`TERMINATING` signal, raised where the program is, so that every clean-up of an
+    interrupt runs for it too."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _terminate(signum: int, _frame: Any) -> None:
+    raise Terminated(signum)
+
+
+@contextmanager
+def _terminating_as_interrupts() -> Iterator[None]:
+    """:data:`TERMINATING` signals raise :class:`Terminated` while the command runs (in the main
+    thread only, where Python runs signal handlers; processes forked meanwhile reset them)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.signal(s, _terminate) for s in TERMINATING}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", MUJOCO_GL)
     parser = build_parser()
@@ -56,10 +93,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args._run(args) or 0)
+        with _terminating_as_interrupts():
+            return int(args._run(args) or 0)
     except InputError as e:
         print(f"fourbar {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except Terminated as e:
+        print(f"fourbar {args.command}: terminated ({e})", file=sys.stderr)
+        return 128 + e.signum
     except KeyboardInterrupt:
         print(f"fourbar {args.command}: interrupted", file=sys.stderr)
         return 130
