@@ -36,6 +36,7 @@ from typing import Any
 from .errors import InputError
 from .executors import DaskExecutor, Executor, Outcome, SerialExecutor, WorkerLost, get_executor
 from .html import INDEX_FILE, write_index
+from .paths import make_folder
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -244,7 +245,7 @@ def run_batch(tasks: Sequence[str], *, out: str = "runs", starts: int | None = N
     """
     t0 = time.perf_counter()
     out = check_batch_options(tasks, out, starts, seed)
-    os.makedirs(out, exist_ok=True)
+    make_folder(out, "--out")
     own = executor is None
     ex = get_executor("processes") if own else executor
     assert ex is not None

@@ -10,6 +10,7 @@ traceback half way through a run.
 from __future__ import annotations
 
 import os
+import tempfile
 
 from .errors import InputError
 
@@ -38,6 +39,18 @@ def output_folder(path: str | os.PathLike[str], field: str) -> str:
     if not os.access(base, os.W_OK | os.X_OK):
         raise InputError(field, f"cannot write in {base} (permission denied)")
     return p
+
+
+def make_folder(path: str, field: str, temporary: str | None = None) -> str:
+    """Make the folder ``path`` (and its parents) if it is missing; with ``temporary``, then a new
+    private folder in it whose name starts so (``tempfile.mkdtemp``), returned instead. What
+    :func:`output_folder` could not foresee (``/proc`` or ``/sys``, where root passes the access
+    test) raises :class:`InputError` naming ``field``."""
+    try:
+        os.makedirs(path, exist_ok=True)
+        return path if temporary is None else tempfile.mkdtemp(prefix=temporary, dir=path)
+    except OSError as e:
+        raise InputError(field, f"cannot make a folder in {path}: {e.strerror or e}") from None
 
 
 def output_file(path: str | os.PathLike[str], field: str) -> str:

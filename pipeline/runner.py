@@ -30,7 +30,6 @@ import errno
 import os
 import re
 import shutil
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -46,7 +45,7 @@ from .drivable import arc_closest, pivot_fits
 from .errors import InputError
 from .executors import Executor, InlineCalls, SerialExecutor, SideProcess, side_calls
 from .fourbar import FourBar, grashof
-from .paths import output_folder
+from .paths import make_folder, output_folder
 from .penalties import PenaltySettings, default_settings
 from .report import assemble, finite_or_null, write_json
 from .synthesis import StartLine
@@ -161,6 +160,12 @@ class _Log:
         self._fh.close()
 
 
+#: Errors writing the run directory that come from where it is written (a full disk, a quota, a
+#: read-only or vanished folder): reported as a problem of ``out``, after the folder is removed.
+STORAGE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOENT,
+                            errno.EIO})
+
+
 def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] = DEFAULT_OUT,
             starts: int | None = None, seed: int = DEFAULT_SEED, penalties: bool = True,
             executor: Executor | None = None, progress: Progress | None = None) -> RunOutcome:
@@ -169,7 +174,8 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     ``starts`` (default :data:`DEFAULT_STARTS`) generated starts with ``seed``; ``penalties=False``
     turns every penalty off; ``executor`` runs the starts (default: the synthesis' own choice);
     ``progress(line)`` receives one line per step. Raises :class:`InputError` for bad input, before
-    anything is written.
+    anything is written, and for a run directory that cannot be written (a full disk), once its
+    temporary folder is removed.
     """
     t0 = time.perf_counter()
     task = resolve_task(task)
@@ -178,13 +184,11 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     settings = penalty_settings(task, penalties)
     t_load = time.perf_counter() - t0
 
-    os.makedirs(out, exist_ok=True)
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
     final_base = f"{stamp}-{safe_name(task.name)}"
-    tmp = None
+    tmp = make_folder(out, "out", temporary=f"{TMP_PREFIX}{final_base}-")
     log = None
     try:
-        tmp = tempfile.mkdtemp(prefix=f"{TMP_PREFIX}{final_base}-", dir=out)
         log = _Log(os.path.join(tmp, FILES["log"]), progress, t0)
         log(f"fourbar {__version__}: task {task.name!r}, {len(task.poses)} poses"
             f"{' (ordered)' if task.ordered else ''}, {n_starts} starts, seed {seed}, penalties "
@@ -196,11 +200,12 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
         log.close()
         log = None
         run_dir = _publish(tmp, out, final_base)
-    except BaseException:
+    except BaseException as e:
         if log is not None:
             log.close()
-        if tmp is not None:
-            shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError) and e.errno in STORAGE_ERRORS:  # the disk, not the program
+            raise InputError("out", f"cannot write the run directory in {out}: {e.strerror}") from None
         raise
     return RunOutcome(run_dir=run_dir, report=report, exit_code=int(report["exit_code"]))
 

@@ -93,3 +93,33 @@ def test_path_checks(tmp_path):
         with pytest.raises(InputError):
             fn(p, "opt")
     assert not os.path.exists(tmp_path / "new")
+
+
+@pytest.mark.parametrize("command", [["run", "hsieh2017-9", "--starts", "1", "--quiet"],
+                                     ["exact", "hsieh2017-9"], ["batch", "hsieh2017-9", "--quiet"]])
+def test_a_folder_the_checks_pass_but_the_system_refuses_is_exit_2(command, capsys):
+    """``/proc`` passes root's access test (``os.access``) and refuses ``mkdir`` (a
+    FileNotFoundError traceback out of ``fourbar run --out /proc/x``)."""
+    code = main([*command, "--out", "/proc/fourbar-test"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "Traceback" not in "".join(err)
+    assert "out: cannot make a folder in /proc/fourbar-test" in err[-1]
+
+
+def test_a_full_disk_while_the_run_writes_is_exit_2_and_leaves_nothing(tmp_path, capsys, monkeypatch):
+    """A write that fails for lack of space (here the MCAP writer's) ends the run with one line naming
+    ``out``, once the temporary folder is removed."""
+    import errno
+
+    from pipeline import recording
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(recording, "write_motion", full)
+    out = tmp_path / "out"
+    code = main(["run", "hsieh2017-9", "--out", str(out), "--starts", "1", "--quiet", "--executor", "serial"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and err == [f"fourbar run: error: out: cannot write the run directory in {out}: "
+                                 "No space left on device"]
+    assert os.listdir(out) == []

@@ -16,11 +16,11 @@ import argparse
 import os
 import shutil
 import sys
-import tempfile
 from typing import Any
 
 from ..burmester import ExactSynthesis, exact_fourbars, most_spread
 from ..errors import InputError
+from ..paths import make_folder
 from ..report import dumps, finite_or_null
 from ..task import Task, load_task
 from .run import task_path
@@ -61,8 +61,7 @@ def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
     """Both files, or none: written in a temporary folder beside ``out`` and moved in."""
     from ..burmester_plot import plot_burmester
 
-    os.makedirs(out, exist_ok=True)
-    tmp = tempfile.mkdtemp(prefix=".tmp-exact-", dir=out)
+    tmp = make_folder(out, "--out", temporary=".tmp-exact-")
     try:
         with open(os.path.join(tmp, JSON_NAME), "w", encoding="utf-8") as fh:
             fh.write(text + "\n")
