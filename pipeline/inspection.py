@@ -19,9 +19,12 @@ file's own contents only: the ``/fourbar/state`` messages and the ``fourbar.*`` 
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import math
+import os
+import stat
 import struct
 import zlib
 from collections import Counter
@@ -399,8 +402,9 @@ class Motion:
 
 @dataclass
 class StateSeries:
-    """The decoded state messages as arrays: ``step (T,)`` int, ``log_ns (T,)`` int, ``crank (T,)``,
-    ``pose (T, 3)``, ``gap (T,)``, ``joints (T, 3)``, ``time (T,)``; ``bad`` messages failed to decode."""
+    """The decoded state messages as arrays: ``step (T,)`` int64, ``log_ns (T,)`` uint64 (an MCAP log
+    time may exceed int64), ``crank (T,)``, ``pose (T, 3)``, ``gap (T,)``, ``joints (T, 3)``, ``time (T,)``;
+    ``bad`` messages failed to decode."""
 
     step: np.ndarray
     log_ns: np.ndarray
@@ -416,29 +420,55 @@ class StateSeries:
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 
 
+#: What decoding a logged message can raise (bad JSON, a missing field or a value of the wrong kind, an
+#: integer beyond any float, nesting deeper than the parser's recursion limit).
+DECODE_ERRORS = (ValueError, KeyError, TypeError, OverflowError, RecursionError)
+
+
 def _no_constants(name: str) -> Any:
     raise ValueError(f"{name} is not valid JSON")
 
 
+def _number(v: Any) -> float:
+    """A JSON number as a finite float. A bool or a string (``"nan"``, ``"3"``) is not a number, and a
+    non-finite value (``1e400``) is not one the schemas allow (JSON has no NaN or infinity)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise TypeError(f"{v!r} is not a number")
+    x = float(v)  # OverflowError for an integer beyond any float
+    if not math.isfinite(x):
+        raise ValueError(f"{v!r} is not finite")
+    return x
+
+
+def _step(v: Any) -> int:
+    """A JSON integer (``3`` or ``3.0``) in the range of ``int64``; a bool, a string or a fraction is
+    not a step number."""
+    if isinstance(v, float) and v.is_integer():
+        v = int(v)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise TypeError(f"{v!r} is not an integer")
+    if not INT64_MIN <= v <= INT64_MAX:
+        raise OverflowError(f"step {v} is not a 64-bit integer")
+    return v
+
+
 def state_series(c: Contents) -> StateSeries:
     """The ``/fourbar/state`` messages in log-time order; a message that is not valid JSON (NaN
-    included) or lacks a field counts as ``bad``."""
+    included), lacks a field or has a field that is not a finite number (:func:`_number`) counts as
+    ``bad``."""
     rows, bad = [], 0
     for _cid, log_ns, _pub, _seq, data in sorted(c.topic_messages(TOPIC_STATE), key=lambda m: m[1]):
         try:
             d = json.loads(data, parse_constant=_no_constants)
             ja, cp = d["joint_angles"], d["coupler_pose"]
-            step = int(d["step"])
-            if not INT64_MIN <= step <= INT64_MAX:
-                raise OverflowError(f"step {step} is not a 64-bit integer")
-            rows.append((step, int(log_ns), float(d["time"]), float(d["crank_angle"]),
-                         float(ja["crank"]), float(ja["coupler"]), float(ja["follower"]),
-                         float(cp["x"]), float(cp["y"]), float(cp["theta"]), float(d["gap"])))
-        except (ValueError, KeyError, TypeError, OverflowError, RecursionError):
+            rows.append((_step(d["step"]), int(log_ns), _number(d["time"]), _number(d["crank_angle"]),
+                         _number(ja["crank"]), _number(ja["coupler"]), _number(ja["follower"]),
+                         _number(cp["x"]), _number(cp["y"]), _number(cp["theta"]), _number(d["gap"])))
+        except DECODE_ERRORS:
             bad += 1
     a = np.array(rows, dtype=object).reshape(-1, 11)
     f = a[:, 2:].astype(float)
-    return StateSeries(step=a[:, 0].astype(np.int64), log_ns=a[:, 1].astype(np.int64), time=f[:, 0],
+    return StateSeries(step=a[:, 0].astype(np.int64), log_ns=a[:, 1].astype(np.uint64), time=f[:, 0],
                        crank=f[:, 1], joints=f[:, 2:5], pose=f[:, 5:8], gap=f[:, 8], bad=bad)
 
 
@@ -472,6 +502,39 @@ def _poses_array(v: Any) -> Array | None:
     return a if a.ndim == 2 and a.shape[1] == 3 else None
 
 
+#: Target × logged-pose pairs :func:`_nearest_poses` compares at once: its arrays (the metric's
+#: ``(targets, T, 2, 3)`` differences the largest) stay within a few MB however many targets and steps
+#: a file holds (all pairs at once could be many GB).
+NEAREST_BLOCK = 1 << 16
+
+
+def _nearest_poses(pose: Array, targets: Array, G: Array | None
+                   ) -> tuple[np.ndarray, Array, Array, Array | None]:
+    """For each target the index of the nearest logged pose (in the metric ``G`` if given, else by
+    position), and the position error, the angle error (rad) and the metric distance (None without
+    ``G``) to it. The targets are taken a block at a time (:data:`NEAREST_BLOCK` pairs), each row
+    computed exactly as over all targets at once."""
+    n = len(targets)
+    best, dpos, dang, dist = np.zeros(n, dtype=np.intp), np.zeros(n), np.zeros(n), np.zeros(n)
+    if G is not None:
+        affine, target_affine = to_affine(pose), to_affine(targets)
+    rows = max(1, NEAREST_BLOCK // max(len(pose), 1))
+    for lo in range(0, n, rows):
+        hi = min(lo + rows, n)
+        tg, r = targets[lo:hi], np.arange(hi - lo)
+        p = np.hypot(pose[None, :, 0] - tg[:, None, 0], pose[None, :, 1] - tg[:, None, 1])
+        if G is None:
+            k = np.argmin(p, axis=1)
+        else:
+            D = affine[None] - target_affine[lo:hi, None]  # (rows, T, 2, 3)
+            d = np.sqrt(np.maximum(np.einsum("ntij,jk,ntik->nt", D, G, D), 0.0))
+            k = np.argmin(d, axis=1)
+            dist[lo:hi] = d[r, k]
+        best[lo:hi], dpos[lo:hi] = k, p[r, k]
+        dang[lo:hi] = np.abs(wrap(pose[k, 2] - tg[:, 2]))
+    return best, dpos, dang, None if G is None else dist
+
+
 def motion_summary(c: Contents) -> Motion | None:
     """The motion from the file alone: crank range, largest loop gap, and per target the recorded
     verdict and the nearest logged coupler pose (in the recorded metric if any, else by position).
@@ -497,24 +560,15 @@ def motion_summary(c: Contents) -> Motion | None:
         G = None
 
     checks = []
-    if len(targets):
-        dpos = np.hypot(s.pose[None, :, 0] - targets[:, None, 0], s.pose[None, :, 1] - targets[:, None, 1])
-        dang = np.abs(wrap(s.pose[None, :, 2] - targets[:, None, 2]))
-        if G is not None:
-            D = to_affine(s.pose)[None] - to_affine(targets)[:, None]  # (n, T, 2, 3)
-            dist = np.sqrt(np.maximum(np.einsum("ntij,jk,ntik->nt", D, G, D), 0.0))
-            best = np.argmin(dist, axis=1)
-        else:
-            dist, best = None, np.argmin(dpos, axis=1)
-        for j, k in enumerate(best.tolist()):
-            r = reached[j] if isinstance(reached, list) and j < len(reached) else None
-            checks.append(TargetCheck(
-                index=j, pose=targets[j].tolist(), reached=None if r is None else bool(r),
-                closest=closest[j].tolist() if closest is not None and j < len(closest) else None,
-                nearest_step=int(s.step[k]), nearest_time=float(s.log_ns[k]) * 1e-9,
-                nearest_pose=s.pose[k].tolist(), position_error=float(dpos[j, k]),
-                angle_error_deg=float(np.degrees(dang[j, k])),
-                distance=None if dist is None else float(dist[j, k])))
+    best, dpos, dang, dist = _nearest_poses(s.pose, targets, G)
+    for j, k in enumerate(best.tolist()):
+        r = reached[j] if isinstance(reached, list) and j < len(reached) else None
+        checks.append(TargetCheck(
+            index=j, pose=targets[j].tolist(), reached=None if r is None else bool(r),
+            closest=closest[j].tolist() if closest is not None and j < len(closest) else None,
+            nearest_step=int(s.step[k]), nearest_time=float(s.log_ns[k]) * 1e-9,
+            nearest_pose=s.pose[k].tolist(), position_error=float(dpos[j]),
+            angle_error_deg=float(np.degrees(dang[j])), distance=None if dist is None else float(dist[j])))
     unwrapped = np.unwrap(s.crank)
     swept = float(np.sum(np.abs(np.diff(unwrapped)))) if len(unwrapped) > 1 else 0.0
     kmax = int(np.argmax(s.gap))
@@ -535,9 +589,9 @@ def dynamics_summary(c: Contents) -> dict[str, Any] | None:
     for _cid, log_ns, _pub, _seq, data in sorted(c.topic_messages(TOPIC_DYNAMICS), key=lambda m: m[1]):
         try:
             m = json.loads(data, parse_constant=_no_constants)
-            rows.append((log_ns, float(m["crank_angle"]), float(m["torque"]), float(m["power"]),
-                         [float(m["pins"][p]["norm"]) for p in PINS]))
-        except (ValueError, KeyError, TypeError):
+            rows.append((log_ns, _number(m["crank_angle"]), _number(m["torque"]), _number(m["power"]),
+                         [_number(m["pins"][p]["norm"]) for p in PINS]))
+        except DECODE_ERRORS:
             bad += 1
     if not rows:
         return None
@@ -580,6 +634,13 @@ class Inspection:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
+    def no_dynamics(self) -> str | None:
+        """Why there is no dynamics summary although the file has ``/fourbar/dynamics`` messages (none
+        of them decodes); None if it has none (a log without dynamics) or a summary."""
+        n = sum(ch["messages"] for ch in self.channels if ch["topic"] == TOPIC_DYNAMICS)
+        return f"none of the {n} {TOPIC_DYNAMICS} messages decodes as fourbar.Dynamics JSON" \
+            if n and self.dynamics is None else None
+
     def no_motion(self) -> str:
         """Why there is no motion summary (when ``motion`` is None): no ``/fourbar/state`` message at
         all, or that many that do not decode."""
@@ -588,13 +649,38 @@ class Inspection:
                 "the file holds no /fourbar/state messages")
 
 
+#: What a path that is not a regular file is instead (by its ``stat`` file type).
+FILE_KINDS = {stat.S_IFDIR: "a directory", stat.S_IFIFO: "a fifo", stat.S_IFCHR: "a character device",
+              stat.S_IFBLK: "a block device", stat.S_IFSOCK: "a socket"}
+
+
+def input_file(path: str | Path) -> Path:
+    """``path`` if it is a regular file once symlinks are followed; else :class:`InputError` naming
+    FILE: an empty path, one that does not exist or cannot be resolved (a symlink loop), and anything
+    but a regular file (a device such as ``/dev/zero`` reads without end, a fifo blocks)."""
+    if not os.fspath(path):
+        raise InputError("FILE", "the path is empty; give an .mcap file")
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except FileNotFoundError:
+        why = " (a symlink to a missing file)" if p.is_symlink() else ""
+        raise InputError("FILE", f"{str(p)!r} does not exist{why}") from None
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            raise InputError("FILE", f"{str(p)!r} is a symlink loop; it cannot be resolved") from None
+        raise InputError("FILE", f"cannot read {str(p)!r}: {e.strerror or e}") from None
+    except ValueError:  # a NUL byte
+        raise InputError("FILE", f"{str(p)!r} is not a valid path") from None
+    if not stat.S_ISREG(mode):
+        kind = FILE_KINDS.get(stat.S_IFMT(mode), "not a regular file")
+        raise InputError("FILE", f"{str(p)!r} is {kind}; give a regular .mcap file")
+    return p
+
+
 def inspect_mcap(path: str | Path) -> tuple[Inspection, Contents]:
     """Inspect an MCAP file (module doc); returns the report and the salvaged contents."""
-    p = Path(path)
-    if not p.exists():
-        raise InputError("FILE", f"{str(p)!r} does not exist")
-    if p.is_dir():
-        raise InputError("FILE", f"{str(p)!r} is a directory; give an .mcap file")
+    p = input_file(path)
     c = scan(p)
     index, index_problems = check_index(p, c) if c.magic_ok else (None, [])
     problems = list(c.problems)
@@ -675,6 +761,8 @@ def format_report(rep: Inspection) -> str:
                   f"{dyn['torque_peak_crank_angle_deg']:.2f}°, RMS {dyn['torque_rms_Nm']:.4g} N·m; "
                   f"peak power {dyn['power_peak_W']:.4g} W",
                   f"  pin loads: peak {pins} N"]
+    elif why := rep.no_dynamics():
+        lines.append(f"dynamics:    none ({why})")
     m = rep.motion
     if m is None:
         lines.append(f"motion:      none ({rep.no_motion()})")
@@ -772,6 +860,6 @@ def plot_motion(c: Contents, out: str | Path) -> None:
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=8, loc="best")
         fig.tight_layout()
-        fig.savefig(out, dpi=110)
+        fig.savefig(out, dpi=110, format="png")
     finally:
         plt.close(fig)

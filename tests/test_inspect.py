@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -240,3 +241,153 @@ def test_foreign_mcap_with_lz4_and_nan_state_is_reported_without_crashing(tmp_pa
     assert not (tmp_path / "motion.png").exists()
     rc, out, err = run_cli(capsys, path, "--recover", tmp_path / "no" / "such" / "dir.mcap")
     assert rc == 2 and err.count("\n") == 1 and "--recover" in err
+
+
+# --- odd values in a well-formed log ------------------------------------------------------------------
+def write_log(path, messages, metadata=None):
+    """A small intact MCAP file: topic → ``(log_time, payload)`` pairs (one channel each), and metadata
+    records by name."""
+    from mcap.writer import Writer
+
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="test")
+        for topic, msgs in messages.items():
+            cid = w.register_channel(topic, "json", 0)
+            for t, data in msgs:
+                w.add_message(cid, log_time=t, data=data, publish_time=t)
+        for name, values in (metadata or {}).items():
+            w.add_metadata(name, values)
+        w.finish()
+    return path
+
+
+def state_msg(**over):
+    d = {"step": 1, "time": 0.0, "crank_angle": 0.1, "joint_angles": {"crank": 0.1, "coupler": 0.2,
+         "follower": 0.3}, "coupler_pose": {"x": 1.0, "y": 2.0, "theta": 0.3}, "gap": 0.0, **over}
+    return json.dumps(d).encode()
+
+
+def dynamics_msg(**over):
+    from pipeline.trajectory import PINS
+
+    d = {"crank_angle": 0.5, "torque": 2.0, "power": 3.0, "pins": {p: {"norm": 1.0} for p in PINS}, **over}
+    return json.dumps(d).encode()
+
+
+def test_dynamics_messages_that_do_not_decode_are_counted_not_fatal(tmp_path, capsys):
+    """An integer beyond any float, nesting deeper than the JSON parser's recursion limit, a number
+    given as a string: each such /fourbar/dynamics message is undecodable, the rest is summarised."""
+    bad = [b'{"crank_angle":1' + b"0" * 400 + b', "torque": 1, "power": 1}', b"[" * 100_000,
+           dynamics_msg(torque="nan"), dynamics_msg(power=True)]
+    path = write_log(tmp_path / "dyn.mcap", {"/fourbar/dynamics": list(enumerate([dynamics_msg(), *bad]))})
+    rc, out, err = run_cli(capsys, path, "--json")
+    assert rc == 0 and err == ""
+    dyn = json.loads(out)["dynamics"]
+    assert dyn["steps"] == 1 and dyn["undecodable"] == len(bad) and dyn["torque_peak_Nm"] == 2.0
+    only_bad = write_log(tmp_path / "dyn_bad.mcap", {"/fourbar/dynamics": list(enumerate(bad))})
+    rc, out, err = run_cli(capsys, only_bad)
+    assert rc == 0 and err == ""
+    assert f"dynamics:    none (none of the {len(bad)} /fourbar/dynamics messages decodes" in out
+
+
+def test_state_fields_must_be_finite_numbers(tmp_path, capsys):
+    """Booleans and strings are not numbers, a step is an integer, and a non-finite value (JSON has
+    none; ``1e400`` parses as infinity) makes the message undecodable."""
+    bad = [state_msg(step=True), state_msg(step="3"), state_msg(step=1.5), state_msg(gap="nan"),
+           state_msg(crank_angle="inf"), state_msg(time=False), state_msg(time=7).replace(b"7", b"1e400"),
+           state_msg(crank_angle=10**400)]
+    good = [state_msg(step=1), state_msg(step=2.0, crank_angle=0.4, gap=1e-6)]
+    path = write_log(tmp_path / "types.mcap", {"/fourbar/state": list(enumerate(good + bad))})
+    rc, out, err = run_cli(capsys, path, "--json")
+    assert rc == 0 and err == ""
+    m = json.loads(out)["motion"]
+    assert m["steps"] == len(good) and m["undecodable"] == len(bad)
+    assert (m["crank_min"], m["crank_max"], m["max_gap"], m["max_gap_step"]) == (0.1, 0.4, 1e-6, 2)
+
+
+def test_log_times_beyond_int64_are_reported_in_seconds(tmp_path, capsys):
+    """An MCAP log time is a u64: 2**63 and 2**64 - 1 are valid and reported as they are."""
+    last = 2**64 - 1
+    msgs = [(0, state_msg(step=1)), (2**63, state_msg(step=2)),
+            (last, state_msg(step=3, coupler_pose={"x": 5.0, "y": 5.0, "theta": 0.0}))]
+    path = write_log(tmp_path / "late.mcap", {"/fourbar/state": msgs},
+                     {"fourbar.targets": {"poses": json.dumps([[5.0, 5.0, 0.0]])}})
+    rc, out, err = run_cli(capsys, path, "--json")
+    assert rc == 0 and err == ""
+    rep = json.loads(out)
+    m = rep["motion"]
+    assert rep["end_ns"] == last and m["steps"] == 3 and m["undecodable"] == 0
+    assert m["time_range"] == [0.0, last * 1e-9]
+    assert m["targets"][0]["nearest_step"] == 3 and m["targets"][0]["nearest_time"] == last * 1e-9
+
+
+def test_nearest_poses_of_many_targets_in_bounded_memory(tmp_path, monkeypatch):
+    """Targets × steps pairs are compared a block at a time: 1500 × 1500 (all at once, the metric's
+    differences alone are 108 MB) stay within a few MB, with the same results as all at once."""
+    import tracemalloc
+
+    import pipeline.inspection as inspection
+
+    n = 1500
+    rng = np.random.default_rng(7)
+    poses = rng.uniform(-1.0, 1.0, (n, 3))
+    msgs = [(k, state_msg(step=k, coupler_pose={"x": x, "y": y, "theta": th}))
+            for k, (x, y, th) in enumerate(poses.tolist())]
+    targets = poses[::-1] + rng.normal(0.0, 1e-3, (n, 3))
+    path = write_log(tmp_path / "many.mcap", {"/fourbar/state": msgs}, {"fourbar.targets": {
+        "poses": json.dumps(targets.tolist()), "metric_G": json.dumps(np.diag([1.0, 2.0, 0.5]).tolist())}})
+    c = inspection.scan(path)
+    tracemalloc.start()
+    try:
+        blocked = inspection.motion_summary(c)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 32 * 2**20, f"{peak / 2**20:.0f} MB"
+    assert [t.nearest_step for t in blocked.targets] == list(range(n - 1, -1, -1))
+    monkeypatch.setattr(inspection, "NEAREST_BLOCK", n * n)
+    assert inspection.motion_summary(c) == blocked
+
+
+def test_plot_of_another_format_is_refused_before_anything_is_written(written, capsys, tmp_path):
+    path, _traj, _t = written
+    rec, plot = tmp_path / "rec.mcap", tmp_path / "plot.txt"
+    rc, out, err = run_cli(capsys, path, "--recover", rec, "--plot", plot)
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "--plot" in err and ".png" in err
+    assert not rec.exists() and not plot.exists()
+
+
+@pytest.mark.parametrize("kind", ["empty", "directory", "symlink loop", "dangling symlink"])
+def test_paths_that_are_not_a_file_are_refused(tmp_path, capsys, kind):
+    loop, dangling = tmp_path / "loop.mcap", tmp_path / "dangling.mcap"
+    loop.symlink_to(loop)
+    dangling.symlink_to(tmp_path / "missing.mcap")
+    arg, says = {"empty": ("", "the path is empty"), "directory": (tmp_path, "is a directory"),
+                 "symlink loop": (loop, "is a symlink loop"),
+                 "dangling symlink": (dangling, "does not exist")}[kind]
+    rc, out, err = run_cli(capsys, arg)
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "FILE: " in err and says in err
+
+
+@pytest.mark.parametrize("kind", ["fifo", "character device"])
+def test_special_files_are_refused_without_reading_them(tmp_path, kind):
+    """A fifo would block the read for ever and ``/dev/zero`` would fill the memory: both are refused
+    before reading (run as a process with a time and a memory limit, so that a regression fails)."""
+    import resource
+
+    if kind == "fifo":
+        arg = tmp_path / "log.mcap"
+        os.mkfifo(arg)
+    else:
+        arg = "/dev/zero"
+        if not os.path.exists(arg):
+            pytest.skip("no /dev/zero")
+
+    def limit_memory():
+        resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+
+    p = subprocess.run([sys.executable, "-m", "pipeline", "inspect", str(arg)], capture_output=True,
+                       text=True, timeout=60, preexec_fn=limit_memory)
+    assert p.returncode == 2 and p.stdout == "" and "Traceback" not in p.stderr
+    assert p.stderr == f"fourbar inspect: error: FILE: {str(arg)!r} is a {kind}; give a regular .mcap file\n"

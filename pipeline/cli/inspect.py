@@ -29,12 +29,28 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     return p
 
 
+#: The one format ``--plot`` writes (:func:`~pipeline.inspection.plot_motion`).
+PLOT_SUFFIX = ".png"
+
+
+def plot_file(path: str) -> str:
+    """``--plot``'s file: writable (:func:`~pipeline.paths.output_file`) and named ``*.png``, so that
+    another extension is refused up front rather than by the plotting library after ``--recover`` has
+    written its file. Returns ``path``; raises :class:`InputError` naming ``--plot``."""
+    output_file(path, "--plot")
+    if not path.lower().endswith(PLOT_SUFFIX):
+        raise InputError("--plot", f"cannot write {path}: the plot is a PNG image; give a file name "
+                         f"ending in {PLOT_SUFFIX}")
+    return path
+
+
 def run(args: argparse.Namespace) -> int:
     from ..inspection import format_report, inspect_mcap, plot_motion, recover
 
-    for option, path in (("--recover", args.recover), ("--plot", args.plot)):
-        if path is not None:  # checked before anything is written
-            output_file(path, option)
+    if args.recover is not None:  # checked before anything is written
+        output_file(args.recover, "--recover")
+    if args.plot is not None:
+        plot_file(args.plot)
     rep, contents = inspect_mcap(args.file)
     out: dict[str, Any] = rep.to_json()
     notes = []
