@@ -103,6 +103,10 @@ class Metric:
         if weights is None:
             w = np.ones(len(m))
         else:
+            if not isinstance(weights, (list, tuple, np.ndarray)) or any(
+                    isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.number))
+                    for v in weights):
+                raise InputError("feature_weights", "must be a list of numbers, one per feature point")
             try:
                 w = np.asarray(weights, dtype=float).reshape(-1)
             except OverflowError:  # an integer beyond any float

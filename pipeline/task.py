@@ -178,13 +178,13 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise InputError(what, f"{p} is not UTF-8 text") from None
-    if p.endswith(".toml"):
+    if p.lower().endswith(".toml"):
         try:
             return _check_text(tomllib.loads(text), what)
         except (tomllib.TOMLDecodeError, ValueError, RecursionError) as e:  # ValueError: a huge integer
             raise InputError(what, f"{p} is not valid TOML ({e})") from None
     try:
-        obj = json.loads(text, parse_constant=_reject_constant)
+        obj = json.loads(text, parse_constant=lambda name: _reject_constant(name, what))
     except InputError:
         raise
     except (ValueError, RecursionError) as e:  # (JSONDecodeError is a ValueError; so is an integer
@@ -216,8 +216,8 @@ def _check_text(obj: Any, what: str) -> Any:
     return obj
 
 
-def _reject_constant(name: str) -> float:
-    raise InputError("task", f"contains {name}; only finite numbers are allowed")
+def _reject_constant(name: str, what: str) -> float:
+    raise InputError(what, f"contains {name}; only finite numbers are allowed")
 
 
 def load_task(path: str | os.PathLike[str]) -> Task:
@@ -235,8 +235,9 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
     if unknown:
         raise InputError(unknown[0], f"is not a task field; valid fields are {', '.join(TASK_KEYS)}")
     name = obj.get("name", default_name)
-    if not isinstance(name, str) or not name.strip() or len(name) > 200:
-        raise InputError("name", "must be a non-empty string of at most 200 characters")
+    if not isinstance(name, str) or not name.strip() or len(name) > 200 or _has_control(name):
+        raise InputError("name", "must be a non-empty string of at most 200 characters, without control "
+                         "characters")
     unit = obj.get("angle_unit", "rad")
     if unit not in ("deg", "rad"):
         raise InputError("angle_unit", f'must be "deg" or "rad", not {unit!r}')
@@ -244,8 +245,9 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
     if not isinstance(ordered, bool):
         raise InputError("ordered", "must be true or false")
     units = obj.get("units", "")
-    if not isinstance(units, str) or len(units) > MAX_UNITS_CHARS:
-        raise InputError("units", f"must be a string of at most {MAX_UNITS_CHARS} characters such as \"mm\"")
+    if not isinstance(units, str) or len(units) > MAX_UNITS_CHARS or _has_control(units):
+        raise InputError("units", f"must be a string of at most {MAX_UNITS_CHARS} characters such as \"mm\", "
+                         "without control characters")
     if "poses" not in obj:
         raise InputError("poses", "is missing; give a list of at least 3 poses [x, y, angle]")
     poses = _poses(obj["poses"], unit)
@@ -276,6 +278,12 @@ def task_from_json(obj: Any, default_name: str = "task") -> Task:
                 feature_points_default=_flag(obj, "feature_points_default", not fp_given),
                 penalties=dict(pens), driver=driver, published_solution=fb, source=obj.get("source"),
                 dynamics=dyn)
+
+
+def _has_control(text: str) -> bool:
+    """Whether ``text`` holds a control character (a tab or newline included): a name and a unit
+    label figures and file names, where fonts have no glyph for them."""
+    return any(ord(ch) < 32 or 127 <= ord(ch) < 160 for ch in text)
 
 
 def dynamics_from_json(obj: Any, units: Any) -> DynamicsSpec:

@@ -91,3 +91,20 @@ def test_simulate_without_or_with_the_verifier(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert {"verdict", "verified", "reason"} <= set(out["simulation"])
     assert code == (0 if out["simulation"]["verified"] else 1)
+
+
+def test_the_model_is_not_written_over_an_input_and_a_nan_names_the_four_bar(tmp_path, capsys):
+    """``--mjcf`` naming the ``--fourbar`` file would have replaced the four-bar with XML; a NaN in
+    the four-bar file was reported as the task's."""
+    task, _ = _write_case(tmp_path, [0, 0, 0])
+    fb = tmp_path / "fb.json"
+    before = fb.read_text()
+    code = main(["check", task, "--fourbar", str(fb), "--simulate", "--mjcf", str(fb)])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and len(err) == 1 and "--mjcf" in err[0] and "--fourbar" in err[0]
+    assert fb.read_text() == before
+    bad = tmp_path / "nan.json"
+    bad.write_text('{"ground": [[0, 0], [NaN, 0]], "coupler": [[0, 0], [1, 0]], "crank": 1, "follower": 1}')
+    code = main(["check", task, "--fourbar", str(bad)])
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and err[0].startswith("fourbar check: error: fourbar: contains NaN")

@@ -16,6 +16,7 @@ otherwise, 2 for bad input.
 from __future__ import annotations
 
 import argparse
+import os
 from typing import Any
 
 import numpy as np
@@ -82,6 +83,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--mjcf", "only makes sense with --simulate")
     if args.mjcf:
         output_file(args.mjcf, "--mjcf")
+        for option, path in (("--fourbar", args.fourbar), ("TASK", args.task)):
+            if os.path.exists(path) and os.path.samefile(path, args.mjcf):
+                raise InputError("--mjcf", f"{args.mjcf} is the {option} file; give another file name")
     task = load_task(task_path(args.task))
     given = load_fourbar(args.fourbar)
     settings = default_settings(task.penalties)
