@@ -745,7 +745,10 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
     arc (:func:`pipeline.drivable.arc_closest`, crank at A0) by scipy's trust-region reflective method
     (``least_squares(method="trf")``), with the analytic Jacobian of the rows (interior targets:
     ``−Q_j A_j``, the normal components of eq. (3); targets held at an arc end: ``−J`` of
-    :func:`end_rows`). It is kept only if it lowers the residual; the history gains one record.
+    :func:`end_rows`). It is kept only if it lowers the residual; the history gains one record, and
+    the status becomes the polish's (``converged`` when scipy met a tolerance, ``iteration_limit`` when
+    it used up its evaluations): the evolution's ``stalled`` no longer describes a start that the
+    polish finished.
     Skipped (the result returned as it is) outside drivable mode, with other penalty groups on (their
     rows are not residuals), or when the result is exact already.
     """
@@ -805,7 +808,9 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
         return result
     rec = IterationRecord(iteration=len(result.history), residual=result.residual, step=1.0, H=0.0,
                           max_delta=0.0, accepted=True, penalties=("polish",))
-    return EvolutionResult(fourbar=ac.fourbar, closest=ac.closest, status=result.status,
+    # the start's status is the polish's now: its tolerances met, or its evaluations used up
+    status = Status.CONVERGED if ls.status > 0 else Status.ITERATION_LIMIT
+    return EvolutionResult(fourbar=ac.fourbar, closest=ac.closest, status=status,
                            history=result.history + (rec,), residual=res,
                            message=f"{result.message}; polished on the drivable arc (trust-region "
                                    f"least squares, {ls.nfev} evaluations): metric RMS "

@@ -197,3 +197,12 @@ def test_a_singular_end_system_falls_back_to_the_normal_rows(hsieh, monkeypatch)
         res = synthesize(hsieh, starts=4, seed=0, executor=SerialExecutor())
     assert calls and res.fourbar.is_finite() and np.isfinite(res.errors.metric_rms)
     assert all(c.result.status != "diverged" for c in res.all)
+
+
+def test_a_polished_start_has_the_status_of_its_polish(hsieh) -> None:
+    """The evolution often stalls short of the optimum that the polish then reaches (exactly, on an
+    exact task): the start's status is the polish's, not the evolution's ``stalled``."""
+    res = synthesize(hsieh, starts=4, seed=0, executor=SerialExecutor())
+    polished = [c for c in res.all if c.result.history and c.result.history[-1].penalties == ("polish",)]
+    assert polished
+    assert all(c.status in ("converged", "iteration_limit") for c in polished)
