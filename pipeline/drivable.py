@@ -224,11 +224,19 @@ class Drivability:
             "min_transmission_deg": math.degrees(self.mu_min),
             "reason": self.reason,
             "arc": self.arc.to_json() if self.arc else None,
-            "working_range_deg": [math.degrees(rng[0]), math.degrees(rng[1])] if rng else None,
+            "working_range_deg": _degrees_from_a_turn(rng) if rng else None,
             "direction": self.direction,
             "transmission_over_range_deg": ({"min_deg": math.degrees(mu[0]), "max_deg": math.degrees(mu[1])}
                                             if mu else None),
         }
+
+
+def _degrees_from_a_turn(rng: tuple[float, float]) -> list[float]:
+    """A working range ``(from, to)`` (radians, unwrapped) in degrees, both shifted by whole turns so
+    that ``from`` lies in [−180°, 180°] (``to − from`` is the signed sweep, kept)."""
+    a, b = math.degrees(rng[0]), math.degrees(rng[1])
+    shift = 360.0 * round(a / 360.0)
+    return [a - shift + 0.0, b - shift + 0.0]  # (+ 0.0: no −0.0)
 
 
 def _order_on_open(u: Array) -> int:

@@ -130,8 +130,9 @@ def check_options(out: str | os.PathLike[str], starts: int | None, seed: int) ->
 
 
 def safe_name(name: str) -> str:
-    """A task name made safe for a folder name (letters, digits, ``.``, ``_``, ``-``; at most 60)."""
-    s = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.") or "task"
+    """A task name made safe for a folder name (letters, digits, ``.``, ``_``, ``+``, ``-``; at most
+    60; ``s_1e+06`` stays itself)."""
+    s = re.sub(r"[^A-Za-z0-9._+-]+", "-", name).strip("-.") or "task"
     return s[:60]
 
 

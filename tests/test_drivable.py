@@ -339,3 +339,17 @@ def test_the_stored_corpus_is_what_its_generator_makes_and_is_solved_at_the_rate
         r = solve(task_from_json(t))
         solved += r["exact"] and r["feasible"]
     assert solved >= CORPUS_RATE * len(stored["tasks"])
+
+
+def test_the_reported_working_range_starts_within_half_a_turn_of_zero() -> None:
+    """The working range is unwrapped (380° → 700° after a full turn of the crank): reported shifted
+    by whole turns, the sweep kept, and no −0."""
+    from pipeline.drivable import Drivability
+
+    def rng(a: float, b: float) -> list[float]:
+        return Drivability(True, 0.5, range=(math.radians(a), math.radians(b))).to_json()["working_range_deg"]
+
+    assert rng(380.0, 700.0) == pytest.approx([20.0, 340.0])
+    assert rng(51.4, -234.5) == pytest.approx([51.4, -234.5])
+    assert rng(-530.0, -400.0) == pytest.approx([-170.0, -40.0])
+    assert str(rng(-0.0, 90.0)[0]) == "0.0"

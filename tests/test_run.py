@@ -311,6 +311,7 @@ def test_bad_options_raise_before_anything_exists(tmp_path: Path) -> None:
 
 def test_safe_name() -> None:
     assert safe_name("small crank-rocker") == "small-crank-rocker"
+    assert safe_name("s_1e+06") == "s_1e+06"  # not s_1e-06, the opposite exponent
     assert safe_name("../../etc/passwd") == "etc-passwd"
     assert safe_name("Ω") == "task"
     assert len(safe_name("x" * 500)) == 60
