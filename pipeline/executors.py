@@ -196,6 +196,20 @@ def _gone(pid: int) -> bool:
         return False
 
 
+def _end_workers(procs: list[Any]) -> None:
+    """End the worker processes (``multiprocessing`` processes) of a pool that are still alive after
+    its shutdown: a Ctrl-C or a kill raised in its first ``submit`` between forking them and starting
+    the thread that would stop them leaves them waiting on its queue, and the interpreter's exit would
+    wait on them for ever. After a normal shutdown none is alive."""
+    alive = [p for p in procs if p.is_alive()]
+    for p in alive:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in alive:
+        with contextlib.suppress(Exception):
+            p.join(timeout=5.0)
+
+
 def reset_terminating_signals() -> None:
     """In a process forked from the command's: SIGTERM and SIGHUP end it at once again (the command
     turns them into interrupts for its own clean-up, :mod:`pipeline.cli`), so that a pool's
@@ -300,9 +314,16 @@ class ProcessExecutor(_Base):
         return self._pool
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())  # (shutdown forgets them)
+        try:
+            pool.shutdown(wait=True, cancel_futures=True)
+        except RuntimeError:  # interrupted as it started: workers forked, its manager thread not started
+            pass
+        finally:
+            _end_workers(procs)
 
     def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
             on_done: OnDone | None = None) -> list[Outcome]:

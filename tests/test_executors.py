@@ -287,6 +287,44 @@ def test_workers_fork_this_process_only_while_no_other_thread_runs(tmp_path):
         t.join()
 
 
+INTERRUPTED_START = """
+import sys
+from concurrent.futures import process
+from pipeline.executors import ProcessExecutor
+
+def interrupted(self, *args):
+    raise KeyboardInterrupt  # as a Ctrl-C or a kill would, between the fork and the thread's start
+
+if __name__ == "__main__":
+    setattr(process._ExecutorManagerThread, sys.argv[1], interrupted)
+    ex = ProcessExecutor(workers=2)
+    ex.fork = True
+    try:
+        ex.start()
+    except KeyboardInterrupt:
+        pass
+    workers = list(ex._pool._processes.values())
+    ex.close()
+    print(len(workers), all(not w.is_alive() for w in workers))
+"""
+
+
+@pytest.mark.parametrize("where", ["__init__", "start"])
+def test_a_pool_interrupted_as_it_starts_ends_its_workers_and_lets_the_process_exit(where, tmp_path):
+    """A signal raised in the pool's first ``submit`` after its workers are forked, before its
+    manager thread exists or before it runs: ``shutdown`` returned (or raised RuntimeError) with the
+    workers waiting on its queue, and the exit waited on them for ever (a terminated run that never
+    ended)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "interrupted.py"
+    script.write_text(INTERRUPTED_START)
+    p = subprocess.run([sys.executable, str(script), where], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["2", "True"]
+
+
 # --- side calls: work beside the pool, in order ------------------------------------------------------
 def write_after(path: str, text: str, delay: float) -> str:
     time.sleep(delay)

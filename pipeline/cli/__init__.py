@@ -66,6 +66,9 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
+_reset_at_fork = False
+
+
 def _terminate(signum: int, _frame: Any) -> None:
     raise Terminated(signum)
 
@@ -77,6 +80,12 @@ def _terminating_as_interrupts() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
+    global _reset_at_fork
+    if not _reset_at_fork:  # a child forked at any moment (a worker before its initializer runs)
+        from ..executors import reset_terminating_signals
+
+        os.register_at_fork(after_in_child=reset_terminating_signals)
+        _reset_at_fork = True
     previous = {s: signal.signal(s, _terminate) for s in TERMINATING}
     try:
         yield
