@@ -166,7 +166,10 @@ def loop_parameter(lo: Loop, phi: ArrayLike, sigma: ArrayLike) -> Array:
     phi, sigma = np.broadcast_arrays(np.asarray(phi, dtype=float), np.asarray(sigma, dtype=float))
     if lo.kind == "full":
         return np.mod(wrap(phi - lo.start) / (2.0 * np.pi), 1.0)
-    c = np.clip(-wrap(phi - lo.start) / lo.half, -1.0, 1.0)
+    if lo.half > 0.0:
+        c = np.clip(-wrap(phi - lo.start) / lo.half, -1.0, 1.0)
+    else:  # a loop of one crank angle (the linkage assembles at a single, folded configuration)
+        c = np.where(np.isnan(phi), np.nan, 1.0)
     u = np.arccos(c) / (2.0 * np.pi)  # in [0, ½]: the σ = +1 half
     return np.where(sigma < 0, np.mod(1.0 - u, 1.0), u)
 

@@ -167,3 +167,21 @@ def test_hsieh_thesis_linkage_analysis():
     mu = np.array([r["transmission_angle_deg"] for r in out["closest"]])
     assert np.sum(mu > 170.0) >= 2
     assert out["grashof"] == str(grashof(task.published_solution))
+
+
+def test_a_loop_of_a_single_crank_angle_has_parameters_without_a_division_by_zero() -> None:
+    """Ground 3, crank, coupler and follower 1: the linkage assembles at one crank angle only,
+    folded flat (a rocking loop of half-width 0); its loop parameter divided by that width (numpy's
+    divide-by-zero warnings on the stderr of ``fourbar check``)."""
+    import warnings
+
+    from pipeline.circuits import loop_parameter
+    from pipeline.fourbar import FourBar, loops
+
+    fb = FourBar(ground=[[0.0, 0.0], [3.0, 0.0]], coupler=[[0.0, 0.0], [1.0, 0.0]], crank=1.0, follower=1.0)
+    (lo,) = loops(fb)
+    assert lo.half == 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        u = loop_parameter(lo, np.array([0.0, 0.0, np.nan]), np.array([1.0, -1.0, 1.0]))
+    assert u[:2].tolist() == [0.0, 0.0] and np.isnan(u[2])
