@@ -37,6 +37,9 @@ MIN_POSES = 3
 DUPLICATE_TOL = 1e-9
 #: Largest task file read.
 MAX_FILE_BYTES = 16 * 1024 * 1024
+#: The crank speeds a dynamics sweep accepts (rev/min): its steps are at most 2 ms, so a slower
+#: crank needs ever more of them (0.1 rev/min: 300,000 a turn), and a faster one than MuJoCo resolves.
+MIN_RPM, MAX_RPM = 0.1, 1e5
 #: Most poses in a task (a synthesis costs about a millisecond a pose per start).
 MAX_POSES = 10_000
 #: Longest length-unit string (it labels every figure's axes).
@@ -305,8 +308,11 @@ def dynamics_from_json(obj: Any, units: Any) -> DynamicsSpec:
     _known(pay, DYNAMICS_DEFAULTS["payload"], "dynamics.payload")
     pay = {**DYNAMICS_DEFAULTS["payload"], **pay}
     gravity = d["gravity"]
+    rpm = _scalar(d["rpm"], "dynamics.rpm", "rev/min", positive=True)
+    if not MIN_RPM <= rpm <= MAX_RPM:  # (a sweep of 2 ms steps: 0.1 rev/min is 300,000 steps a turn)
+        raise InputError("dynamics.rpm", f"must be from {MIN_RPM:g} to {MAX_RPM:g} rev/min, not {rpm:g}")
     return DynamicsSpec(
-        rpm=_scalar(d["rpm"], "dynamics.rpm", "rev/min", positive=True),
+        rpm=rpm,
         density=_scalar(d["density"], "dynamics.density", "kg/m³", positive=True),
         section=_vector(d["section"], "dynamics.section", "[width, thickness] in m", unit="m"),
         payload_mass=_scalar(pay["mass"], "dynamics.payload.mass", "kg"),
