@@ -134,7 +134,11 @@ class Metric:
         spread = float(np.max(np.ptp(p[:, :2], axis=0))) if len(p) else 0.0
         half = 0.5 * DEFAULT_SQUARE_FRACTION * (spread if spread > 0 else 1.0)
         square = half * np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
-        return Metric.from_points(square)
+        try:
+            return Metric.from_points(square)
+        except InputError:  # a square whose moments underflow: the poses are what is wrong
+            raise InputError("poses", f"spread only {spread:.3g}: too little for a metric; give the "
+                             "positions in a smaller length unit (or feature_points)") from None
 
     # --- derived quantities (never stored twice) -------------------------------------------------
     @cached_property
