@@ -183,9 +183,10 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
         raise InputError(what, f"{p} is not UTF-8 text") from None
     if p.lower().endswith(".toml"):
         try:
-            return _check_text(tomllib.loads(text), what)
+            doc = tomllib.loads(text)
         except (tomllib.TOMLDecodeError, ValueError, RecursionError) as e:  # ValueError: a huge integer
             raise InputError(what, f"{p} is not valid TOML ({e})") from None
+        return _check_text(doc, what)
     try:
         obj = json.loads(text, parse_constant=lambda name: _reject_constant(name, what))
     except InputError:
