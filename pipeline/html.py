@@ -71,6 +71,10 @@ ANGLE_SLACK = 1e-9
 #: Significant digits of the numbers of the static SVG (the moving parts are written at full
 #: precision by the script).
 SVG_DIGITS = 9
+#: The drawing's extent in the SVG's units: everything is drawn in a page frame, centred on the
+#: drawing and scaled to this size (``view["frame"]``), since browsers draw SVG in single precision
+#: and a linkage 1e-5 long, or 1e7 from the origin, would lose its shape in world coordinates.
+PAGE_EXTENT = 1000.0
 #: Size (px) of the residual chart and its inner margin.
 CHART_SIZE = (340, 150)
 CHART_PAD = (46, 10, 10, 26)  # left, top, right, bottom
@@ -459,7 +463,8 @@ def _errors_rows(report: Mapping[str, Any]) -> list[tuple[str, str, str]]:
     return rows + [
         ("Grashof type", _fmt(report.get("grashof")), _fmt(pub.get("grashof"))),
         ("transmission at the targets",
-         f"{_fmt(mu.get('min_deg'), '.0f', '°')}–{_fmt(mu.get('max_deg'), '.0f', '°')}",
+         f"{_fmt(mu.get('min_deg'), '.0f', '°')}–{_fmt(mu.get('max_deg'), '.0f', '°')}"
+         if _finite(mu.get("min_deg")) and _finite(mu.get("max_deg")) else "—",
          f"{_fmt(min(mu_pub), '.0f', '°')}–{_fmt(max(mu_pub), '.0f', '°')}" if mu_pub else "—"),
         ("defects", defects(d_ours), defects(d_pub)),
     ]
@@ -494,19 +499,58 @@ def _template(name: str) -> str:
     return (_TEMPLATES / name).read_text(encoding="utf-8")
 
 
-def _figures(view: Mapping[str, Any]) -> str:
-    """The drawing of this run and, when the task has one, of the published linkage, on one scale."""
-    fbj = view.get("fourbar")
-    curves = coupler_curves(FourBar.from_json(fbj)) if fbj else []
+def _curves(view: Mapping[str, Any]) -> tuple[list[Array], list[Array]]:
+    """The coupler curves (world) of this run's four-bar and of the published one."""
+    fbj, pub = view.get("fourbar"), view.get("published")
+    return (coupler_curves(FourBar.from_json(fbj)) if fbj else [],
+            coupler_curves(FourBar.from_json(pub["fourbar"])) if pub else [])
+
+
+def page_frame(box: tuple[Array, Array]) -> dict[str, Any]:
+    """The page frame of a drawing whose world box is ``box``: a point ``p`` is drawn at
+    ``(p − center) · scale`` (:data:`PAGE_EXTENT` across; the script maps its points the same way)."""
+    lo, hi = box
+    extent = float(max(hi - lo)) or 1.0
+    return {"center": (0.5 * (lo + hi)).tolist(), "scale": PAGE_EXTENT / extent}
+
+
+def _in_frame(frame: Mapping[str, Any], xy: Any) -> Array:
+    """Points ``(..., 2)`` (or poses ``(..., 3)``: their angles kept) in the page frame."""
+    a = np.array(xy, dtype=float)
+    a[..., :2] = (a[..., :2] - np.asarray(frame["center"])) * frame["scale"]
+    return a
+
+
+def _fourbar_in_frame(frame: Mapping[str, Any], fbj: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """A four-bar's JSON in the page frame: its ground pivots moved, every length scaled (the coupler
+    pins are in the coupler frame: scaled only)."""
+    if not fbj:
+        return None
+    k = float(frame["scale"])
+    return {"ground": _in_frame(frame, fbj["ground"]).tolist(),
+            "coupler": (np.asarray(fbj["coupler"], dtype=float) * k).tolist(),
+            "crank": float(fbj["crank"]) * k, "follower": float(fbj["follower"]) * k}
+
+
+def _figures(view: Mapping[str, Any], curves: Sequence[Array], pub_curves: Sequence[Array]) -> str:
+    """The drawing of this run and, when the task has one, of the published linkage, on one scale, in
+    the page frame ``view["frame"]``."""
+    frame = view["frame"]
+    k = float(frame["scale"])
+    pv = {**view, "outline": (np.asarray(view["outline"], dtype=float) * k).tolist(),
+          "targets": _in_frame(frame, view["targets"]).tolist()}
+    lo, hi = _bounds(view, [*curves, *pub_curves])
+    box = (_in_frame(frame, lo), _in_frame(frame, hi))
+    fbj = _fourbar_in_frame(frame, view.get("fourbar"))
+    closest = _in_frame(frame, [c["pose"] for c in view["closest"]]) if view["closest"] else None
+    on_page = [_in_frame(frame, c) for c in curves]
+    out = [("this run", _scene("", pv, fbj, closest, on_page, box, view["pivot"], "this run"))]
     pub = view.get("published")
-    pub_curves = coupler_curves(FourBar.from_json(pub["fourbar"])) if pub else []
-    box = _bounds(view, [*curves, *pub_curves])
-    closest = np.array([c["pose"] for c in view["closest"]]) if view["closest"] else None
-    out = [("this run", _scene("", view, fbj, closest, curves, box, view["pivot"], "this run"))]
     if pub:
-        pcl = np.asarray(pub["closest"], dtype=float) if pub.get("closest") else None
+        pcl = _in_frame(frame, pub["closest"]) if pub.get("closest") else None
         out.append(("published linkage (as in the task)",
-                    _scene("pub-", view, pub["fourbar"], pcl, pub_curves, box, "A0", "published linkage")))
+                    _scene("pub-", pv, _fourbar_in_frame(frame, pub["fourbar"]), pcl,
+                           [_in_frame(frame, c) for c in pub_curves], box, "A0", "published linkage")))
     return "\n".join(f"<figure><figcaption>{cap}</figcaption>{svg}</figure>" for cap, svg in out)
 
 
@@ -542,8 +586,9 @@ def _linkage(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
                                                                                              "C3")))]
     w = view.get("working")
     if w:
-        pairs.append(("working range", f'{math.degrees(w["from"]):.1f}° → {math.degrees(w["to"]):.1f}° '
-                                        f'({escape(w["source"])})'))
+        a = math.degrees(float(wrap(w["from"])))  # from within ±180°, the sweep kept
+        b = a + math.degrees(w["to"] - w["from"])
+        pairs.append(("working range", f'{a:.1f}° → {b:.1f}° ({escape(w["source"])})'))
     return _kv(pairs)
 
 
@@ -563,7 +608,10 @@ def embedded_json(obj: Any) -> str:
 
 
 def render(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
-    """The page's HTML text from the report and its :func:`page_data`."""
+    """The page's HTML text from the report and its :func:`page_data` (to which it adds the page frame
+    of the drawing, :func:`page_frame`, for the script)."""
+    curves, pub_curves = _curves(view)
+    view = {**view, "frame": page_frame(_bounds(view, [*curves, *pub_curves]))}
     task = report.get("task") or {}
     name = str(task.get("name") or "run")
     units = f" ({escape(str(task['units']))})" if task.get("units") else ""
@@ -580,12 +628,13 @@ def render(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
     files = (report.get("files") or {}).values()
     slider = view.get("slider") or {"lo": -math.pi, "hi": math.pi}
     body = Template(_template("body.html")).substitute(
-        name=escape(name), units=units, verdict=_verdict(report), figures=_figures(view), targets=targets,
+        name=escape(name), units=units, verdict=_verdict(report), figures=_figures(view, curves, pub_curves),
+        targets=targets,
         linkage=_linkage(report, view), comparison=comparison,
         chart=residual_chart(synthesis.get("history")) or "<p>no history</p>",
         synthesis=escape(f"{synthesis.get('status', '—')}, {synthesis.get('starts', '—')} starts, seed "
                          f"{synthesis.get('seed', '—')}"),
-        slider_lo=_n(math.degrees(slider["lo"])), slider_hi=_n(math.degrees(slider["hi"])),
+        slider_lo=repr(math.degrees(slider["lo"])), slider_hi=repr(math.degrees(slider["hi"])),
         bands=_slider_bands(view), motion=_motion_caption(view),
         files=" · ".join(f'<a href="{escape(str(f))}">{escape(str(f))}</a>' for f in files),
         footer=escape(f"fourbar {report.get('version', '')} · run time "
@@ -620,8 +669,8 @@ def write_index(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]],
     :class:`pipeline.batch.BatchRow`), its name linked to ``run_dir/report.html`` (relative to the
     index's folder) when the run directory has one. Returns ``path``."""
     base = os.path.dirname(os.path.abspath(path))
-    head = ["task", "status", "position RMS", "position max", "angle max", "Grashof", "defects",
-            "MuJoCo verdict", "seconds", "reason"]
+    head = ["task", "status", "position RMS (task units)", "position max (task units)", "angle max",
+            "Grashof", "defects", "MuJoCo verdict", "seconds", "reason"]
     body = []
     for r in rows:
         name = escape(str(r.get("name") or r.get("task") or ""))
@@ -631,14 +680,15 @@ def write_index(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]],
             rel = os.path.relpath(os.path.abspath(page), base).replace(os.sep, "/")
             name = f'<a href="{escape(rel)}">{name}</a>'
         st = escape(str(r.get("status") or ""))
-        body.append([name, f'<span class="status status-{st}">{st}</span>',
+        css = "-".join(st.split())  # ("bad input": one class name)
+        body.append([name, f'<span class="status status-{css}">{st}</span>',
                      _fmt(r.get("position_rms"), ".3g"), _fmt(r.get("position_max"), ".3g"),
                      _fmt(r.get("angle_max_deg"), ".3g", "°"), _fmt(r.get("grashof") or None),
                      _fmt(r.get("defects") or None), _fmt(r.get("verdict") or None),
                      _fmt(r.get("seconds"), ".1f"), _fmt(r.get("reason") or None)])
+    table = _table(head, body, table_id="runs")
     text = _page(title, f"<header><h1>{escape(title)}</h1><p>{len(rows)} runs; click a task for its "
-                        f"report.</p></header>\n<main><section>{_table(head, body, table_id='runs')}"
-                        "</section></main>")
+                        f'report.</p></header>\n<main><section id="batch">{table}</section></main>')
     with open(path, "w", encoding="utf-8") as fh:
         fh.write(text)
     return os.fspath(path)

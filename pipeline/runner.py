@@ -391,7 +391,7 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
                  "units": task.units, "feature_points_default": task.feature_points_default},
         "fourbar": fb.to_json(),
         "lengths": fb.lengths,
-        "grashof": str(grashof(fb)),
+        "grashof": str(grashof(fb)) if fb.is_finite() else None,
         "errors": errors,
         "assembly": assembly.to_json(),
         "closest": analysis["closest"] if analysis else None,

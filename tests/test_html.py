@@ -38,6 +38,7 @@ from pipeline.executors import SerialExecutor
 from pipeline.fourbar import FourBar, configuration, loops, pins_of_pose
 from pipeline.html import (
     MAX_PAGE_BYTES,
+    PAGE_EXTENT,
     PAGE_FILE,
     crank_state,
     driven,
@@ -151,11 +152,23 @@ class Opened:
         self.page.on("request", lambda r: self.requests.append(r.url))
         self.page.goto(self.url)
         self.page.wait_for_load_state("load")
+        frame = self.page.evaluate(
+            "JSON.parse(document.getElementById('fourbar-data').textContent).view.frame")
+        self.center, self.scale = np.asarray(frame["center"], dtype=float), float(frame["scale"])
+
+    def world(self, page_xy: np.ndarray) -> np.ndarray:
+        """Page-frame coordinates of the drawing (``view.frame``) back in the world."""
+        return np.asarray(page_xy, dtype=float) / self.scale + self.center
 
     def points(self, selector: str) -> np.ndarray:
+        """The ``points`` of an SVG element, in world coordinates."""
         text = self.page.get_attribute(selector, "points")
         assert text, f"{selector} has no points"
-        return np.array([[float(v) for v in p.split(",")] for p in text.split()])
+        return self.world(np.array([[float(v) for v in p.split(",")] for p in text.split()]))
+
+    def end(self, selector: str) -> np.ndarray:
+        """The second end (``x2``, ``y2``) of an SVG line, in world coordinates."""
+        return self.world(np.array([float(self.page.get_attribute(selector, k)) for k in ("x2", "y2")]))
 
     def set_crank(self, deg: float, sign: float) -> None:
         self.page.click("#sign-minus" if sign < 0 else "#sign-plus")
@@ -322,6 +335,9 @@ def test_the_page_marks_the_driven_pivot_and_the_working_range(runs, tmp_path):
     assert re.search(r'class="pivot driven" id="pivot-B0"', text)
     d = re.search(r'id="working-range" class="working" d="M([^"]+)"', text).group(1)
     nums = [float(v) for v in re.findall(r"-?[\d.]+(?:e-?\d+)?", d)]
+    frame = _embedded(text)["view"]["frame"]  # the drawing is in the page frame
+    to_world = lambda xy: np.asarray(xy) / frame["scale"] + frame["center"]  # noqa: E731
+    nums = [*to_world(nums[:2]), *to_world(nums[2:4]), *to_world(nums[-2:])]
     B0 = fb.ground[1]
     np.testing.assert_allclose(nums[:2], B0, atol=1e-8 * fb.size)  # the sector is centred on B0 ...
     start, end = np.array(nums[2:4]), np.array(nums[-2:])  # ... from 100° to 160° of B0's link
@@ -370,8 +386,8 @@ def test_clicking_a_row_puts_the_coupler_at_the_closest_pose(runs, opened, name)
                                    atol=POSE_TOL * fb.size)
         np.testing.assert_allclose(o.points("#body"), apply(np.asarray(c["pose"]), shape), rtol=0,
                                    atol=POSE_TOL * fb.size)
-        crank = [float(o.page.get_attribute("#link-a", k)) for k in ("x2", "y2")]
-        np.testing.assert_allclose(crank, _coupler_of(fb, c["pose"])[0], rtol=0, atol=POSE_TOL * fb.size)
+        np.testing.assert_allclose(o.end("#link-a"), _coupler_of(fb, c["pose"])[0], rtol=0,
+                                   atol=POSE_TOL * fb.size)
     assert o.errors == []
 
 
@@ -576,3 +592,39 @@ def test_write_index_escapes_and_skips_missing_pages(tmp_path):
                                                   "reason": "a & b"}])
     text = Path(path).read_text(encoding="utf-8")
     assert "&lt;b&gt;x&lt;/b&gt;" in text and "a &amp; b" in text and "<a href" not in text
+
+
+@pytest.mark.parametrize("scale, offset", [(1e-5, 0.0), (1.0, 1e7), (1e4, -3e6)], ids=["tiny", "far", "huge"])
+def test_a_linkage_of_any_size_and_place_is_drawn_in_the_page_frame(runs, opened, tmp_path, scale, offset):
+    """The Hsieh run moved and scaled (a linkage 1e-5 wide, one 1e7 from the origin: map coordinates):
+    the SVG's numbers stay near the page frame's 1000 (browsers draw in single precision: the tiny
+    drawing was empty, the far one a staircase), and the moving coupler is still exactly at each
+    target's closest pose."""
+    run = runs["hsieh2017-9"]
+    report = _report(run)
+    task = load_task(Path(run.run_dir) / "task.json")
+    fb = FourBar.from_json(report["fourbar"])
+    move = lambda p: np.column_stack([np.asarray(p)[:, :2] * scale + offset, np.asarray(p)[:, 2]])  # noqa: E731
+    fb2 = FourBar(ground=fb.ground * scale + offset, coupler=fb.coupler * scale, crank=fb.crank * scale,
+                  follower=fb.follower * scale)
+    doc = task.to_json()
+    doc.pop("published_solution", None)
+    task2 = task_from_json({**doc, "poses": move(task.poses).tolist(),
+                            "feature_points": (task.metric.points * scale).tolist()})
+    report2 = {**report, "fourbar": fb2.to_json(), "published": None,
+               "closest": [{**c, "pose": move([c["pose"]])[0].tolist()} for c in report["closest"]]}
+    text = render(report2, page_data(report2, task2, fb2))
+    svg = "".join(re.findall(r'<svg class="scene".*?</svg>', text, flags=re.S))
+    attrs = re.findall(r'(?:points|d|x1|y1|x2|y2|cx|cy|r|viewBox|font-size)="([^"]+)"', svg)
+    numbers = [float(v) for a in attrs for v in re.findall(r"-?[\d.]+(?:e[-+]?\d+)?", a)]
+    assert numbers and max(abs(v) for v in numbers) < 3 * PAGE_EXTENT
+    width = max(float(v) for v in re.search(r'viewBox="[^ ]+ [^ ]+ ([^ ]+) ([^"]+)"', svg).groups())
+    assert PAGE_EXTENT <= width <= 1.2 * PAGE_EXTENT  # the drawing spans the frame, at every scale
+    page = tmp_path / PAGE_FILE
+    page.write_text(text, encoding="utf-8")
+    o = opened(page)
+    for j, c in enumerate(report2["closest"]):
+        o.page.click(f'#targets tbody tr[data-target="{j}"]')
+        np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb2, c["pose"]), rtol=0,
+                                   atol=POSE_TOL * fb2.size)
+    assert o.errors == []

@@ -1,6 +1,8 @@
 // The interaction of report.html (pipeline/html.py): plain JavaScript, no library, no network.
-// Poses are [x, y, θ] (world, radians); points are [x, y]. The linkage is drawn in world coordinates
-// inside the SVG group that flips y, so the attributes the script writes are world coordinates.
+// Poses are [x, y, θ] (world, radians); points are [x, y]. The script computes in world coordinates
+// and draws in the page frame (view.frame: a point p at (p − center) · scale, inside the SVG group that
+// flips y), where the numbers stay near 1000 whatever the linkage's size and place: browsers draw SVG
+// in single precision.
 (function () {
   "use strict";
   var data = JSON.parse(document.getElementById("fourbar-data").textContent);
@@ -13,8 +15,15 @@
     var c = Math.cos(pose[2]), s = Math.sin(pose[2]);
     return [c * m[0] - s * m[1] + pose[0], s * m[0] + c * m[1] + pose[1]];
   }
-  function pts(list) { return list.map(function (p) { return p[0] + "," + p[1]; }).join(" "); }
+  var frame = view.frame || { center: [0, 0], scale: 1 };
+  function page(p) { return [(p[0] - frame.center[0]) * frame.scale, (p[1] - frame.center[1]) * frame.scale]; }
+  function pts(list) { return list.map(function (w) { var p = page(w); return p[0] + "," + p[1]; }).join(" "); }
   function fmt(v, d) { return (Math.round(v * Math.pow(10, d)) / Math.pow(10, d)).toFixed(d); }
+  // a length: 6 significant digits (a linkage may be 1e-5 or 1e6 long), with the task's unit
+  var unit = view.units ? " " + view.units : "";
+  function len(v) { return Number(v.toPrecision(6)) + unit; }
+  // an angle in degrees within (−180°, 180°], as the table gives it
+  function wrapDeg(a) { var w = ((a + 180) % 360 + 360) % 360 - 180; return w === -180 ? 180 : w; }
 
   // The driven dyad (pipeline.fourbar.dyad_solve): pivot P0 carries the crank (radius r, coupler pin
   // p); the other pin q is at distance h from the crank pin and rho from the other pivot Q0, on the
@@ -58,10 +67,11 @@
     setCircle($(prefix + "pin-a"), a);
     setCircle($(prefix + "pin-b"), b);
   }
-  function setLine(el, p, q) {
+  function setLine(el, w, v) {
+    var p = page(w), q = page(v);
     el.setAttribute("x1", p[0]); el.setAttribute("y1", p[1]); el.setAttribute("x2", q[0]); el.setAttribute("y2", q[1]);
   }
-  function setCircle(el, p) { el.setAttribute("cx", p[0]); el.setAttribute("cy", p[1]); }
+  function setCircle(el, w) { var p = page(w); el.setAttribute("cx", p[0]); el.setAttribute("cy", p[1]); }
 
   var scene = $("scene"), slider = $("crank"), playButton = $("play");
   var state = { angle: 0, sign: 1, frame: -1, target: -1, playing: false };
@@ -74,10 +84,10 @@
     state.sign = sign;
     slider.value = String(angle * DEG);
     $(sign < 0 ? "sign-minus" : "sign-plus").checked = true;
-    $("crank-readout").textContent = "φ = " + fmt(angle * DEG, 2) + "° at " + view.pivot + ", σ = " +
+    $("crank-readout").textContent = "φ = " + fmt(wrapDeg(angle * DEG), 2) + "° at " + view.pivot + ", σ = " +
       (sign < 0 ? "−1" : "+1") + (pose ? "" : ": does not assemble here");
-    $("pose-readout").textContent = pose ? "coupler at x = " + fmt(pose[0], 4) + ", y = " + fmt(pose[1], 4) +
-      ", θ = " + fmt(pose[2] * DEG, 2) + "°" : "";
+    $("pose-readout").textContent = pose ? "· coupler at x = " + len(pose[0]) + ", y = " + len(pose[1]) +
+      ", θ = " + fmt(wrapDeg(pose[2] * DEG), 2) + "°" : "";
   }
   function setCrank(angle, sign) {
     select(-1);
