@@ -492,8 +492,9 @@ def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min
         dyn = dynamics.simulate_dynamics(fb, task.dynamics, closest, ordered=task.ordered, working=wr,
                                          progress=log)
     except (RuntimeError, ValueError) as e:  # numerical trouble is a status, never a crash
-        log(f"dynamics: failed ({type(e).__name__}: {e})")
-        return {"status": "failed", "reason": f"{type(e).__name__}: {e}"}
+        why = " ".join(f"{type(e).__name__}: {e}".split())  # (MuJoCo's errors span lines)
+        log(f"dynamics: failed ({why})")
+        return {"status": "failed", "reason": why}
     if dyn is None:
         log("dynamics: no working range")
         return None

@@ -108,3 +108,21 @@ def test_the_model_is_not_written_over_an_input_and_a_nan_names_the_four_bar(tmp
     code = main(["check", task, "--fourbar", str(bad)])
     err = capsys.readouterr().err.splitlines()
     assert code == 2 and err[0].startswith("fourbar check: error: fourbar: contains NaN")
+
+
+def test_the_model_goes_to_a_new_file_and_a_model_mujoco_refuses_is_a_failed_dynamics(tmp_path, capsys):
+    """``--mjcf`` naming a file that does not exist yet (the usual case) writes it; ``--dynamics`` for
+    links so thin that MuJoCo refuses their inertia reports a failed dynamics (exit 1), as a run does,
+    instead of a ModelError traceback."""
+    task, fbp = _write_case(tmp_path, [0, 0, 0])
+    model = tmp_path / "new" / "model.xml"
+    model.parent.mkdir()
+    code = main(["check", task, "--fourbar", fbp, "--simulate", "--mjcf", str(model)])
+    capsys.readouterr()
+    assert code in (0, 1) and model.read_text().startswith("<mujoco")
+    doc = json.loads(open(task).read())
+    thin = tmp_path / "thin.json"
+    thin.write_text(json.dumps({**doc, "units": "m", "dynamics": {"section": [1e-6, 1e-6]}}))
+    code = main(["check", str(thin), "--fourbar", fbp, "--dynamics", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 1 and out["dynamics"]["status"] == "failed" and "\n" not in out["dynamics"]["reason"]

@@ -74,17 +74,20 @@ def _dynamics(fourbar: Any, task: Any, closest: Any, mu_min: float) -> dict[str,
             spec = dynamics_from_json({}, task.units)
         except InputError as e:
             raise InputError("--dynamics", f"the task has no dynamics block, and {e}") from None
-    wr = arc_working_range(fourbar, closest, mu_min, task.ordered)
-    return dynamics_json(simulate_dynamics(fourbar, spec, closest, ordered=task.ordered, working=wr))
+    try:
+        wr = arc_working_range(fourbar, closest, mu_min, task.ordered)
+        return dynamics_json(simulate_dynamics(fourbar, spec, closest, ordered=task.ordered, working=wr))
+    except (RuntimeError, ValueError) as e:  # MuJoCo cannot model it (a ModelError): a status, as in a run
+        return {"status": "failed", "reason": " ".join(f"{type(e).__name__}: {e}".split())}
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.mjcf and not args.simulate:
+    if args.mjcf is not None and not args.simulate:
         raise InputError("--mjcf", "only makes sense with --simulate")
-    if args.mjcf:
+    if args.mjcf is not None:
         output_file(args.mjcf, "--mjcf")
         for option, path in (("--fourbar", args.fourbar), ("TASK", args.task)):
-            if os.path.exists(path) and os.path.samefile(path, args.mjcf):
+            if os.path.exists(path) and os.path.exists(args.mjcf) and os.path.samefile(path, args.mjcf):
                 raise InputError("--mjcf", f"{args.mjcf} is the {option} file; give another file name")
     task = load_task(task_path(args.task))
     given = load_fourbar(args.fourbar)
