@@ -171,6 +171,15 @@ def _poses(rows: Any) -> Array | None:
     return p if np.all(np.isfinite(p)) else None
 
 
+def _fourbar(fbj: Mapping[str, Any]) -> FourBar:
+    """The four-bar of a view's JSON, as the run gave it: not checked again as a user's file would be
+    (:meth:`FourBar.from_json` refuses coordinates beyond 1e9, which a synthesized four-bar may reach
+    for targets within the bound), nor is the page frame's scaled copy."""
+    return FourBar(ground=np.asarray(fbj["ground"], dtype=float),
+                   coupler=np.asarray(fbj["coupler"], dtype=float), crank=float(fbj["crank"]),
+                   follower=float(fbj["follower"]))
+
+
 def _usable(fb: FourBar | None) -> FourBar | None:
     return fb if fb is not None and fb.is_finite() and fb.ground_length > 0 and fb.coupler_length > 0 \
         else None
@@ -282,7 +291,7 @@ def _bounds(view: Mapping[str, Any], curves: Sequence[Array]) -> tuple[Array, Ar
     linkages = [view.get("fourbar"), (view.get("published") or {}).get("fourbar")]
     pts += [np.asarray(f["ground"], dtype=float) for f in linkages if f]
     if view.get("frames") and view.get("fourbar"):
-        A, B = pins_of_pose(FourBar.from_json(view["fourbar"]), np.asarray(view["frames"]["pose"]))
+        A, B = pins_of_pose(_fourbar(view["fourbar"]), np.asarray(view["frames"]["pose"]))
         pts += [np.column_stack([A.real, A.imag]), np.column_stack([B.real, B.imag])]
     allp = np.concatenate(pts)
     allp = allp[np.all(np.isfinite(allp), axis=1)]
@@ -348,7 +357,7 @@ def _scene(prefix: str, view: Mapping[str, Any], fbj: Mapping[str, Any] | None, 
 
 def _sector(fbj: Mapping[str, Any], pivot: str, work: Mapping[str, Any]) -> str:
     """The working range as a sector of the driven link's circle (SVG arc, world coordinates)."""
-    fb = FourBar.from_json(fbj)
+    fb = _fourbar(fbj)
     k = PIVOTS.index(pivot)
     c = fb.ground[k]
     r = fb.crank if k == 0 else fb.follower
@@ -502,8 +511,8 @@ def _template(name: str) -> str:
 def _curves(view: Mapping[str, Any]) -> tuple[list[Array], list[Array]]:
     """The coupler curves (world) of this run's four-bar and of the published one."""
     fbj, pub = view.get("fourbar"), view.get("published")
-    return (coupler_curves(FourBar.from_json(fbj)) if fbj else [],
-            coupler_curves(FourBar.from_json(pub["fourbar"])) if pub else [])
+    return (coupler_curves(_fourbar(fbj)) if fbj else [],
+            coupler_curves(_fourbar(pub["fourbar"])) if pub else [])
 
 
 def page_frame(box: tuple[Array, Array]) -> dict[str, Any]:

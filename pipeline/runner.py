@@ -541,10 +541,13 @@ def _motion(fb: FourBar, closest: Any, verification: Any) -> Any:
     traj = getattr(verification, "trajectory", None)
     if traj is not None and traj.steps:
         return traj.coupler_pose
-    from .fourbar import configuration, loops
+    from .fourbar import circuit_of, configuration, loops
 
-    lp = loops(fb)[int(max(closest.circuit[0], 0))]
-    phi, sig = lp.crank(np.linspace(0.0, 1.0, 200, endpoint=False))
+    lp = loops(fb)
+    k = int(circuit_of(fb, closest.crank_angle[:1], closest.sigma[:1])[0]) if len(closest.crank_angle) else -1
+    if not 0 <= k < len(lp):  # (closest.circuit numbers the arcs of drivable mode, not these loops)
+        return closest.pose  # no motion to show: the closest poses, as they are
+    phi, sig = lp[k].crank(np.linspace(0.0, 1.0, 200, endpoint=False))
     return configuration(fb, phi, sig).pose
 
 

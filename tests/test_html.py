@@ -594,12 +594,14 @@ def test_write_index_escapes_and_skips_missing_pages(tmp_path):
     assert "&lt;b&gt;x&lt;/b&gt;" in text and "a &amp; b" in text and "<a href" not in text
 
 
-@pytest.mark.parametrize("scale, offset", [(1e-5, 0.0), (1.0, 1e7), (1e4, -3e6)], ids=["tiny", "far", "huge"])
+@pytest.mark.parametrize("scale, offset", [(1e-5, 0.0), (1.0, 1e7), (1e4, -3e6), (1e7, 0.0)],
+                         ids=["tiny", "far", "huge", "beyond-1e9"])
 def test_a_linkage_of_any_size_and_place_is_drawn_in_the_page_frame(runs, opened, tmp_path, scale, offset):
     """The Hsieh run moved and scaled (a linkage 1e-5 wide, one 1e7 from the origin: map coordinates):
     the SVG's numbers stay near the page frame's 1000 (browsers draw in single precision: the tiny
     drawing was empty, the far one a staircase), and the moving coupler is still exactly at each
-    target's closest pose."""
+    target's closest pose. A synthesized four-bar beyond the 1e9 of a user's file is drawn too (the
+    page re-read it as a file: the run ended as bad input)."""
     run = runs["hsieh2017-9"]
     report = _report(run)
     task = load_task(Path(run.run_dir) / "task.json")

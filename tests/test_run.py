@@ -27,10 +27,11 @@ from pipeline.circuits import analyse
 from pipeline.cli import main
 from pipeline.closest import closest_poses
 from pipeline.errors import InputError
+from pipeline.executors import SerialExecutor
 from pipeline.fourbar import FourBar, configuration, grashof
 from pipeline.report import REPORT_KEYS, STATUS_DEFECT, STATUS_FAILED, STATUS_OK, assemble, dumps
 from pipeline.runner import FILES, TMP_PREFIX, execute, safe_name
-from pipeline.task import load_fourbar, load_task
+from pipeline.task import load_fourbar, load_task, task_from_json
 
 #: Agreement of the report with a re-analysis (same code path, rounding only).
 REANALYSIS_RTOL = 1e-9
@@ -410,3 +411,30 @@ def test_summary_names_errors_with_units_type_defects_verdict_and_files(run: dic
     assert report["grashof"] in text and "defects: none" in text
     assert f"simulation  {report['simulation']['verdict']}" in text
     assert str(run["dir"]) in text and "motion.mcap" in text
+
+
+def test_a_four_bar_beyond_the_input_bound_is_a_result_not_bad_input(tmp_path) -> None:
+    """Targets within the 1e9 bound of a task file can give a four-bar beyond it (here 3e11): the run
+    ends with its status; the page read the four-bar back as a user's file and ended the run as bad
+    input (exit 2) after every stage had run."""
+    poses = [[1.88e8, 1.21e8, -51.6], [1.33e8, 1.81e8, 0.0], [6.3e7, 1.98e8, 40.1], [-4e6, 1.71e8, 86.0],
+             [-2.7e7, 1.03e8, 120.0]]
+    task = task_from_json({"name": "huge", "angle_unit": "deg", "poses": poses})
+    outcome = execute(task, out=tmp_path / "runs", starts=4, seed=0, executor=SerialExecutor())
+    fb = outcome.report["fourbar"]
+    assert max(abs(v) for p in fb["ground"] + fb["coupler"] for v in p) > 1e9  # (the case in point)
+    assert outcome.report["status"] in ("verified", "defect", "inconclusive")
+    assert (Path(outcome.run_dir) / "report.html").stat().st_size > 0
+
+
+def test_a_linkage_mujoco_cannot_model_still_gets_its_animation(tmp_path) -> None:
+    """Targets 1e-7 apart: MuJoCo refuses the model (no trajectory), and the animation falls back to
+    the analytic motion of the first target's circuit, found from its crank angle: the closest poses'
+    ``circuit`` numbers the drivable arcs, and indexing the loops with it raised IndexError."""
+    task = task_from_json({"name": "tiny", "poses": [[0, 0, 0], [1e-7, 0, 0.3], [2e-7, 0.5e-7, 0.6],
+                                                     [1e-7, 2e-7, 0.9]]})
+    outcome = execute(task, out=tmp_path / "runs", starts=4, seed=0, executor=SerialExecutor())
+    assert outcome.report["status"] == "inconclusive"
+    assert "MuJoCo cannot build a model" in outcome.report["simulation"]["reason"]
+    with Image.open(Path(outcome.run_dir) / "motion.gif") as gif:
+        assert gif.n_frames > 1
