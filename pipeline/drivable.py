@@ -35,7 +35,7 @@ evolution's rows).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 from typing import Any
 
@@ -44,7 +44,7 @@ from numba import njit
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, metric_constants
-from .fourbar import FourBar, crank_interval_cosines, pins_of_pose, sigma_of
+from .fourbar import FourBar, circuit_of, crank_interval_cosines, pins_of_pose, sigma_of
 from .metric import Metric
 from .se2 import Array
 
@@ -328,6 +328,13 @@ class ArcPoses:
     mu_min: float
     ordered: bool
     phi: Array
+
+    def on_circuits(self) -> ClosestPoses:
+        """:attr:`closest` with ``circuit`` the index of the arc's circuit in
+        :func:`pipeline.fourbar.loops` of :attr:`fourbar`, what a report calls a circuit (the arc's own
+        index is what the synthesis needs, and costs no call of ``loops``)."""
+        c = self.closest
+        return replace(c, circuit=circuit_of(self.fourbar, c.crank_angle, c.sigma))
 
     @cached_property
     def drivability(self) -> Drivability:

@@ -326,8 +326,8 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
         # A0, as the synthesis returns it); else the global ones of the paper
         on_arc = (arc_closest(fb, task.poses, task.metric, mu_min, task.ordered, driver="A0")
                   if settings.drivable else None)
-        closest = on_arc.closest if on_arc is not None else closest_poses(fb, task.poses, task.metric,
-                                                                          warm_start=warm)
+        closest = on_arc.on_circuits() if on_arc is not None else closest_poses(fb, task.poses, task.metric,
+                                                                                warm_start=warm)
     else:  # numerical trouble: reported as the status "failed", never raised
         closest = result.closest
     assembled = bool(closest.assembled and fb.is_finite())
@@ -545,7 +545,7 @@ def _motion(fb: FourBar, closest: Any, verification: Any) -> Any:
 
     lp = loops(fb)
     k = int(circuit_of(fb, closest.crank_angle[:1], closest.sigma[:1])[0]) if len(closest.crank_angle) else -1
-    if not 0 <= k < len(lp):  # (closest.circuit numbers the arcs of drivable mode, not these loops)
+    if not 0 <= k < len(lp):
         return closest.pose  # no motion to show: the closest poses, as they are
     phi, sig = lp[k].crank(np.linspace(0.0, 1.0, 200, endpoint=False))
     return configuration(fb, phi, sig).pose

@@ -353,3 +353,24 @@ def test_the_reported_working_range_starts_within_half_a_turn_of_zero() -> None:
     assert rng(51.4, -234.5) == pytest.approx([51.4, -234.5])
     assert rng(-530.0, -400.0) == pytest.approx([-170.0, -40.0])
     assert str(rng(-0.0, 90.0)[0]) == "0.0"
+
+
+def test_the_reported_circuit_of_arc_closest_poses_is_the_circuit_not_the_arc() -> None:
+    """``arc_closest`` numbers its poses by arc (what the synthesis needs); a report's ``circuit`` is
+    the index in ``loops``: a double-rocker's targets on its circuit 1 were reported on "circuit 3"."""
+    from pipeline.fourbar import circuit_of
+
+    rng = np.random.default_rng(11)
+    seen = 0
+    for _ in range(200):
+        fb = _random_fourbar(rng)
+        q = np.column_stack([rng.normal(size=(5, 2)), rng.uniform(-np.pi, np.pi, 5)])
+        ac = arc_closest(fb, q, Metric.default_for(q), math.radians(20.0), False, driver="A0")
+        if ac is None:
+            continue
+        c = ac.on_circuits()
+        truth = circuit_of(ac.fourbar, c.crank_angle, c.sigma)
+        assert np.array_equal(c.circuit, truth) and np.all(truth >= 0)
+        assert np.array_equal(c.pose, ac.closest.pose)
+        seen += int(np.any(ac.closest.circuit != truth))
+    assert seen  # arcs numbered otherwise than their circuits were met
