@@ -230,7 +230,11 @@ def check_batch_options(tasks: Sequence[str], out: str, starts: int | None, seed
     for t in tasks:
         if not isinstance(t, str) or not t:
             raise InputError("TASK", f"must be paths of task files, not {t!r}")
-    return check_options(out, starts, seed)
+    folder = check_options(out, starts, seed)
+    if os.path.isdir(os.path.join(folder, INDEX_FILE)):  # found after every run otherwise
+        raise InputError("out", f"{os.path.join(folder, INDEX_FILE)} is a folder; the batch's index "
+                         "goes there")
+    return folder
 
 
 def run_batch(tasks: Sequence[str], *, out: str = "runs", starts: int | None = None, seed: int = 0,

@@ -123,3 +123,25 @@ def test_a_full_disk_while_the_run_writes_is_exit_2_and_leaves_nothing(tmp_path,
     assert code == 2 and err == [f"fourbar run: error: out: cannot write the run directory in {out}: "
                                  "No space left on device"]
     assert os.listdir(out) == []
+
+
+@pytest.mark.parametrize("command, folder", [(["exact", "figure3-5"], "burmester.png"),
+                                             (["exact", "figure3-5"], "exact.json"),
+                                             (["batch", "hsieh2017-9", "--quiet"], "index.html")])
+def test_a_folder_where_an_output_file_goes_is_refused_before_anything_runs(command, folder, tmp_path,
+                                                                              capsys):
+    """``exact`` wrote one of its two files and then raised IsADirectoryError; ``batch`` ran every
+    task and then raised writing its index."""
+    (tmp_path / "out" / folder).mkdir(parents=True)
+    code = main([*command, "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "is a folder" in err[0]
+    assert sorted(os.listdir(tmp_path / "out")) == [folder]
+
+
+@pytest.mark.parametrize("argv", [["exact", "figure3-5", "--out", ""],
+                                  ["bench", "--quick", "closest", "--json", ""]])
+def test_an_empty_output_path_is_refused(argv, capsys):
+    """(``exact --out ""`` and ``bench --json ""`` were taken as no option: exit 0, nothing written.)"""
+    assert main(argv) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

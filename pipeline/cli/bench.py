@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if "all" in names:
         names = list(BENCHMARKS)
     names = list(dict.fromkeys(names))
-    if args.json and args.json != "-":
+    if args.json is not None and args.json != "-":
         output_file(args.json, "--json")
     out: dict[str, Any] = {"machine": machine(), "quick": bool(args.quick), "benchmarks": {}}
     to_stdout = args.json == "-"

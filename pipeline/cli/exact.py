@@ -48,6 +48,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def _check_out(out: str) -> None:
+    if not out:
+        raise InputError("--out", "must name a folder")
     if os.path.exists(out) and not os.path.isdir(out):
         raise InputError("--out", f"{out} exists and is not a folder; give a folder (created if missing)")
     parent = os.path.dirname(os.path.abspath(out))
@@ -55,6 +57,9 @@ def _check_out(out: str) -> None:
         raise InputError("--out", f"cannot create {out}: its parent folder is missing or not writable")
     if os.path.isdir(out) and not os.access(out, os.W_OK):
         raise InputError("--out", f"{out} is not writable")
+    for name in (JSON_NAME, FIGURE_NAME):  # (a folder of that name: one file written, then a traceback)
+        if os.path.isdir(os.path.join(out, name)):
+            raise InputError("--out", f"{os.path.join(out, name)} is a folder; the file {name} goes there")
 
 
 def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
@@ -77,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     n = len(task.poses)
     if n < 5:
         raise InputError("poses", f"has {n}; exact synthesis (Burmester) needs at least five poses")
-    if args.out:
+    if args.out is not None:
         _check_out(args.out)
     idx = most_spread(task.poses, task.metric) if n > 5 else list(range(5))
     if n > 5:
@@ -85,13 +90,13 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
     ex = exact_fourbars(task, idx)
     text = dumps(finite_or_null(ex.to_json()))
-    if args.out:
+    if args.out is not None:
         _write(args.out, task, ex, text)
     if args.json:
         print(text)
     else:
         print(summary(task, ex))
-        if args.out:
+        if args.out is not None:
             print(f"wrote {os.path.join(args.out, JSON_NAME)} and {os.path.join(args.out, FIGURE_NAME)}")
     return 0 if ex.solutions else 1
 
