@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import os
+import warnings
 from collections.abc import Sequence
 from functools import cache
 from typing import IO, TYPE_CHECKING, Any
@@ -54,12 +55,15 @@ CLOSEST_STYLE = {"facecolor": "none", "edgecolor": "tab:red", "alpha": 1.0, "lw"
 
 @cache
 def pyplot() -> Any:
-    """``matplotlib.pyplot`` on the Agg backend (no display), imported on the first call."""
+    """``matplotlib.pyplot`` on the Agg backend (no display), imported on the first call. A character
+    that its fonts lack (a task named in Chinese, an emoji) is drawn as a box without a warning on
+    stderr for each figure: a run with ``--quiet`` prints nothing."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    warnings.filterwarnings("ignore", message=r"Glyph \d+ .*missing from", category=UserWarning)
     return plt
 
 

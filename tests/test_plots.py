@@ -130,3 +130,19 @@ def test_a_figure_is_drawn_once_when_saved_and_as_the_layout_engine_would_draw_i
     plot_poses(tmp_path / "engine.png", res.fourbar, task, res.closest)
     assert len(draws) == 2  # the check above can fail
     assert np.array_equal(mpimg.imread(tmp_path / "lean.png"), mpimg.imread(tmp_path / "engine.png"))
+
+
+def test_a_name_in_characters_the_fonts_lack_draws_without_a_warning(tmp_path) -> None:
+    """A task named in Chinese (validation accepts it) drew each figure with matplotlib's "Glyph …
+    missing from font" warnings on stderr, through ``--quiet``."""
+    import subprocess
+    import sys
+
+    code = (
+        "from pipeline.plots import plot_residual\n"
+        f"plot_residual({str(tmp_path / 'r.png')!r}, [3.0, 1.0, 0.5], title='四杆机构 🔧')\n"
+    )
+    p = subprocess.run([sys.executable, "-W", "error::UserWarning", "-c", code], capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0 and p.stderr == "", p.stderr
+    _png(tmp_path / "r.png")
