@@ -523,16 +523,30 @@ def write_motion(
     Steps are logged up to the first one with a non-finite value (JSON has no NaN); the summary's
     ``stopped`` says so. The file is finished in every case.
     """
+    # every argument checked before the file is opened: an error raised inside the block would leave a
+    # finished file of a motion that was never written
     _check_shapes(trajectory)
     dt_ns = timestep_ns(trajectory.timestep)
     steps = step_indices(trajectory.time, trajectory.timestep)
+    if len(steps) and int(steps[-1]) * dt_ns >= 2**63:  # MCAP times are uint64 nanoseconds
+        raise InputError("trajectory.timestep", f"{trajectory.timestep!r} s puts the last step beyond the "
+                         "2^63 ns (292 years) of a log time")
+    if not isinstance(fourbar, FourBar):
+        raise InputError("fourbar", f"must be a FourBar, not {type(fourbar).__name__}")
+    if metric is not None and np.shape(getattr(metric, "G", metric)) != (3, 3):
+        raise InputError("metric", "must be a Metric (or its 3×3 matrix G)")
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise InputError("chunk_size", f"must be a positive number of bytes, not {chunk_size!r}")
     tgt = _as_poses(targets, "targets")
     cls = _as_poses(closest, "closest")
     if len(cls) != len(tgt):
         raise InputError("closest", f"needs one pose per target ({len(tgt)}), got {len(cls)}")
     reached_list = None
     if reached is not None:
-        reached_list = [bool(r) for r in reached]
+        try:
+            reached_list = [bool(r) for r in reached]
+        except TypeError:
+            raise InputError("reached", f"must be one flag per target, not {reached!r}"[:160]) from None
         if len(reached_list) != len(tgt):
             raise InputError("reached", f"needs one flag per target ({len(tgt)}), got {len(reached_list)}")
     n_ok, stopped = _finite_prefix(trajectory)

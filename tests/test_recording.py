@@ -305,3 +305,20 @@ def test_step_templates_write_exactly_the_json_of_the_reference_dicts(tmp_path):
         tf, st = step_payloads(*args)
         want += [(TOPIC_TF, dumps(tf)), (TOPIC_STATE, dumps(st))]
     assert got == want
+
+
+@pytest.mark.parametrize("bad, field", [({"fourbar": None}, "fourbar"), ({"metric": "x"}, "metric"),
+                                        ({"chunk_size": 0}, "chunk_size"), ({"reached": 5}, "reached"),
+                                        ({"timestep": 1e9}, "trajectory.timestep")])
+def test_bad_arguments_raise_before_the_file_is_opened(tmp_path, bad, field):
+    """These raised AttributeError, TypeError or struct.error from inside the writing, after the file
+    had been made: a finished file (or a truncated one) of a motion that was never written."""
+    traj = motion(50)
+    if "timestep" in bad:  # steps 1e9 s apart: beyond MCAP's uint64 nanoseconds
+        traj = analytic_trajectory(FB, np.linspace(0.0, 1.0, 50), timestep=bad.pop("timestep"))
+    tg, cl = targets_and_closest()
+    kw = {"fourbar": FB, "targets": tg, "closest": cl, **bad}
+    with pytest.raises(InputError) as e:
+        write_motion(tmp_path / "m.mcap", traj, **kw)
+    assert e.value.field == field
+    assert not (tmp_path / "m.mcap").exists()
