@@ -61,6 +61,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike
 
+from .errors import InputError
 from .fourbar import FourBar, Loop, configuration, loops
 from .metric import Metric
 from .se2 import Array, to_affine
@@ -153,7 +154,16 @@ def closest_poses(
     global search runs anyway when there is no usable warm start).
     A four-bar that does not assemble gives ``distance = inf`` and NaN poses.
     """
-    q = np.array(poses, dtype=float, order="C").reshape(-1, 3)  # a fresh copy: one kernel signature
+    if not isinstance(fourbar, FourBar) or not isinstance(metric, Metric):
+        raise InputError("fourbar" if not isinstance(fourbar, FourBar) else "metric",
+                         "must be a FourBar and a Metric (see pipeline.load_fourbar, Metric.from_points)")
+    try:
+        q = np.array(poses, dtype=float, order="C")  # a fresh copy: one kernel signature
+    except (TypeError, ValueError):
+        raise InputError("poses", "must be numbers: one pose [x, y, θ] or a list of them") from None
+    if q.ndim not in (1, 2) or q.shape[-1] != 3:
+        raise InputError("poses", f"must be one pose [x, y, θ] or a list of them, not shape {q.shape}")
+    q = q.reshape(-1, 3)
     lp = loops(fourbar)
     if not lp or len(q) == 0:
         return _empty(len(q))

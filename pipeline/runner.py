@@ -179,6 +179,13 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     temporary folder is removed.
     """
     t0 = time.perf_counter()
+    from .synthesis import check_callers
+
+    check_callers(executor=executor, progress=progress)
+    if not isinstance(penalties, bool):
+        raise InputError("penalties", f"must be true or false, not {penalties!r}")
+    if not isinstance(out, (str, os.PathLike)):
+        raise InputError("out", f"must be a folder's path, not {out!r}")
     task = resolve_task(task)
     out = check_options(out, starts, seed)
     n_starts = DEFAULT_STARTS if starts is None else int(starts)

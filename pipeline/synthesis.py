@@ -352,6 +352,9 @@ def synthesize(
     :func:`pipeline.evolution.evolve`; ``keep`` distinct results are returned as ``candidates``;
     ``progress(line)`` gets one line per stage. Bad options raise :class:`InputError`.
     """
+    if not isinstance(task, Task):
+        raise InputError("task", f"must be a Task (see pipeline.load_task), not {type(task).__name__}")
+    check_callers(penalties=penalties, executor=executor, progress=progress)
     _check_int(starts, "starts", 1, MAX_STARTS)
     _check_int(seed, "seed", 0, None)
     _check_int(max_iterations, "max_iterations", 1, None)
@@ -454,6 +457,20 @@ def _reporter(progress: Callable[[str], None], total: int) -> Callable[[int, Out
 def _rank(c: Candidate) -> tuple[bool, bool, float]:
     m = c.errors.metric_rms
     return (not c.feasible, not np.isfinite(m), m if np.isfinite(m) else np.inf)
+
+
+def check_callers(*, penalties: Any = None, executor: Any = None, progress: Any = None) -> None:
+    """:class:`InputError` unless ``penalties`` is a :class:`PenaltySettings`, ``executor`` an
+    :class:`Executor` and ``progress`` a callable (each or None): the options that are objects, which
+    would otherwise fail deep inside as an AttributeError."""
+    if penalties is not None and not isinstance(penalties, PenaltySettings):
+        raise InputError("penalties", "must be a PenaltySettings (PenaltySettings.off() for none, or "
+                         "pipeline.penalties.default_settings)")
+    if executor is not None and not all(callable(getattr(executor, m, None)) for m in ("run", "map")):
+        raise InputError("executor", "must be an Executor (pipeline.executors.get_executor('serial'), "
+                         "'processes' or 'dask')")
+    if progress is not None and not callable(progress):
+        raise InputError("progress", "must be a function of one line of text, or None")
 
 
 def _check_int(v: Any, name: str, lo: int, hi: int | None) -> None:

@@ -344,3 +344,20 @@ def test_a_fresh_process_compiles_the_kernel_into_its_cache_and_agrees(tmp_path)
         metric = Metric.from_points(rng.normal(size=(3, 2)))
         assert closest_poses(fb, rng.normal(size=(5, 3)), metric).distance.tolist() == theirs
     assert list(tmp_path.rglob("closest._kernel-*.nbi")) and list(tmp_path.rglob("closest._kernel-*.nbc"))
+
+
+@pytest.mark.parametrize("poses, fourbar, metric, field", [
+    ([[0.0, 0.0], [1.0, 0.0]], None, None, "poses"),  # pairs, not poses
+    ([0.0, 0.0, 0.0, 1.0, 0.0, 0.0], None, None, "poses"),  # a flat list: no silent reshape into two
+    ("abc", None, None, "poses"),
+    ([[0.0, 0.0, 0.0]], {"crank": 1}, None, "fourbar"),
+    ([[0.0, 0.0, 0.0]], None, "metric", "metric"),
+])
+def test_bad_arguments_name_themselves(poses, fourbar, metric, field) -> None:
+    from pipeline.errors import InputError
+
+    fb = FourBar(np.array([[0.0, 0.0], [1.0, 0.2]]), np.array([[0.3, 0.5], [0.9, 0.1]]), 0.4, 0.9)
+    m = Metric.from_points([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(InputError) as e:
+        closest_poses(fb if fourbar is None else fourbar, poses, m if metric is None else metric)
+    assert e.value.field == field

@@ -206,3 +206,23 @@ def test_a_polished_start_has_the_status_of_its_polish(hsieh) -> None:
     polished = [c for c in res.all if c.result.history and c.result.history[-1].penalties == ("polish",)]
     assert polished
     assert all(c.status in ("converged", "iteration_limit") for c in polished)
+
+
+@pytest.mark.parametrize("kwargs, field", [({"task": None}, "task"), ({"task": "hsieh2017-9"}, "task"),
+                                           ({"penalties": True}, "penalties"),
+                                           ({"executor": "serial"}, "executor"),
+                                           ({"progress": 1}, "progress")])
+def test_the_api_names_a_bad_argument(hsieh, kwargs, field) -> None:
+    """Objects of the wrong kind failed deep inside (AttributeError, TypeError) instead of naming the
+    argument, as the numbers always did."""
+    from pipeline.runner import execute
+
+    args = {"task": hsieh, "starts": 1, **kwargs}
+    with pytest.raises(InputError) as e:
+        synthesize(**args)
+    assert e.value.field == field
+    bad_run = {"penalties": "no", "executor": "serial", "progress": 5, "out": None}
+    for name, value in bad_run.items():
+        with pytest.raises(InputError) as e:
+            execute(hsieh, starts=1, **{name: value})
+        assert e.value.field == name
