@@ -591,8 +591,9 @@ def evolve(
         held, kinds = ac.held()
         inner = np.nonzero(ac.at_end == 0)[0]
         A6, b6 = end_rows(f, X[held], kinds, Yq[held], L, Linv_T, mu_min)
-        ok = np.all(np.isfinite(A6), axis=(1, 2)) & np.all(np.isfinite(b6), axis=1)
-        if not np.all(ok):  # a singular end system: the target keeps its five normal rows
+        if not math.isfinite(A6.sum() + b6.sum()):  # (one sum: this is the evolution's inner loop)
+            ok = np.all(np.isfinite(A6), axis=(1, 2)) & np.all(np.isfinite(b6), axis=1)
+            # a singular end system: the target keeps its five normal rows
             inner = np.sort(np.concatenate([inner, held[~ok]]))
             held, A6, b6 = held[ok], A6[ok], b6[ok]
         return (np.concatenate([A5[inner].reshape(-1, 10), A6.reshape(-1, 10)]),
