@@ -163,9 +163,10 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
     try:
         if os.path.isdir(p):
             raise InputError(what, f"{p} is a directory, not a file")
-        if not stat.S_ISREG(os.stat(p).st_mode):  # a fifo would block, /dev/zero never end
-            raise InputError(what, f"{p} is not a regular file (a device, fifo or socket)")
-        if os.path.getsize(p) > MAX_FILE_BYTES:
+        mode = os.stat(p).st_mode
+        if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):  # (a pipe: `fourbar run <(make-task)`)
+            raise InputError(what, f"{p} is not a file (a device or a socket: /dev/zero would never end)")
+        if stat.S_ISREG(mode) and os.path.getsize(p) > MAX_FILE_BYTES:
             raise too_big
         with open(p, "rb") as fh:
             raw = fh.read(MAX_FILE_BYTES + 1)  # (a file that grows while it is read)

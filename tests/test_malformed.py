@@ -9,6 +9,7 @@ also holds bytes that are not UTF-8: it is bad input either way).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -17,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from pipeline.cli import main
+from pipeline.errors import InputError
 
 DATA = Path(__file__).parent / "data" / "malformed"
 EXPECTED: dict[str, str] = json.loads((DATA / "EXPECTED.json").read_text())
@@ -68,15 +70,32 @@ def test_directory_as_task(capsys: pytest.CaptureFixture[str], tmp_path: Path) -
     assert "directory" in _bad_run(capsys, tmp_path, str(d))
 
 
-def test_a_fifo_or_a_device_as_task_is_refused_without_reading(capsys: pytest.CaptureFixture[str],
-                                                                 tmp_path: Path) -> None:
-    """A fifo would block the read until a writer comes, ``/dev/zero`` never ends."""
+def test_a_device_as_task_is_refused_without_reading_and_a_pipe_is_read_to_the_limit(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """``/dev/zero`` would never end; a pipe (``fourbar run <(make-task)``) is read, up to the size
+    limit of a task file however much its writer sends."""
     import os
+    import threading
 
+    from pipeline.task import MAX_FILE_BYTES, read_document
+
+    assert "not a file (a device" in _bad_run(capsys, tmp_path, "/dev/zero")
     fifo = tmp_path / "task.json"
     os.mkfifo(fifo)
-    for path in (str(fifo), "/dev/zero"):
-        assert "not a regular file" in _bad_run(capsys, tmp_path, path)
+
+    def send(data: bytes) -> None:
+        with open(fifo, "wb") as fh, contextlib.suppress(BrokenPipeError):
+            fh.write(data)
+
+    writer = threading.Thread(target=send, args=(b'{"poses": [[0, 0, 0], [1, 0.5, 0.3], [2, 0.8, 0.6]]}',))
+    writer.start()
+    assert read_document(fifo)["poses"][2] == [2, 0.8, 0.6]
+    writer.join()
+    writer = threading.Thread(target=send, args=(b" " * (MAX_FILE_BYTES + 10),))
+    writer.start()
+    with pytest.raises(InputError, match="larger than"):
+        read_document(fifo)
+    writer.join()
 
 
 def test_a_late_duplicate_among_many_poses_is_named(capsys: pytest.CaptureFixture[str],
