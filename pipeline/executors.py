@@ -211,11 +211,12 @@ def _end_workers(procs: list[Any]) -> None:
 
 
 def reset_terminating_signals() -> None:
-    """In a process forked from the command's: SIGTERM and SIGHUP end it at once again (the command
-    turns them into interrupts for its own clean-up, :mod:`pipeline.cli`), so that a pool's
-    ``terminate`` and a kill do what they say."""
+    """In a process forked from the command's: SIGTERM and SIGHUP end it at once again where the
+    command turned them into interrupts for its own clean-up (:mod:`pipeline.cli`), so that a pool's
+    ``terminate`` and a kill do what they say; a signal that is ignored (``nohup``) stays ignored."""
     for s in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(s, signal.SIG_DFL)
+        if signal.getsignal(s) not in (signal.SIG_IGN, signal.SIG_DFL, None):
+            signal.signal(s, signal.SIG_DFL)
 
 
 def _watch_parent(pid: int) -> None:

@@ -147,3 +147,37 @@ def test_a_terminated_run_ends_its_workers_and_removes_its_folder(sig: signal.Si
     while any(_alive(p) for p in kids) and time.monotonic() - t < 10.0:
         time.sleep(0.1)
     assert not any(_alive(p) for p in kids)
+
+
+def test_a_run_under_nohup_ignores_a_hangup(task: Path, tmp_path: Path) -> None:
+    """``nohup`` ignores SIGHUP before the command starts: the command must leave it ignored (it put
+    its own handler in its place, and a closed terminal ended the run)."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "pipeline", "run", str(task), "--out", str(out), "--starts", "16", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    deadline = time.monotonic() + TIMEOUT_S
+    while proc.poll() is None and time.monotonic() < deadline and len(_descendants(proc.pid)) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGHUP)
+    _, err = proc.communicate(timeout=TIMEOUT_S)
+    assert proc.returncode in (0, 1), err
+    assert _check(out, hidden_allowed=False) == (1, 0)
+
+
+def test_a_terminated_batch_writes_its_summary_and_exits_with_the_signal(task: Path, tmp_path: Path) -> None:
+    """``fourbar batch`` turns an interrupt into rows (the summary is still written); a SIGTERM made it
+    exit 130, as for Ctrl-C, instead of 143."""
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "pipeline", "batch", str(task), str(task), str(task), "--out", str(out),
+           "--starts", "16", "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + TIMEOUT_S
+    while proc.poll() is None and time.monotonic() < deadline and len(_descendants(proc.pid)) < 2:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=TIMEOUT_S)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert b"terminated (SIGTERM)" in err
+    assert any(name.endswith(".csv") for name in os.listdir(out))

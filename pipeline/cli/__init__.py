@@ -67,10 +67,21 @@ class Terminated(KeyboardInterrupt):
 
 
 _reset_at_fork = False
+#: The terminating signal that ended the command, if one did (:func:`terminated_by`).
+_terminated_by: int | None = None
 
 
 def _terminate(signum: int, _frame: Any) -> None:
+    global _terminated_by
+    _terminated_by = signum
     raise Terminated(signum)
+
+
+def terminated_by() -> int | None:
+    """The signal (SIGTERM, SIGHUP) that ended the command, None if none did: for a command that turns
+    an interrupt into a result of its own (``fourbar batch`` still writes its summary) and must still
+    exit with ``128 + signal``."""
+    return _terminated_by
 
 
 @contextmanager
@@ -80,13 +91,15 @@ def _terminating_as_interrupts() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    global _reset_at_fork
+    global _reset_at_fork, _terminated_by
+    _terminated_by = None
     if not _reset_at_fork:  # a child forked at any moment (a worker before its initializer runs)
         from ..executors import reset_terminating_signals
 
         os.register_at_fork(after_in_child=reset_terminating_signals)
         _reset_at_fork = True
-    previous = {s: signal.signal(s, _terminate) for s in TERMINATING}
+    # a signal the caller ignores (``nohup`` sets SIGHUP so) stays ignored, here and in the children
+    previous = {s: signal.signal(s, _terminate) for s in TERMINATING if signal.getsignal(s) is signal.SIG_DFL}
     try:
         yield
     finally:
