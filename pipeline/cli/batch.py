@@ -2,13 +2,14 @@
 
 Exit status: 0 if every task was verified defect-free, 1 if some finished unverified or failed (bad
 task file, an exception, a worker that kept dying: each is a row of the table), 2 if the batch's own
-arguments are bad (nothing is run then), 130 if interrupted (the table of what finished is still
-printed and written).
+arguments are bad (nothing is run then), 130 if interrupted, 143 or 129 if terminated by SIGTERM or
+SIGHUP (the table of what finished is still printed and written in each case).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from typing import Any
 
@@ -95,6 +96,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"{ok}/{len(result.rows)} verified in {result.seconds:.1f} s; summary {result.csv_path}, "
               f"{result.index_path}")
     if result.interrupted:
+        from . import terminated_by
+
+        sig = terminated_by()
+        if sig is not None:  # a kill or a hangup: the summary written, the status of the signal
+            print(f"fourbar batch: terminated ({signal.Signals(sig).name})", file=sys.stderr)
+            return 128 + sig
         print("fourbar batch: interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT
     return result.exit_code
