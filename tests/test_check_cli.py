@@ -126,3 +126,22 @@ def test_the_model_goes_to_a_new_file_and_a_model_mujoco_refuses_is_a_failed_dyn
     code = main(["check", str(thin), "--fourbar", fbp, "--dynamics", "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 1 and out["dynamics"]["status"] == "failed" and "\n" not in out["dynamics"]["reason"]
+
+
+def test_the_model_is_not_written_over_a_built_in_task(tmp_path, capsys):
+    """The same-file guard compared ``--mjcf`` with the task's name, not its file: the model could
+    replace a built-in task file of the package."""
+    from pipeline.task import builtin_task_path
+
+    fb = tmp_path / "fb.json"
+    fb.write_text(json.dumps(read_document(builtin_task_path("hsieh2017-9"))["published_solution"]))
+    path = builtin_task_path("hsieh2017-9")
+    before = open(path).read()
+    try:
+        code = main(["check", "hsieh2017-9", "--fourbar", str(fb), "--simulate", "--mjcf", path])
+        after = open(path).read()
+    finally:  # (the package's file put back even when the guard fails)
+        with open(path, "w") as fh:
+            fh.write(before)
+    err = capsys.readouterr().err.splitlines()
+    assert code == 2 and "TASK" in err[0] and after == before

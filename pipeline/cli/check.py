@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--mjcf", "only makes sense with --simulate")
     if args.mjcf is not None:
         output_file(args.mjcf, "--mjcf")
-        for option, path in (("--fourbar", args.fourbar), ("TASK", args.task)):
+        for option, path in (("--fourbar", args.fourbar), ("TASK", task_path(args.task))):
             if os.path.exists(path) and os.path.exists(args.mjcf) and os.path.samefile(path, args.mjcf):
                 raise InputError("--mjcf", f"{args.mjcf} is the {option} file; give another file name")
     task = load_task(task_path(args.task))
@@ -125,7 +125,8 @@ def run(args: argparse.Namespace) -> int:
     if args.simulate:
         out["simulation"] = _simulate(fb, task, a.closest, args.mjcf)
     if args.dynamics:
-        out["dynamics"] = _dynamics(fb, task, on_arc.closest if on_arc is not None else a.closest, mu_min)
+        on = on_arc.on_circuits() if on_arc is not None else a.closest
+        out["dynamics"] = _dynamics(fb, task, on, mu_min)
     # drivable: the crank meets the targets on one drivable arc (the poses a run reports)
     drivable = on_arc is not None
     ok = (a.assembled and not a.defects.any and drivable
