@@ -64,7 +64,11 @@ def _check_shape(m: Array, w: Array, G: Array) -> None:
     ev = np.linalg.eigvalsh(S)
     if not ev[-1] > 0 or ev[0] <= COLLINEAR_TOL * ev[-1]:
         raise InputError("feature_points", collinear)
-    spread = math.sqrt(ev[-1] / total)  # RMS distance from the barycenter along the longer axis
+    # the spread of the points themselves (those with weight), unweighted: one heavy point must not
+    # shrink it (weights 1, 1, 1e8 on a unit triangle are a well-posed metric)
+    held = m[w > 0]
+    e = held - held.mean(axis=0)
+    spread = math.sqrt(float(np.max(np.linalg.eigvalsh(e.T @ e))) / len(held))
     unit = np.array([1.0, 1.0, spread])  # G in lengths of the spread, times the spread
     evG = np.linalg.eigvalsh(G * unit[:, None] * unit[None, :])
     if not evG[0] > CONDITION_TOL * evG[-1]:

@@ -143,3 +143,11 @@ def test_default_metric_is_a_square_scaled_to_the_targets():
     # coincident positions: side a quarter of 1
     m1 = Metric.default_for(np.array([[1, 1, 0], [1, 1, 1], [1, 1, 2.0]]))
     assert np.allclose(np.ptp(m1.points, axis=0), [0.25, 0.25])
+
+
+def test_one_heavy_weight_does_not_make_the_points_far_from_the_origin() -> None:
+    """The spread that the distance from the coupler origin is measured against is the points', not
+    their weighted scatter: weights 1, 1, 1e8 on a unit triangle (a point that dominates the metric)
+    were refused as lying 20,000 spreads away."""
+    m = Metric.from_points([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], [1.0, 1.0, 1e8])
+    assert m.mass == pytest.approx(1e8 + 2)
