@@ -810,7 +810,8 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
     rec = IterationRecord(iteration=len(result.history), residual=result.residual, step=1.0, H=0.0,
                           max_delta=0.0, accepted=True, penalties=("polish",))
     # the start's status is the polish's now: its tolerances met, or its evaluations used up
-    status = Status.CONVERGED if ls.status > 0 else Status.ITERATION_LIMIT
+    status = (result.status if result.status == Status.DIVERGED  # (never feasible: kept so)
+              else Status.CONVERGED if ls.status > 0 else Status.ITERATION_LIMIT)
     return EvolutionResult(fourbar=ac.fourbar, closest=ac.closest, status=status,
                            history=result.history + (rec,), residual=res,
                            message=f"{result.message}; polished on the drivable arc (trust-region "

@@ -162,9 +162,19 @@ class _Log:
 
 
 #: Errors writing the run directory that come from where it is written (a full disk, a quota, a
-#: read-only or vanished folder): reported as a problem of ``out``, after the folder is removed.
-STORAGE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.ENOENT,
-                            errno.EIO})
+#: read-only file system, a failing device): reported as a problem of ``out``, after the folder is
+#: removed; so are a refused or vanished file of the run directory itself (:func:`_about_storage`).
+STORAGE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO})
+FOLDER_ERRORS = frozenset({errno.EACCES, errno.EPERM, errno.ENOENT})
+
+
+def _about_storage(e: OSError, tmp: str) -> bool:
+    """Whether ``e`` is about where the run is written rather than a fault of the program (a missing
+    template, say, which must stay a traceback)."""
+    if e.errno in STORAGE_ERRORS:
+        return True
+    name = e.filename if isinstance(e.filename, str) else ""
+    return e.errno in FOLDER_ERRORS and bool(name) and os.path.abspath(name).startswith(os.path.abspath(tmp))
 
 
 def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] = DEFAULT_OUT,
@@ -212,7 +222,7 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
         if log is not None:
             log.close()
         shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(e, OSError) and e.errno in STORAGE_ERRORS:  # the disk, not the program
+        if isinstance(e, OSError) and _about_storage(e, tmp):  # the disk, not the program
             raise InputError("out", f"cannot write the run directory in {out}: {e.strerror}") from None
         raise
     return RunOutcome(run_dir=run_dir, report=report, exit_code=int(report["exit_code"]))

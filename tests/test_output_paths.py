@@ -18,6 +18,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.errors import InputError
+from pipeline.executors import SerialExecutor
 from pipeline.fourbar import FourBar
 from pipeline.paths import output_file, output_folder
 from pipeline.recording import analytic_trajectory, write_motion
@@ -145,3 +146,23 @@ def test_an_empty_output_path_is_refused(argv, capsys):
     """(``exact --out ""`` and ``bench --json ""`` were taken as no option: exit 0, nothing written.)"""
     assert main(argv) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_an_error_that_is_not_about_the_run_directory_stays_an_error(tmp_path, monkeypatch):
+    """Only the disk's errors, or a refused or vanished file of the run directory itself, become
+    "cannot write the run directory": a missing file elsewhere (a template, say) is the program's
+    fault and must not be dressed as bad input."""
+    import errno
+
+    from pipeline import recording
+    from pipeline.runner import execute
+    from pipeline.task import builtin_task_path
+
+    def missing(*args, **kwargs):
+        raise FileNotFoundError(errno.ENOENT, "No such file or directory", "/nowhere/template.json")
+
+    monkeypatch.setattr(recording, "write_motion", missing)
+    out = tmp_path / "out"
+    with pytest.raises(FileNotFoundError):
+        execute(builtin_task_path("hsieh2017-9"), out=out, starts=1, executor=SerialExecutor())
+    assert os.listdir(out) == []
