@@ -363,8 +363,7 @@ def _sector(fbj: Mapping[str, Any], pivot: str, work: Mapping[str, Any]) -> str:
     r = fb.crank if k == 0 else fb.follower
     a, b = float(work["from"]), float(work["to"])
     sweep = b - a
-    title = (f"<title>working range: crank {math.degrees(a):.1f}° to {math.degrees(b):.1f}° "
-             f"({escape(str(work['source']))})</title>")
+    title = f"<title>working range: crank {_range_text(a, b)} ({escape(str(work['source']))})</title>"
     if abs(sweep) >= 2.0 * math.pi - ANGLE_SLACK:
         return (f'<circle id="working-range" class="working" cx="{_n(c[0])}" cy="{_n(c[1])}" r="{_n(r)}">'
                 f"{title}</circle>")
@@ -595,10 +594,16 @@ def _linkage(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
                                                                                              "C3")))]
     w = view.get("working")
     if w:
-        a = math.degrees(float(wrap(w["from"])))  # from within ±180°, the sweep kept
-        b = a + math.degrees(w["to"] - w["from"])
-        pairs.append(("working range", f'{a:.1f}° → {b:.1f}° ({escape(w["source"])})'))
+        pairs.append(("working range", f'{_range_text(w["from"], w["to"])} ({escape(w["source"])})'))
     return _kv(pairs)
+
+
+def _range_text(a: float, b: float) -> str:
+    """A working range ``(from, to)`` (radians) as ``"20.0° → 340.0°"``: ``from`` within ±180°, the
+    sweep kept, no ``-0.0``."""
+    start = math.degrees(float(wrap(a)))
+    end = start + math.degrees(b - a)
+    return f"{round(start, 1) + 0.0:.1f}° → {round(end, 1) + 0.0:.1f}°"
 
 
 def _motion_caption(view: Mapping[str, Any]) -> str:

@@ -352,6 +352,10 @@ def test_the_page_marks_the_driven_pivot_and_the_working_range(runs, tmp_path):
         page = render(rep, page_data(rep, task, fb))
         d = re.search(r'id="working-range" class="working" d="([^"]+)"', page)
         assert re.search(rf"A[^ ]+ 0 {flags} ", d.group(1)), d.group(1)
+    # a range unwrapped past a turn reads from within ±180°, in the table and the sector's tooltip alike
+    rep = {**report_b0, "drivable": {"working_range_deg": [380.0, 700.0]}}
+    page = render(rep, page_data(rep, task, fb))
+    assert page.count("20.0° → 340.0°") == 2 and "380.0" not in page.split("<script")[0]
 
 
 # --- in the browser ---------------------------------------------------------------------------------

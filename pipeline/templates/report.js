@@ -19,9 +19,11 @@
   function page(p) { return [(p[0] - frame.center[0]) * frame.scale, (p[1] - frame.center[1]) * frame.scale]; }
   function pts(list) { return list.map(function (w) { var p = page(w); return p[0] + "," + p[1]; }).join(" "); }
   function fmt(v, d) { return (Math.round(v * Math.pow(10, d)) / Math.pow(10, d)).toFixed(d); }
-  // a length: 6 significant digits (a linkage may be 1e-5 or 1e6 long), with the task's unit
+  // a coordinate: decimals for about 5 significant digits of the linkage's size (it may be 1e-5 long,
+  // or 25 long and 1e7 from the origin), the task's unit once after the pair
   var unit = view.units ? " " + view.units : "";
-  function len(v) { return Number(v.toPrecision(6)) + unit; }
+  var decimals = Math.max(0, Math.min(12, 4 - Math.floor(Math.log10(view.size > 0 ? view.size : 1))));
+  function len(v) { return v.toFixed(decimals); }
   // an angle in degrees within (−180°, 180°], as the table gives it
   function wrapDeg(a) { var w = ((a + 180) % 360 + 360) % 360 - 180; return w === -180 ? 180 : w; }
 
@@ -87,7 +89,7 @@
     $("crank-readout").textContent = "φ = " + fmt(wrapDeg(angle * DEG), 2) + "° at " + view.pivot + ", σ = " +
       (sign < 0 ? "−1" : "+1") + (pose ? "" : ": does not assemble here");
     $("pose-readout").textContent = pose ? "· coupler at x = " + len(pose[0]) + ", y = " + len(pose[1]) +
-      ", θ = " + fmt(wrapDeg(pose[2] * DEG), 2) + "°" : "";
+      unit + ", θ = " + fmt(wrapDeg(pose[2] * DEG), 2) + "°" : "";
   }
   function setCrank(angle, sign) {
     select(-1);
