@@ -568,6 +568,9 @@ def test_view_opens_a_batch_index_and_points_at_run_directories(runs, tmp_path):
     assert code == 2 and "it holds run directories" in err and len(err.strip().splitlines()) == 1
     write_index(out / "index.html", [])
     assert _cli(["view", str(out), "--no-open"]) == (0, f"{(out / 'index.html').resolve()}\n", "")
+    # the index itself, as the top-level help names it (it was refused: "neither a run directory …")
+    index = (out / "index.html").resolve()
+    assert _cli(["view", str(out / "index.html"), "--no-open"]) == (0, f"{index}\n", "")
 
 
 def test_batch_writes_an_index_linking_every_run(tmp_path):

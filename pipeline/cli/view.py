@@ -36,12 +36,13 @@ def page_path(arg: str) -> Path:
         page = p / PAGE_FILE
         if not page.is_file() and (p / INDEX_FILE).is_file():  # a batch's output folder
             page = p / INDEX_FILE
-    elif p.name == PAGE_FILE:
+    elif p.name in (PAGE_FILE, INDEX_FILE):  # a run's page, or a batch's index, given itself
         page = p
     elif p.suffix == ".json":
         page = p.parent / PAGE_FILE
     else:
-        raise InputError("RUN_DIR", f"{arg} is neither a run directory nor its report.json")
+        raise InputError("RUN_DIR", f"{arg} is neither a run directory, its report.json or report.html, "
+                         f"nor a batch's {INDEX_FILE}")
     if not page.is_file():
         runs = sorted(d for d in page.parent.glob(f"*/{PAGE_FILE}"))
         hint = (f"; it holds run directories, e.g. {runs[-1].parent}" if runs
