@@ -210,21 +210,10 @@ def _end_workers(procs: list[Any]) -> None:
             p.join(timeout=5.0)
 
 
-def reset_terminating_signals() -> None:
-    """In a process forked from the command's: SIGTERM and SIGHUP end it at once again where the
-    command turned them into interrupts for its own clean-up (:mod:`pipeline.cli`), so that a pool's
-    ``terminate`` and a kill do what they say; a signal that is ignored (``nohup``) stays ignored."""
-    for s in (signal.SIGTERM, signal.SIGHUP):
-        if signal.getsignal(s) not in (signal.SIG_IGN, signal.SIG_DFL, None):
-            signal.signal(s, signal.SIG_DFL)
-
-
 def _watch_parent(pid: int) -> None:
     """In a worker: exit when the process that made the pool is gone. A parent killed outright (SIGKILL)
     cannot shut its pool down, and its workers would wait on the task queue for ever (they hold its
     write end themselves), keeping the fork server alive too."""
-
-    reset_terminating_signals()
 
     def watch() -> None:
         while not _gone(pid):
@@ -406,7 +395,6 @@ def _side_main(conns: list[Any], prepare: Callable[[], Any] | None) -> None:
     answered with ``(ok, value or exception, traceback text, seconds)``, until ``None`` or the end of
     the pipe (the process that made it is gone). Ctrl-C is left to that process, which ends this one."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    reset_terminating_signals()
     failed: BaseException | None = None
     if prepare is not None:
         try:

@@ -77,6 +77,15 @@ def _terminate(signum: int, _frame: Any) -> None:
     raise Terminated(signum)
 
 
+def _reset_in_child() -> None:
+    """In a process forked from the command's (a worker, the figures' process): SIGTERM and SIGHUP end
+    it at once again where this module turned them into interrupts, so that a pool's ``terminate`` and
+    a kill do what they say; a signal that was ignored (``nohup``) stays ignored."""
+    for s in TERMINATING:
+        if signal.getsignal(s) is _terminate:
+            signal.signal(s, signal.SIG_DFL)
+
+
 def terminated_by() -> int | None:
     """The signal (SIGTERM, SIGHUP) that ended the command, None if none did: for a command that turns
     an interrupt into a result of its own (``fourbar batch`` still writes its summary) and must still
@@ -94,9 +103,7 @@ def _terminating_as_interrupts() -> Iterator[None]:
     global _reset_at_fork, _terminated_by
     _terminated_by = None
     if not _reset_at_fork:  # a child forked at any moment (a worker before its initializer runs)
-        from ..executors import reset_terminating_signals
-
-        os.register_at_fork(after_in_child=reset_terminating_signals)
+        os.register_at_fork(after_in_child=_reset_in_child)
         _reset_at_fork = True
     # a signal the caller ignores (``nohup`` sets SIGHUP so) stays ignored, here and in the children
     previous = {s: signal.signal(s, _terminate) for s in TERMINATING if signal.getsignal(s) is signal.SIG_DFL}
