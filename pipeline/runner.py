@@ -48,7 +48,7 @@ from .fourbar import FourBar, grashof
 from .paths import make_folder, output_folder
 from .penalties import PenaltySettings, default_settings
 from .report import assemble, finite_or_null, write_json
-from .synthesis import StartLine
+from .synthesis import StartLine, check_callers
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -189,8 +189,6 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     temporary folder is removed.
     """
     t0 = time.perf_counter()
-    from .synthesis import check_callers
-
     check_callers(executor=executor, progress=progress)
     if not isinstance(penalties, bool):
         raise InputError("penalties", f"must be true or false, not {penalties!r}")
@@ -499,19 +497,15 @@ def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min
     """The dynamics sweep (:mod:`pipeline.dynamics`) and its files: ``dynamics.csv``, ``dynamics.xml``
     and ``torque.png`` (sent to ``figures``, like the run's other figures). ``None`` when there is no
     working range, a failed ``dynamics`` object when the sweep raised."""
-    from . import dynamics, mjcf, plots
+    from . import mjcf, plots
 
     assert task.dynamics is not None
 
     log("dynamics: driving the crank at constant speed in MuJoCo …")
-    try:
-        wr = dynamics.arc_working_range(fb, closest, mu_min, task.ordered)
-        dyn = dynamics.simulate_dynamics(fb, task.dynamics, closest, ordered=task.ordered, working=wr,
-                                         progress=log)
-    except (RuntimeError, ValueError) as e:  # numerical trouble is a status, never a crash
-        why = " ".join(f"{type(e).__name__}: {e}".split())  # (MuJoCo's errors span lines)
-        log(f"dynamics: failed ({why})")
-        return {"status": "failed", "reason": why}
+    dyn = dynamics_sweep(fb, task.dynamics, closest, mu_min, task.ordered, progress=log)
+    if isinstance(dyn, dict):
+        log(f"dynamics: failed ({dyn['reason']})")
+        return dyn
     if dyn is None:
         log("dynamics: no working range")
         return None
@@ -522,6 +516,21 @@ def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min
     s = dyn.to_json()
     log(f"dynamics: {s['status']}; peak torque {s['torque_peak_Nm']} N·m, peak power {s['power_peak_W']} W")
     return dyn
+
+
+def dynamics_sweep(fb: FourBar, spec: Any, closest: Any, mu_min: float, ordered: bool,
+                   progress: Callable[[str], None] | None = None) -> Any:
+    """The dynamics sweep (:func:`pipeline.dynamics.simulate_dynamics`) of ``fb`` over the working
+    range of the drivable arc of ``closest``: its result, ``None`` without a working range, or a failed
+    ``dynamics`` object when the sweep raised (numerical trouble, a model MuJoCo refuses: a status,
+    never a crash), its reason on one line (MuJoCo's errors span lines)."""
+    from . import dynamics
+
+    try:
+        wr = dynamics.arc_working_range(fb, closest, mu_min, ordered)
+        return dynamics.simulate_dynamics(fb, spec, closest, ordered=ordered, working=wr, progress=progress)
+    except (RuntimeError, ValueError) as e:
+        return {"status": "failed", "reason": " ".join(f"{type(e).__name__}: {e}".split())}
 
 
 def dynamics_json(dyn: Any) -> dict[str, Any]:
@@ -558,10 +567,10 @@ def _motion(fb: FourBar, closest: Any, verification: Any) -> Any:
     traj = getattr(verification, "trajectory", None)
     if traj is not None and traj.steps:
         return traj.coupler_pose
-    from .fourbar import circuit_of, configuration, loops
+    from .fourbar import configuration, loops
 
     lp = loops(fb)
-    k = int(circuit_of(fb, closest.crank_angle[:1], closest.sigma[:1])[0]) if len(closest.crank_angle) else -1
+    k = int(closest.circuit[0]) if len(closest.circuit) else -1  # (indices into lp: see _stages)
     if not 0 <= k < len(lp):
         return closest.pose  # no motion to show: the closest poses, as they are
     phi, sig = lp[k].crank(np.linspace(0.0, 1.0, 200, endpoint=False))

@@ -64,8 +64,7 @@ def _simulate(fourbar: Any, task: Any, closest: Any, mjcf: str | None) -> dict[s
 
 
 def _dynamics(fourbar: Any, task: Any, closest: Any, mu_min: float) -> dict[str, Any]:
-    from ..dynamics import arc_working_range, simulate_dynamics
-    from ..runner import dynamics_json
+    from ..runner import dynamics_json, dynamics_sweep
     from ..task import dynamics_from_json
 
     spec = task.dynamics
@@ -74,11 +73,7 @@ def _dynamics(fourbar: Any, task: Any, closest: Any, mu_min: float) -> dict[str,
             spec = dynamics_from_json({}, task.units)
         except InputError as e:
             raise InputError("--dynamics", f"the task has no dynamics block, and {e}") from None
-    try:
-        wr = arc_working_range(fourbar, closest, mu_min, task.ordered)
-        return dynamics_json(simulate_dynamics(fourbar, spec, closest, ordered=task.ordered, working=wr))
-    except (RuntimeError, ValueError) as e:  # MuJoCo cannot model it (a ModelError): a status, as in a run
-        return {"status": "failed", "reason": " ".join(f"{type(e).__name__}: {e}".split())}
+    return dynamics_json(dynamics_sweep(fourbar, spec, closest, mu_min, task.ordered))
 
 
 def run(args: argparse.Namespace) -> int:
