@@ -540,15 +540,15 @@ def _fourbar_in_frame(frame: Mapping[str, Any], fbj: Mapping[str, Any] | None) -
             "crank": float(fbj["crank"]) * k, "follower": float(fbj["follower"]) * k}
 
 
-def _figures(view: Mapping[str, Any], curves: Sequence[Array], pub_curves: Sequence[Array]) -> str:
+def _figures(view: Mapping[str, Any], curves: Sequence[Array], pub_curves: Sequence[Array],
+             world_box: tuple[Array, Array]) -> str:
     """The drawing of this run and, when the task has one, of the published linkage, on one scale, in
-    the page frame ``view["frame"]``."""
+    the page frame ``view["frame"]`` (made from ``world_box``, :func:`_bounds` of both)."""
     frame = view["frame"]
     k = float(frame["scale"])
     pv = {**view, "outline": (np.asarray(view["outline"], dtype=float) * k).tolist(),
           "targets": _in_frame(frame, view["targets"]).tolist()}
-    lo, hi = _bounds(view, [*curves, *pub_curves])
-    box = (_in_frame(frame, lo), _in_frame(frame, hi))
+    box = (_in_frame(frame, world_box[0]), _in_frame(frame, world_box[1]))
     fbj = _fourbar_in_frame(frame, view.get("fourbar"))
     closest = _in_frame(frame, [c["pose"] for c in view["closest"]]) if view["closest"] else None
     on_page = [_in_frame(frame, c) for c in curves]
@@ -625,7 +625,8 @@ def render(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
     """The page's HTML text from the report and its :func:`page_data` (to which it adds the page frame
     of the drawing, :func:`page_frame`, for the script)."""
     curves, pub_curves = _curves(view)
-    view = {**view, "frame": page_frame(_bounds(view, [*curves, *pub_curves]))}
+    box = _bounds(view, [*curves, *pub_curves])
+    view = {**view, "frame": page_frame(box)}
     task = report.get("task") or {}
     name = str(task.get("name") or "run")
     units = f" ({escape(str(task['units']))})" if task.get("units") else ""
@@ -642,8 +643,8 @@ def render(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
     files = (report.get("files") or {}).values()
     slider = view.get("slider") or {"lo": -math.pi, "hi": math.pi}
     body = Template(_template("body.html")).substitute(
-        name=escape(name), units=units, verdict=_verdict(report), figures=_figures(view, curves, pub_curves),
-        targets=targets,
+        name=escape(name), units=units, verdict=_verdict(report),
+        figures=_figures(view, curves, pub_curves, box), targets=targets,
         linkage=_linkage(report, view), comparison=comparison,
         chart=residual_chart(synthesis.get("history")) or "<p>no history</p>",
         synthesis=escape(f"{synthesis.get('status', '—')}, {synthesis.get('starts', '—')} starts, seed "

@@ -634,19 +634,23 @@ class Inspection:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
+    def messages_on(self, topic: str) -> int:
+        """How many messages the file holds on ``topic`` (decodable or not)."""
+        return sum(ch["messages"] for ch in self.channels if ch["topic"] == topic)
+
     def no_dynamics(self) -> str | None:
         """Why there is no dynamics summary although the file has ``/fourbar/dynamics`` messages (none
         of them decodes); None if it has none (a log without dynamics) or a summary."""
-        n = sum(ch["messages"] for ch in self.channels if ch["topic"] == TOPIC_DYNAMICS)
+        n = self.messages_on(TOPIC_DYNAMICS)
         return f"none of the {n} {TOPIC_DYNAMICS} messages decodes as fourbar.Dynamics JSON" \
             if n and self.dynamics is None else None
 
     def no_motion(self) -> str:
         """Why there is no motion summary (when ``motion`` is None): no ``/fourbar/state`` message at
         all, or that many that do not decode."""
-        n = sum(ch["messages"] for ch in self.channels if ch["topic"] == TOPIC_STATE)
-        return (f"none of the {n} /fourbar/state messages decodes as fourbar.State JSON" if n else
-                "the file holds no /fourbar/state messages")
+        n = self.messages_on(TOPIC_STATE)
+        return (f"none of the {n} {TOPIC_STATE} messages decodes as fourbar.State JSON" if n else
+                f"the file holds no {TOPIC_STATE} messages")
 
 
 #: What a path that is not a regular file is instead (by its ``stat`` file type).

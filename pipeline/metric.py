@@ -56,7 +56,8 @@ def _check_shape(m: Array, w: Array, G: Array) -> None:
     collinear = "are collinear (or carry no weight); give at least 3 points not on one line"
     if not total > 0:
         raise InputError("feature_points", collinear)
-    d = m - (w @ m) / total
+    c = (w @ m) / total  # the barycenter
+    d = m - c
     with np.errstate(over="ignore", invalid="ignore"):
         S = (d * w[:, None]).T @ d
     if not (np.all(np.isfinite(S)) and np.all(np.isfinite(G))):
@@ -72,7 +73,7 @@ def _check_shape(m: Array, w: Array, G: Array) -> None:
     unit = np.array([1.0, 1.0, spread])  # G in lengths of the spread, times the spread
     evG = np.linalg.eigvalsh(G * unit[:, None] * unit[None, :])
     if not evG[0] > CONDITION_TOL * evG[-1]:
-        far = float(np.linalg.norm((w @ m) / total))
+        far = float(np.linalg.norm(c))
         raise InputError("feature_points", f"lie {far:.3g} from the coupler origin, {far / spread:.3g} "
                          f"times their spread {spread:.3g}: too far for their rotation to be measured; "
                          "give points nearer the coupler frame's origin")
