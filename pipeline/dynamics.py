@@ -60,7 +60,7 @@ import numpy as np
 from .circuits import defects
 from .closest import ClosestPoses
 from .fourbar import FourBar, configuration, loops
-from .mjcf import COUPLER, CRANK, DRIVE, FOLLOWER, LOOP, MOTOR, START, Inertial, build_mjcf, compile_model
+from .mjcf import COUPLER, CRANK, DRIVE, FOLLOWER, LOOP, START, Inertial, build_mjcf, compile_model
 from .se2 import Array
 from .simulate import DEAD_POINT_STOP, crank_stops
 from .trajectory import PINS
@@ -472,9 +472,7 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
                      motor_inertia=MOTOR_INERTIA_RATIO * mm.inertia_scale, timestep=dt, qvel=qvel)
     model = compile_model(xml)
     data = mujoco.MjData(model)
-    mujoco.mj_resetDataKeyframe(model, data, model.key(START).id)
-    for joint, speed in zip((CRANK, COUPLER, FOLLOWER, MOTOR), qvel, strict=True):
-        data.joint(joint).qvel[0] = speed  # as loaded (the text round-trips), whatever the joints' order
+    mujoco.mj_resetDataKeyframe(model, data, model.key(START).id)  # the speeds too (the text round-trips)
     if progress is not None:
         progress(f"dynamics: {steps} steps of {dt * 1e3:.4g} ms at {spec.rpm:g} rpm "
                  f"{'counter-clockwise' if omega > 0 else 'clockwise'}, {math.degrees(wr.span):.1f}° "

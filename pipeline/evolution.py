@@ -328,19 +328,15 @@ def _equilibrate(N: Array, F: Array) -> None:
     linkage 1e6 long the first swamp the second in the elimination (zero pivots, non-finite rows).
     Scaling by powers of two is exact; systems that are not so badly scaled are left as they are, so
     that their elimination and its rounding are unchanged."""
-    lo, hi = math.inf, 0.0
+    big = np.zeros(N.shape[0])  # each row's largest entry
     for i in range(N.shape[0]):
-        big = 0.0
         for c in range(N.shape[1]):
-            big = max(big, abs(N[i, c]))
-        lo, hi = min(lo, big), max(hi, big)
+            big[i] = max(big[i], abs(N[i, c]))
+    lo, hi = big.min(), big.max()
     if not (lo > 0.0 and hi < math.inf and hi > ROW_SCALE_RATIO * lo):
         return
     for i in range(N.shape[0]):
-        big = 0.0
-        for c in range(N.shape[1]):
-            big = max(big, abs(N[i, c]))
-        f = math.ldexp(1.0, -math.frexp(big)[1])
+        f = math.ldexp(1.0, -math.frexp(big[i])[1])
         for c in range(N.shape[1]):
             N[i, c] *= f
         for c in range(F.shape[1]):
