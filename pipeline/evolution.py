@@ -246,7 +246,7 @@ def end_gradient(s: Array, X: Array, code: int, cos_mu: float, gX: Array, gs: Ar
 
 
 def end_rows(fourbar: FourBar, X: Array, kinds: list[str], Yq: Array, L: Array, Linv_T: Array,
-             mu_min: float) -> tuple[Array, Array]:
+             mu_min: float) -> tuple[Array, Array, bool]:
     """Rows for targets matched at an end of their drivable arc (:mod:`pipeline.drivable`).
 
     There the closest pose cannot slide along the motion: it is the configuration fixed by the five
@@ -254,23 +254,25 @@ def end_rows(fourbar: FourBar, X: Array, kinds: list[str], Yq: Array, L: Array, 
     ``kinds`` per target). Differentiating all six, ``N6 ṗ = −F_s ṡ`` with ``N6 (6×6)`` their gradients
     in the metric's coordinates, so ``J = −N6⁻¹ F_s`` is the whole motion of the pose and the rows are
     ``J ṡ ≈ q − p`` in all six coordinates. ``X (m, 2, 3)`` closest poses, ``Yq (m, 6)`` targets.
-    Returns ``A (m, 6, 10)``, ``b (m, 6)`` (not finite where ``N6`` is singular). Compiled:
-    :func:`_end_rows_kernel`.
+    Returns ``A (m, 6, 10)``, ``b (m, 6)`` (not finite where ``N6`` is singular) and whether every
+    number of them is finite (found by the kernel as it writes them: the evolution's inner loop need
+    not look again). Compiled: :func:`_end_rows_kernel`.
     """
     m = len(X)
     A, b = np.empty((m, 6, 10)), np.empty((m, 6))
     codes = np.array([END_KINDS.index(k) for k in kinds], dtype=np.int64)
     c = np.ascontiguousarray
-    _end_rows_kernel(fourbar.params, c(X, dtype=float), codes, c(Yq, dtype=float).reshape(m, 6),
-                     c(L, dtype=float), c(Linv_T, dtype=float), math.cos(mu_min), A, b)
-    return A, b
+    finite = _end_rows_kernel(fourbar.params, c(X, dtype=float), codes, c(Yq, dtype=float).reshape(m, 6),
+                              c(L, dtype=float), c(Linv_T, dtype=float), math.cos(mu_min), A, b)
+    return A, b, bool(finite)
 
 
 @njit(cache=True, error_model="numpy")
 def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv_T: Array, cos_mu: float,
-                     A: Array, b: Array) -> None:
-    """:func:`end_rows`: fills ``A (m, 6, 10)`` and ``b (m, 6)``; ``N6 A_j = −F_s`` is solved by
-    Gaussian elimination with partial pivoting."""
+                     A: Array, b: Array) -> bool:
+    """:func:`end_rows`: fills ``A (m, 6, 10)`` and ``b (m, 6)``, and returns whether all of them is
+    finite; ``N6 A_j = −F_s`` is solved by Gaussian elimination with partial pivoting."""
+    finite = True
     dX, Fs = np.empty((5, 2, 3)), np.empty((5, 10))
     gX, gs = np.empty((2, 3)), np.empty(10)
     N, F = np.empty((6, 6)), np.empty((6, 10))
@@ -309,10 +311,13 @@ def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv
                 for i in range(k + 1, 6):
                     acc -= N[k, i] * A[j, i, c]
                 A[j, k, c] = acc / N[k, k]
+                finite = finite and math.isfinite(A[j, k, c])
         for r in range(2):
             for c in range(3):
                 b[j, 3 * r + c] = Yq[j, 3 * r + c] - (X[j, r, 0] * L[0, c] + X[j, r, 1] * L[1, c]
                                                       + X[j, r, 2] * L[2, c])
+                finite = finite and math.isfinite(b[j, 3 * r + c])
+    return finite
 
 
 #: Rows of ``N6`` whose largest entries differ by more than this factor are scaled before the
@@ -586,8 +591,8 @@ def evolve(
             return A5.reshape(-1, 10), b5.reshape(-1), np.repeat(np.arange(n), 5)
         held, kinds = ac.held()
         inner = np.nonzero(ac.at_end == 0)[0]
-        A6, b6 = end_rows(f, X[held], kinds, Yq[held], L, Linv_T, mu_min)
-        if not math.isfinite(A6.sum() + b6.sum()):  # (one sum: this is the evolution's inner loop)
+        A6, b6, finite = end_rows(f, X[held], kinds, Yq[held], L, Linv_T, mu_min)
+        if not finite:
             ok = np.all(np.isfinite(A6), axis=(1, 2)) & np.all(np.isfinite(b6), axis=1)
             # a singular end system: the target keeps its five normal rows
             inner = np.sort(np.concatenate([inner, held[~ok]]))
@@ -787,9 +792,12 @@ def polish(result: EvolutionResult, targets: ArrayLike, metric: Metric, penaltie
         J = -np.einsum("nik,nkl->nil", Q, A5)  # (n, 6, 10): the normal part of −∂p/∂s
         held, kinds = ac.held()
         if len(held):
-            A6, _ = end_rows(fb, X[held], kinds, Yq[held], L, Linv_T, mu_min)
-            ok = np.all(np.isfinite(A6), axis=(1, 2))  # else a singular end system: the normal rows
-            J[held[ok]] = -A6[ok]
+            A6, _, finite = end_rows(fb, X[held], kinds, Yq[held], L, Linv_T, mu_min)
+            if finite:
+                J[held] = -A6
+            else:  # a singular end system: that target keeps the normal rows
+                ok = np.all(np.isfinite(A6), axis=(1, 2))
+                J[held[ok]] = -A6[ok]
         return J.reshape(-1, 10)
 
     try:

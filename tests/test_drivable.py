@@ -238,8 +238,8 @@ def test_end_rows_move_the_pose_with_the_end_of_its_arc(unit):
                 phi = getattr(a, end)
                 kind = a.lo_end if end == "lo" else a.hi_end
                 X = to_affine(_end_pose(fb, phi, a.sigma, kind))
-                J, _ = end_rows(fb, X, [kind], m.coords(X).reshape(1, 6), L, np.linalg.inv(L).T, mu0)
-                assert np.all(np.isfinite(J))
+                J, _, finite = end_rows(fb, X, [kind], m.coords(X).reshape(1, 6), L, np.linalg.inv(L).T, mu0)
+                assert finite and np.all(np.isfinite(J))
                 s, eps = fb.params, 1e-6 * unit
                 fd = np.zeros((6, 10))
                 for k in range(10):
@@ -374,3 +374,19 @@ def test_the_reported_circuit_of_arc_closest_poses_is_the_circuit_not_the_arc() 
         assert np.array_equal(c.pose, ac.closest.pose)
         seen += int(np.any(ac.closest.circuit != truth))
     assert seen  # arcs numbered otherwise than their circuits were met
+
+
+def test_end_rows_say_whether_their_numbers_are_finite() -> None:
+    """The flag the evolution trusts instead of looking at the rows again: False as soon as one number
+    is not finite (here a pose with NaN), True for a regular end system."""
+    rng = np.random.default_rng(3)
+    fb, a = _with_open_arc(rng, math.radians(30.0))
+    m = Metric.from_points(rng.normal(size=(4, 2)))
+    X = to_affine(_end_pose(fb, a.lo, a.sigma, a.lo_end))
+    args = (m.coords(X).reshape(1, 6), m.L, np.linalg.inv(m.L).T, math.radians(30.0))
+    A, b, finite = end_rows(fb, X, [a.lo_end], *args)
+    assert finite and np.all(np.isfinite(A)) and np.all(np.isfinite(b))
+    bad = X.copy()
+    bad[0, 0, 2] = np.nan
+    A, b, finite = end_rows(fb, bad, [a.lo_end], *args)
+    assert not finite and not (np.all(np.isfinite(A)) and np.all(np.isfinite(b)))

@@ -187,9 +187,9 @@ def test_a_singular_end_system_falls_back_to_the_normal_rows(hsieh, monkeypatch)
     calls = []
 
     def singular(*args, **kwargs):
-        A, b = real(*args, **kwargs)
+        A, b, _ = real(*args, **kwargs)
         calls.append(len(A))
-        return np.full_like(A, np.nan), np.full_like(b, np.nan)
+        return np.full_like(A, np.nan), np.full_like(b, np.nan), False
 
     monkeypatch.setattr(evolution, "end_rows", singular)
     with warnings.catch_warnings():
