@@ -210,6 +210,41 @@ def _end_workers(procs: list[Any]) -> None:
             p.join(timeout=5.0)
 
 
+#: Signals held back while this process forks (:func:`_signals_held`).
+HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_held_mask: set[int] | None = None  # the mask before the hold, while one is on
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Ctrl-C, SIGTERM and SIGHUP held back while this process forks (it forks only while no other
+    thread runs, so holding them in this thread holds them for the process): a handler that raises
+    (Ctrl-C's, :mod:`pipeline.cli`'s) would otherwise run inside the interpreter's at-fork hooks,
+    which swallow the exception ("Exception ignored in _releaseLock"), and the interrupt would be lost
+    (a run killed then went on to the end). The signal is delivered when the hold ends; a child starts
+    with the mask as it was (:func:`_release_in_child`)."""
+    global _held_mask
+    if threading.current_thread() is not threading.main_thread() or _held_mask is not None:
+        yield
+        return
+    _held_mask = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+    try:
+        yield
+    finally:
+        mask, _held_mask = _held_mask, None
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+def _release_in_child() -> None:
+    global _held_mask
+    if _held_mask is not None:
+        mask, _held_mask = _held_mask, None
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+
+
+os.register_at_fork(after_in_child=_release_in_child)
+
+
 def _watch_parent(pid: int) -> None:
     """In a worker: exit when the process that made the pool is gone. A parent killed outright (SIGKILL)
     cannot shut its pool down, and its workers would wait on the task queue for ever (they hold its
@@ -270,7 +305,8 @@ class ProcessExecutor(_Base):
         if self._pool is None:
             pool = self._shared_pool()
             if self._forked:
-                pool.submit(int)  # the first submission forks the workers
+                with _signals_held():
+                    pool.submit(int)  # the first submission forks the workers
 
     def _new_pool(self, n: int) -> ProcessPoolExecutor:
         with self._server() as ctx:
@@ -289,7 +325,7 @@ class ProcessExecutor(_Base):
             for stream in (sys.stdout, sys.stderr):
                 with contextlib.suppress(Exception):
                     stream.flush()
-        with _worker_environment():
+        with _worker_environment(), _signals_held():
             if method == "forkserver":
                 from multiprocessing import forkserver
 
