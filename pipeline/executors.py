@@ -222,7 +222,8 @@ def _signals_held() -> Iterator[None]:
     (Ctrl-C's, :mod:`pipeline.cli`'s) would otherwise run inside the interpreter's at-fork hooks,
     which swallow the exception ("Exception ignored in _releaseLock"), and the interrupt would be lost
     (a run killed then went on to the end). The signal is delivered when the hold ends; a child starts
-    with the mask as it was (:func:`_release_in_child`)."""
+    with the mask as it was (:func:`_release_in_child`). Only for a fork without exec: a process exec'd
+    inside the hold would keep the signals blocked (an exec keeps the mask; no at-fork hook runs)."""
     global _held_mask
     if threading.current_thread() is not threading.main_thread() or _held_mask is not None:
         yield
@@ -325,7 +326,10 @@ class ProcessExecutor(_Base):
             for stream in (sys.stdout, sys.stderr):
                 with contextlib.suppress(Exception):
                     stream.flush()
-        with _worker_environment(), _signals_held():
+        # Held only around a fork of this process: a process exec'd meanwhile (the fork server) would
+        # keep the mask for good, and so would every worker it forks (deaf to terminate()).
+        held = _signals_held() if method == FORK else contextlib.nullcontext()
+        with _worker_environment(), held:
             if method == "forkserver":
                 from multiprocessing import forkserver
 
@@ -633,7 +637,10 @@ class SideProcess(InlineCalls):
             process.join(PARENT_POLL_S)
         if process.is_alive():  # calls still running, or this process is failing: stop it
             process.terminate()
-            process.join()
+            process.join(PARENT_POLL_S)
+            if process.is_alive():  # deaf to SIGTERM (a mask or handler of the user's): killed
+                process.kill()
+                process.join()
         for conn in self._conns:
             conn.close()
         self._order = []

@@ -325,6 +325,45 @@ def test_a_pool_interrupted_as_it_starts_ends_its_workers_and_lets_the_process_e
     assert p.stdout.split() == ["2", "True"]
 
 
+BLOCKED = """
+import os, sys
+from pipeline.executors import ProcessExecutor, side_calls
+
+def blocked(_=None):
+    with open("/proc/self/status") as fh:
+        return next(int(line.split()[1], 16) for line in fh if line.startswith("SigBlk:"))
+
+if __name__ == "__main__":
+    ex = ProcessExecutor(workers=1)
+    ex.fork = sys.argv[1] == "fork"
+    with ex:
+        ex.start()
+        workers = ex.map(blocked, range(2))
+        with side_calls(ex) as side:
+            side.submit(blocked)
+            side_mask = side.results()
+    print(ex._forked, blocked(), *workers, *side_mask)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+@pytest.mark.parametrize("how", ["fork", "forkserver"])
+def test_no_process_started_here_holds_back_signals(how, tmp_path):
+    """The signals held while this process forks are held there only: a fork server started inside
+    the hold kept them blocked for good, with every worker it forked, and ``terminate()`` no longer
+    ended those workers (the test suite hung on its Dask cluster)."""
+    import subprocess
+
+    script = tmp_path / "blocked.py"
+    script.write_text(BLOCKED)
+    p = subprocess.run([sys.executable, str(script), how], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    forked, *masks = p.stdout.split()
+    assert forked == str(how == "fork")
+    held = sum(1 << (s - 1) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP))
+    assert all(int(m) & held == 0 for m in masks), f"blocked masks {masks} (here, workers, side)"
+
+
 # --- side calls: work beside the pool, in order ------------------------------------------------------
 def write_after(path: str, text: str, delay: float) -> str:
     time.sleep(delay)
