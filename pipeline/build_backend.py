@@ -8,6 +8,10 @@ CPU, not on the file's path or time. So the kernels can be compiled once when th
 * a wheel built here carries them in ``pipeline/__pycache__`` (a machine with another CPU or numba
   ignores them and compiles on its first run).
 
+From that cache the step then builds the extension module of :mod:`pipeline.kernels` (numba's
+ahead-of-time compiler; it needs a C compiler): a run that imports it needs neither numba's import nor
+its cache (about 0.7 s less per process). Where that part fails the cache alone serves.
+
 The build environment holds the same numba, numpy and scipy that pip resolves for the install (the
 ``requires`` of ``pyproject.toml``), so the first ``fourbar run`` after an install loads the kernels
 instead of compiling them. Where that fails (no numba in a ``--no-build-isolation`` build, another
@@ -34,8 +38,20 @@ from setuptools.build_meta import (  # noqa: F401 (the hooks this backend leaves
     prepare_metadata_for_build_wheel,
 )
 
-#: What the child process runs: every kernel compiled (or found current) in the tree's cache.
-_COMPILE = "from pipeline.compiled import warm_up; warm_up()"
+#: What the child process runs (with numba's JIT): every kernel compiled (or found current) in the
+#: tree's numba cache, then the extension module of :mod:`pipeline.kernels` built from them
+#: (:func:`pipeline.compiled.build_ahead_of_time`); exit status
+#: 3 (the reason on stderr) when only that second step failed.
+_COMPILE = """
+import sys
+from pipeline import compiled
+compiled.warm_up()
+try:
+    compiled.build_ahead_of_time()
+except Exception as e:
+    print(f"{type(e).__name__}: {e}", file=sys.stderr)
+    sys.exit(3)
+"""
 
 
 def build_editable(wheel_directory: str, config_settings: dict | None = None,
@@ -60,6 +76,7 @@ def compile_kernels(root: str) -> bool:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([root, *([env["PYTHONPATH"]] if env.get("PYTHONPATH") else [])])
     env.pop("NUMBA_CACHE_DIR", None)  # the tree's own cache, where the installed package looks
+    env["FOURBAR_KERNELS"] = "jit"  # (the extension module is built from numba's kernels)
     t0 = time.perf_counter()
     try:
         done = subprocess.run([sys.executable, "-c", _COMPILE], cwd=root, env=env, stdin=subprocess.DEVNULL,
@@ -67,9 +84,14 @@ def compile_kernels(root: str) -> bool:
     except (OSError, subprocess.TimeoutExpired) as err:
         print(f"fourbar build: kernels not compiled ({err}); the first run compiles them", file=sys.stderr)
         return False
+    last = (done.stderr.strip().splitlines() or ["no message"])[-1]
+    if done.returncode == 3:
+        print(f"fourbar build: kernels compiled for numba's cache in {time.perf_counter() - t0:.1f} s, "
+              f"not ahead of time ({last}); runs load them from the cache", file=sys.stderr)
+        return True
     if done.returncode != 0:
-        last = (done.stderr.strip().splitlines() or ["no message"])[-1]
         print(f"fourbar build: kernels not compiled ({last}); the first run compiles them", file=sys.stderr)
         return False
-    print(f"fourbar build: kernels compiled in {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    print(f"fourbar build: kernels compiled in {time.perf_counter() - t0:.1f} s (numba's cache, and ahead "
+          "of time)", file=sys.stderr)
     return True

@@ -58,11 +58,11 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike
 
 from .errors import InputError
 from .fourbar import FourBar, Loop, configuration, loops
+from .kernels import kernel
 from .metric import Metric
 from .se2 import Array, to_affine
 
@@ -215,7 +215,7 @@ def _fallback(fourbar: FourBar, lp: list[Loop], q: Array, metric: Metric, idx: A
 
 
 # --- the kernel -----------------------------------------------------------------------------------
-@njit(cache=True, error_model="numpy")
+@kernel
 def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: float, cbar: complex,
             full: bool, n_loops: int, start0: float, half0: float, start1: float, half1: float,
             q: Array, warm_pose: Array, warm_angle: Array, coarse: bool, circle: Array, candidates: int,
@@ -371,7 +371,7 @@ def _kernel(ground: Array, coupler: Array, r1: float, r2: float, M: float, J: fl
             circuit[t] = 0 if off <= half0 + 1e-9 else 1
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _newton(ph: float, ps: float, alpha: complex, beta: complex, gamma: complex, ga: complex, gb: complex,
             gc: float, g0h: float, iterations: int) -> tuple[float, float]:
     """Newton's method on ``(G, H) = 0`` in both angles at once (module doc) from ``(φ, ψ)``, with

@@ -1,7 +1,9 @@
 """The numba kernels of the synthesis, compiled (or loaded from numba's on-disk cache) once per process,
 before any worker process starts.
 
-The kernels (:func:`pipeline.closest._kernel` and ``_newton``, the row kernels of
+Where the install compiled them ahead of time (:mod:`pipeline.kernels`), the kernels are functions of
+an extension module and there is nothing to compile or load here. Otherwise the kernels
+(:func:`pipeline.closest._kernel` and ``_newton``, the row kernels of
 :mod:`pipeline.evolution` and :mod:`pipeline.penalties`, the drivable arcs' :mod:`pipeline.drivable`)
 are compiled on their first call and cached on
 disk (``__pycache__`` next to their modules, or ``NUMBA_CACHE_DIR``); a later process loads them in a
@@ -26,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from . import closest, drivable, evolution, penalties
+from . import closest, drivable, evolution, kernels, penalties
 from .executors import Executor, InlineCalls, ProcessExecutor, fork_is_safe
 from .fourbar import FourBar, configuration
 from .metric import Metric
@@ -58,8 +60,9 @@ _done: float | None = None
 
 
 def cached() -> bool:
-    """Whether every kernel has a current entry in numba's cache (an index written for this source)."""
-    return all(_has_cache(k) for k in KERNELS)
+    """Whether every kernel is compiled already: the extension module of :mod:`pipeline.kernels` is in
+    use, or numba's cache has a current entry for each (an index written for this source)."""
+    return kernels.ahead_of_time() or all(_has_cache(k) for k in KERNELS)
 
 
 def _has_cache(kernel: Any) -> bool:
@@ -70,7 +73,10 @@ def _has_cache(kernel: Any) -> bool:
 
 
 def compiled_signatures() -> int:
-    """How many kernel signatures this process compiled rather than loaded from the cache."""
+    """How many kernel signatures this process compiled rather than loaded from the cache (none with
+    the extension module)."""
+    if kernels.ahead_of_time():
+        return 0
     return sum(sum(k.stats.cache_misses.values()) for k in KERNELS)
 
 
@@ -99,6 +105,40 @@ def warm_up(progress: Callable[[str], None] | None = None) -> float:
     if progress is not None and (cold or compiled_signatures()):
         progress(f"compiled the numerical kernels in {_done:.1f} s")
     return _done
+
+
+def build_ahead_of_time(directory: str | None = None) -> str:
+    """Compile the extension module of :mod:`pipeline.kernels` (the package's folder by default) from
+    :data:`KERNELS` as numba compiles them, and write its record; the module's file name. The process
+    must run numba's JIT (``FOURBAR_KERNELS=jit``, as the build backend sets it): every kernel is
+    compiled or loaded here first, which gives each the signature the package calls it with."""
+    if kernels.ahead_of_time():
+        raise RuntimeError(f"this process runs the extension module's kernels: set {kernels.ENV}=jit")
+    from numba.core import types, typing
+    from numba.pycc import CC
+
+    warm_up()  # (compiles what the cache lacks, some of it in a helper process)
+    _warm_poses()  # every kernel loaded in this process, from the cache
+    _warm_rows()
+    cc = CC(kernels.MODULE)
+    cc.target_cpu = "host"
+    cc.verbose = False
+    signatures = {}
+    for dispatcher in KERNELS:
+        # one signature, or several that differ only in which arrays the callers passed read-only: the
+        # module's function takes both, and an array that some signature has read-only is an input
+        sigs = [o.signature for o in dispatcher.overloads.values()]
+        plain = {tuple(kernels.writeable_type(a) for a in sig.args) for sig in sigs}
+        if len(plain) != 1 or len({sig.return_type for sig in sigs}) != 1:
+            raise RuntimeError(f"{dispatcher.__name__} has {len(plain)} signatures, not one")
+        (args,) = plain
+        readonly = [any(isinstance(sig.args[i], types.Array) and not sig.args[i].mutable for sig in sigs)
+                    for i in range(len(args))]
+        name = kernels.export_name(dispatcher.py_func)
+        cc.export(name, typing.signature(sigs[0].return_type, *args))(kernels.caller(dispatcher, len(args)))
+        signatures[name] = [kernels.argument_spec(a, ro) for a, ro in zip(args, readonly, strict=True)]
+    here = os.path.dirname(os.path.abspath(kernels.__file__))
+    return kernels.write_module(cc, directory or here, signatures)
 
 
 def prepare_workers(executor: Executor, side: InlineCalls | None = None) -> None:

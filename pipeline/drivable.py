@@ -40,11 +40,11 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, metric_constants
 from .fourbar import FourBar, circuit_of, crank_interval_cosines, pins_of_pose, sigma_of
+from .kernels import kernel
 from .metric import Metric
 from .se2 import Array
 
@@ -136,7 +136,7 @@ def _arc_of(row: Array) -> Arc:
     return Arc(lo, hi, sigma, bool(closed), END_KINDS[int(ke)], END_KINDS[int(kh)])
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _arcs_kernel(s: Array, mu_min: float, out: Array) -> int:
     """:func:`arcs` of the four-bar of shape parameters ``s (10,)``: fills rows of ``out (4, 6)``
     (:data:`ARC_COLUMNS`) and returns how many."""
@@ -380,7 +380,7 @@ def arc_closest(fb: FourBar, targets: ArrayLike, metric: Metric, mu_min: float, 
 
 
 # --- the kernel ------------------------------------------------------------------------------------
-@njit(cache=True, error_model="numpy")
+@kernel
 def _frame_at(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, cbar: complex,
               sigma: float, u: complex) -> tuple[complex, complex]:
     """The configuration at crank direction ``u = e^{iφ}`` and sign ``sigma``: the image of the
@@ -396,7 +396,7 @@ def _frame_at(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: f
     return A + rot * (cbar - a), rot
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _sq_dist(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
              cbar: complex, sigma: float, phi: float, cq: complex, rq: complex) -> tuple[float, float, float]:
     """Squared metric distance ``f = M |c − c_q|² + J |e^{iθ} − e^{iθ_q}|²`` from the configuration at
@@ -452,7 +452,7 @@ def _sq_dist(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: fl
     return f, f1, f2
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _refine_one(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
                 cbar: complex, sigma: float, cq: complex, rq: complex, phi: float, lo: float, hi: float,
                 iterations: int) -> tuple[float, float]:
@@ -485,7 +485,7 @@ def _refine_one(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
     return phi, f
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2: float, M: float, J: float,
                 cbar: complex, lo: float, hi: float, sigma: float, closed: bool, cq: Array, rq: Array,
                 ordered: bool, K: int, cuts: int, iterations: int, end_tol: float, phi_out: Array,
@@ -616,7 +616,7 @@ def _arc_kernel(A0: complex, B0: complex, a: complex, b: complex, r1: float, r2:
     return total
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _arcs_closest_kernel(s: Array, first: int, last: int, mu_min: float, M: float, J: float, cbar: complex,
                          q: Array, ordered: bool, K: int, cuts: int, iterations: int, end_tol: float,
                          out: Array, at_end: Array, arc_out: Array) -> tuple[int, int, float]:

@@ -61,12 +61,12 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
 from .drivable import END_KINDS, ArcPoses, arc_closest
 from .fourbar import FourBar, dyad_solve
+from .kernels import kernel
 from .metric import Metric
 from .penalties import PenaltyRows, PenaltySettings, penalty_rows
 from .se2 import Array, to_affine
@@ -191,7 +191,7 @@ def _rows(fourbar: FourBar, X: Array, Yq: Array, L: Array, Linv_T: Array) -> tup
     return A, b, Q
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def end_gradient(s: Array, X: Array, code: int, cos_mu: float, gX: Array, gs: Array) -> None:
     """The sixth constraint that fixes a configuration at an end of a drivable arc, at one affine pose
     ``X (2, 3)`` of the four-bar of shape parameters ``s (10,)`` (driven at A0): its gradient with
@@ -267,7 +267,7 @@ def end_rows(fourbar: FourBar, X: Array, kinds: list[str], Yq: Array, L: Array, 
     return A, b, bool(finite)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv_T: Array, cos_mu: float,
                      A: Array, b: Array) -> bool:
     """:func:`end_rows`: fills ``A (m, 6, 10)`` and ``b (m, 6)``, and returns whether all of them is
@@ -325,7 +325,7 @@ def _end_rows_kernel(s: Array, X: Array, codes: Array, Yq: Array, L: Array, Linv
 ROW_SCALE_RATIO = 2.0**36
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _equilibrate(N: Array, F: Array) -> None:
     """Scale each equation of ``N x = F`` (a row of both) by a power of two to a largest entry of
     ``N`` in [1/2, 1) when the rows' largest entries differ by more than :data:`ROW_SCALE_RATIO`. The
@@ -348,7 +348,7 @@ def _equilibrate(N: Array, F: Array) -> None:
             F[i, c] *= f
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _gradients_kernel(s: Array, X: Array, dX: Array, Fs: Array) -> None:
     """Gradients of ``F1 … F5`` at one affine displacement ``X (2, 3)``: fills ``dX (5, 2, 3)``
     and ``Fs (5, 10)``."""
@@ -377,7 +377,7 @@ def _gradients_kernel(s: Array, X: Array, dX: Array, Fs: Array) -> None:
         Fs[3 + i, o + 4] = -2.0 * s[o + 4]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _rows_kernel(s: Array, X: Array, Yq: Array, L: Array, Linv_T: Array, A: Array, b: Array, Q: Array
                  ) -> None:
     """:func:`_rows`: fills ``A (n, 5, 10)``, ``b (n, 5)``, ``Q (n, 6, 5)``."""

@@ -72,13 +72,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numba import njit
 
 from .circuits import defects, transmission_angles
 from .closest import ClosestPoses, metric_constants
 from .drivable import crank_labels, judge
 from .errors import InputError
 from .fourbar import DEAD_POINT_TOL, FourBar, crank_turns_fully, loops
+from .kernels import kernel
 from .metric import Metric
 from .se2 import Array
 
@@ -605,7 +605,7 @@ _TINY = float(np.finfo(float).tiny)
 _TWO_PI = 2.0 * np.pi
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _cdiv(nr: float, ni: float, dr: float, di: float) -> tuple[float, float]:
     """``(nr + i ni)/(dr + i di)`` as numpy divides complex numbers (Smith's method)."""
     if abs(dr) >= abs(di):
@@ -619,14 +619,14 @@ def _cdiv(nr: float, ni: float, dr: float, di: float) -> tuple[float, float]:
     return (nr * rat + ni) * scl, (ni * rat - nr) * scl
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _wrap(a: float) -> float:
     """:func:`pipeline.se2.wrap` of one angle (numpy's floating remainder)."""
     w = (a + np.pi) % _TWO_PI - np.pi  # fmod, moved to [0, 2π) as numpy's remainder does
     return w + _TWO_PI if w <= -np.pi else w
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _dyad(p0r: float, p0i: float, r: float, q0r: float, q0i: float, rho: float, h: float, ca: float,
           sa: float, sign: float) -> tuple[float, float, float, float]:
     """:func:`pipeline.fourbar.dyad_solve` of one configuration, the driver at angle ``a`` given as
@@ -643,7 +643,7 @@ def _dyad(p0r: float, p0i: float, r: float, q0r: float, q0i: float, rho: float, 
     return ar, ai, ar + (ur * x - ui * wi), ai + (ur * wi + ui * x)
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _chart_eval(s: Array, crank: bool, ca: float, sa: float, side: float, bx: float, by: float, sm: float,
                 sj: float, Y: Array) -> tuple[float, float]:
     """At a chart angle held fixed (``ca, sa``: its cosine and sine), for the shape vector ``s (10,)``:
@@ -676,7 +676,7 @@ def _chart_eval(s: Array, crank: bool, ca: float, sa: float, side: float, bx: fl
     return math.atan2(mi, mr), sin_a
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _following_kernel(s0: Array, h: float, es: float, phi: Array, sig: Array, bx: float, by: float,
                       sm: float, sj: float, mu: Array, dmu: Array, sa: Array, dsa: Array) -> None:
     """:func:`following_quantities` for the closest poses at crank angles ``phi (n,)`` and signs
@@ -747,7 +747,7 @@ def _following_kernel(s0: Array, h: float, es: float, phi: Array, sig: Array, bx
             dsa[j, k] = sas[k] + ds_a * da[k]
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _folding_kernel(s: Array, g: float, h: float, C: Array, dC: Array) -> None:
     """:func:`folding_quantities`: ``C (3,)``, ``dC (3, 10)`` of ``s (10,)`` with ground length ``g``
     and coupler length ``h``."""
@@ -772,7 +772,7 @@ def _folding_kernel(s: Array, g: float, h: float, C: Array, dC: Array) -> None:
             dC[i, k] = c1 * dN - c2 * dP
 
 
-@njit(cache=True, error_model="numpy")
+@kernel
 def _rows_kernel(C: Array, dC: Array, delta: Array, offset: Array, gain: float, weight: float, size: float,
                  square: bool, A: Array, b: Array, keep: Array) -> int:
     """:func:`_rows`: writes the active rows into ``A (m, 10)``, ``b (m,)`` and their quantities'

@@ -31,7 +31,8 @@ def test_a_run_after_the_build_compiles_nothing(tmp_path, monkeypatch):
     assert compiled
     root = Path(tree)
     assert list((root / "pipeline" / "__pycache__").glob("*.nbi")), "the cache is in the tree"
-    env = {**_env(root), "NUMBA_DEBUG_CACHE": "1"}
+    # numba's JIT (as where the extension module is stale): it loads every kernel from the copy's cache
+    env = {**_env(root), "NUMBA_DEBUG_CACHE": "1", "FOURBAR_KERNELS": "jit"}
     p = subprocess.run([sys.executable, "-m", "pipeline", "run", "--out", str(tmp_path / "out")],
                        cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     assert p.returncode in (0, 1), p.stdout[-2000:]
@@ -39,6 +40,30 @@ def test_a_run_after_the_build_compiles_nothing(tmp_path, monkeypatch):
     assert "index loaded" in p.stdout
     assert "data saved" not in p.stdout, [ln for ln in p.stdout.splitlines() if "data saved" in ln]
     assert "compiling the numerical kernels" not in p.stdout
+    if not _c_compiler():
+        return
+    # the extension module: a run of the copy imports neither numba nor its cache
+    assert list((root / "pipeline").glob("_kernels_aot*.so"))
+    assert (root / "pipeline" / "_kernels_aot.json").exists()
+    code = ("import sys; from pipeline import cli, compiled, kernels, runner; compiled.warm_up(print); "
+            "print(kernels.ahead_of_time(), 'numba' in sys.modules)")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=_env(root), capture_output=True,
+                       text=True)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "True False"
+    # a change to a kernel's source retires it: numba's JIT again, and the run says it compiles
+    (root / "pipeline" / "se2.py").write_text((root / "pipeline" / "se2.py").read_text() + "\n# changed\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=_env(root), capture_output=True,
+                       text=True)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().endswith("False True")
+
+
+def _c_compiler() -> bool:
+    import shutil
+    import sysconfig
+
+    return bool(shutil.which((sysconfig.get_config_var("CC") or "cc").split()[0]))
 
 
 @pytest.mark.parametrize("hook", ["build_editable", "build_wheel"])

@@ -288,7 +288,8 @@ def test_result_shapes_and_circuits(kind):
 def test_targets_in_any_layout_and_a_missing_warm_start_give_the_same_answer():
     """… through the one compiled signature of the kernel (another would mean a compilation of seconds
     hidden in some caller's first call)."""
-    compiled = len(closest._kernel.signatures)
+    signatures = lambda: len(getattr(closest._kernel, "signatures", ()))  # noqa: E731 (none ahead of time)
+    compiled = signatures()
     rng = np.random.default_rng(3)
     fb = random_fourbar(rng, Grashof.DOUBLE_CRANK)
     metric = _metric(rng)
@@ -310,7 +311,7 @@ def test_targets_in_any_layout_and_a_missing_warm_start_give_the_same_answer():
     ro.pose.setflags(write=False)
     local = closest_poses(fb, q, metric, warm_start=ro, global_search=False)
     assert np.allclose(local.distance, r.distance, rtol=1e-9, atol=1e-12)
-    assert len(closest._kernel.signatures) <= max(compiled, 1)
+    assert signatures() <= max(compiled, 1)
     assert r.circuit.dtype.kind == "i" and r.pose.flags.c_contiguous
 
 
@@ -334,7 +335,7 @@ print(json.dumps(out))
 def test_a_fresh_process_compiles_the_kernel_into_its_cache_and_agrees(tmp_path):
     """A process with an empty numba cache compiles the kernel, writes the cache where it is told to, and
     gives exactly the answers of this process."""
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), FOURBAR_KERNELS="jit")
     here = str(Path(__file__).parent)
     run = subprocess.run([sys.executable, "-c", _FRESH_PROCESS, here], env=env, capture_output=True,
                          text=True, timeout=300, check=True)

@@ -21,6 +21,7 @@ LAYERS: dict[str, int] = {
     # infrastructure: the one exception type; an executor that maps a function over items (no geometry)
     "errors": 0,
     "executors": 0,
+    "kernels": 0,
     "paths": 0,
     # geometry: poses as arrays, plain data records of a motion
     "se2": 1,

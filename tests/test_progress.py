@@ -147,9 +147,9 @@ def test_the_command_with_local_workers_is_silent_when_quiet_and_its_json_comple
 
 @pytest.mark.slow
 def test_a_cold_cache_is_compiled_once_and_said_so(tmp_path):
-    """A fresh numba cache folder: the first warm-up says it compiles and how long it took (the
-    rows' kernels in a second process meanwhile); the next process loads them silently."""
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    """numba's JIT and a fresh numba cache folder: the first warm-up says it compiles and how long it
+    took (the rows' kernels in a second process meanwhile); the next process loads them silently."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "FOURBAR_KERNELS": "jit"}
     code = ("from pipeline import compiled, closest, drivable; compiled.warm_up(print); "
             "poses = [closest._kernel, drivable._arcs_closest_kernel, drivable._arcs_kernel]; "
             "here = {k.__name__ for k in compiled.KERNELS if sum(k.stats.cache_misses.values())}; "
@@ -167,10 +167,11 @@ def test_a_cold_cache_is_compiled_once_and_said_so(tmp_path):
 
 @pytest.mark.slow
 def test_a_cold_run_compiles_nothing_after_its_warm_up(tmp_path):
-    """The default run on worker processes from a fresh numba cache: every kernel is compiled in the
-    warm-up, before the workers start, and nothing after it (no worker compiles, no second
-    signature from an array that lost its read-only flag on the way back from a worker)."""
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "NUMBA_DEBUG_CACHE": "1"}
+    """The default run on worker processes with numba's JIT from a fresh numba cache: every kernel is
+    compiled in the warm-up, before the workers start, and nothing after it (no worker compiles, no
+    second signature from an array that lost its read-only flag on the way back from a worker)."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"), "NUMBA_DEBUG_CACHE": "1",
+           "FOURBAR_KERNELS": "jit"}
     p = subprocess.run([sys.executable, "-m", "pipeline", "run", "--out", str(tmp_path / "out"),
                         "--executor", "processes"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                        text=True)  # numba's log (stdout) and the progress (stderr) in the order written

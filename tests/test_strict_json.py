@@ -68,14 +68,16 @@ def test_any_value_is_written_strictly_and_finite_values_survive(obj):
 def test_no_module_writes_json_except_through_the_strict_writer():
     """``json.dump``/``json.dumps`` are called in ``pipeline/report.py`` only: everything else goes
     through :func:`pipeline.report.dumps` / :func:`pipeline.report.write_json`. (The fuzzing writes
-    *inputs*, NaN tokens on purpose, never an output.)"""
+    *inputs*, NaN tokens on purpose, never an output; :mod:`pipeline.kernels` writes the record of its
+    extension module, below the report's layer.)"""
     def json_calls(tree: ast.AST) -> set[int]:
         return {id(n) for n in ast.walk(tree) if isinstance(n, ast.Attribute) and n.attr in ("dump", "dumps")
                 and isinstance(n.value, ast.Name) and n.value.id == "json"}
 
     offenders = []
     for path in sorted(PACKAGE.rglob("*.py")):
-        if path in (PACKAGE / "report.py", PACKAGE / "bench" / "fuzzing.py"):
+        # (kernels.py: the extension module's record, strings and integers only, written at install)
+        if path in (PACKAGE / "report.py", PACKAGE / "bench" / "fuzzing.py", PACKAGE / "kernels.py"):
             continue
         tree = ast.parse(path.read_text(encoding="utf-8"))
         in_messages = set()  # json.dumps inside an InputError(...): the text of an error message

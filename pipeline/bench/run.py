@@ -11,8 +11,10 @@ from outside, so imports, the kernels' loading, the worker pool and every stage 
   build backend compiles them at install (:func:`pipeline.build_backend.compile_kernels`, its time in
   the note), against the warm run (the issue: the first run after an install at most twice a warm
   one);
-* ``run cold``: one run with a fresh numba cache folder (``NUMBA_CACHE_DIR``): a run that compiles
-  (another numba than the build's, a kernel's source changed), against the warm run;
+* ``run cold``: one run with numba's JIT (``FOURBAR_KERNELS=jit``: as if the extension module of
+  :mod:`pipeline.kernels` were missing or stale) and a fresh numba cache folder (``NUMBA_CACHE_DIR``):
+  a run that compiles (another numba than the build's, a kernel's source changed), against the warm
+  run;
 * ``stage …``: the split of the last warm run by stage (its report.json timings), each against the
   run's total: the stages of the main process one after the other (``figures wait``: what it waited
   for the figures after its own stages), so that they add up to about the total;
@@ -72,7 +74,7 @@ def _built_copy(tree: str) -> tuple[str, float, bool]:
     here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     for name in ("pipeline", "mjcf_templates"):
         shutil.copytree(os.path.join(here, name), os.path.join(tree, name),
-                        ignore=shutil.ignore_patterns("__pycache__"))
+                        ignore=shutil.ignore_patterns("__pycache__", "_kernels_aot*", "fourbar-aot-*"))
     t0 = time.perf_counter()
     ok = compile_kernels(tree)
     return tree, time.perf_counter() - t0, ok
@@ -139,9 +141,9 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
         root, build_s, built = _built_copy(tree)
         clean = {k: v for k, v in env.items() if k != "NUMBA_CACHE_DIR"}
         after_build, _ = _run_once({**clean, "PYTHONPATH": root})
-    say("cold run (a fresh numba cache folder) …")
+    say("cold run (numba's JIT, a fresh numba cache folder) …")
     with tempfile.TemporaryDirectory(prefix="fourbar-bench-numba-") as cache:
-        cold, cold_timings = _run_once({**env, "NUMBA_CACHE_DIR": cache})
+        cold, cold_timings = _run_once({**env, "NUMBA_CACHE_DIR": cache, "FOURBAR_KERNELS": "jit"})
     say("iterations …")
     pen, off = iteration_times(2 if quick else ITERATION_REPEATS)
     warm_s = statistics.median(walls)
@@ -154,7 +156,7 @@ def run(quick: bool = False, progress: Callable[[str], None] | None = None) -> l
                   f"{'' if built else ' (FAILED: the run compiled them)'}; "
                   f"first run / warm = {after_build / warm_s:.2f}"),
         BenchLine("run cold", "s", cold, warm_s, "run warm",
-                  note=f"fresh NUMBA_CACHE_DIR; compile {cold_timings.get('compile', 0.0):.2f} s; "
+                  note=f"JIT, fresh NUMBA_CACHE_DIR; compile {cold_timings.get('compile', 0.0):.2f} s; "
                   f"cold / warm = {cold / warm_s:.2f}"),
     ]
     total = float(timings["total"])

@@ -1,0 +1,260 @@
+"""The numerical kernels: compiled ahead of time at install, or by numba's JIT where that module is
+missing or out of date.
+
+Every kernel of the synthesis is a numba function (``@kernel``, in :mod:`pipeline.closest`,
+:mod:`pipeline.drivable`, :mod:`pipeline.evolution` and :mod:`pipeline.penalties`). The install
+(``pipeline/build_backend.py``) compiles them twice:
+
+* into numba's on-disk cache, which a process loads in about half a second (numba's import and
+  its typing registries are most of that, whatever the kernels), and
+* into an extension module, ``pipeline/_kernels_aot`` (numba's ahead-of-time compiler,
+  :mod:`numba.pycc`, for this machine's CPU), which imports in a millisecond without numba: the
+  kernels called from Python (:data:`pipeline.compiled.KERNELS`) are its functions, each with the one
+  signature the package calls it with, and the kernels they call are compiled into them.
+
+A process uses the extension module when its record (``_kernels_aot.json``) matches the sources of
+the kernels (:data:`SOURCES`, by content), numpy's version and this CPU; otherwise, or with
+``FOURBAR_KERNELS=jit`` in the environment, every kernel is numba's ``njit(cache=True,
+error_model="numpy")`` as before. Both give the same bytes (the same LLVM, the same flags: the module's
+functions call the kernels compiled with these options). In the extension's place a kernel that only
+other kernels call (``_sq_dist``, say) stays a Python function until it is called from Python, where
+numba compiles it then.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import operator
+import os
+import platform
+import sys
+import sysconfig
+import tempfile
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+#: numba's options for every kernel.
+OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy"}
+#: The extension module's name in this package, and its record beside it.
+MODULE = "_kernels_aot"
+RECORD = MODULE + ".json"
+#: The package's files the kernels are compiled from: the modules that define kernels and the package
+#: modules they import (a kernel may read their constants). A change to any of them retires the
+#: extension module until the next install.
+SOURCES = ("kernels.py", "closest.py", "drivable.py", "evolution.py", "penalties.py", "circuits.py",
+           "errors.py", "fourbar.py", "metric.py", "se2.py")
+#: ``FOURBAR_KERNELS=jit``: numba's JIT even where the extension module is current.
+ENV = "FOURBAR_KERNELS"
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+_aot: Any = None  # the extension module, once looked for (False: not used in this process)
+
+
+def kernel(fn: Callable[..., Any]) -> Any:
+    """A numerical kernel (module doc): the extension module's function of that name, or, for a kernel
+    that only other kernels call, a stand-in that numba compiles on a call from Python; numba's
+    ``njit`` with :data:`OPTIONS` where the extension module is not used."""
+    module = ahead_of_time_module()
+    if module is None:
+        from numba import njit
+
+        return njit(**OPTIONS)(fn)
+    name = export_name(fn)
+    compiled = getattr(module, name, None)
+    if compiled is None:
+        return _Deferred(fn)
+    return _guarded(fn, compiled, _record()["signatures"][name])
+
+
+class _Deferred:
+    """A kernel outside the extension module while it is in use: numba compiles it on its first call
+    from Python (the extension's functions contain their own compiled copy)."""
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        self.py_func = fn
+        self._jitted: Any = None
+        self.__name__ = fn.__name__
+        self.__doc__ = fn.__doc__
+
+    def __call__(self, *args: Any) -> Any:
+        if self._jitted is None:
+            from numba import njit
+
+            self._jitted = njit(**OPTIONS)(self.py_func)
+        return self._jitted(*args)
+
+
+def _guarded(fn: Callable[..., Any], compiled: Callable[..., Any], spec: list[Any]) -> Callable[..., Any]:
+    """``compiled`` (an extension module's function, which trusts its arguments' types: a strided
+    array where it expects a contiguous one is read wrong) behind a check of each argument against its
+    signature ``spec``: an input array of another layout or type is converted (as numba would have
+    compiled another signature for it), a scalar converted to its type, and a writeable array the
+    kernel may write that does not match is refused with TypeError (its writes would be lost in a
+    copy)."""
+    lines: list[str] = []
+    env: dict[str, Any] = {"compiled": compiled, "ndarray": np.ndarray, "convert": _convert, "spec": spec}
+    for i, t in enumerate(spec):
+        a = f"a{i}"
+        if isinstance(t, dict):
+            env[f"dt{i}"] = np.dtype(t["dtype"])
+            test = f"type({a}) is ndarray and {a}.dtype is dt{i} and {a}.ndim == {t['ndim']}"
+            if t["layout"] == "C":
+                test += f" and {a}.flags.c_contiguous"
+            if not t["readonly"]:
+                test += f" and {a}.flags.writeable"
+            lines.append(f"    if not ({test}):\n        {a} = convert({a}, spec[{i}], {fn.__name__!r}, {i})")
+        else:
+            scalar = {"float64": "float", "int64": "index", "bool": "bool", "complex128": "complex"}[t]
+            env["index"] = operator.index
+            lines.append(f"    if type({a}) is not {'int' if scalar == 'index' else scalar}:\n"
+                         f"        {a} = {scalar}({a})")
+    args = ", ".join(f"a{i}" for i in range(len(spec)))
+    code = f"def {fn.__name__}({args}):\n" + "\n".join(lines) + f"\n    return compiled({args})\n"
+    exec(code, env)  # noqa: S102 - a check per argument, generated from the module's record
+    guarded: Any = env[fn.__name__]
+    guarded.__doc__, guarded.__module__, guarded.__qualname__ = fn.__doc__, fn.__module__, fn.__qualname__
+    guarded.py_func = fn
+    return guarded
+
+
+def _convert(a: Any, t: dict[str, Any], name: str, i: int) -> Any:
+    if (isinstance(a, np.ndarray) and a.dtype == t["dtype"] and a.ndim == t["ndim"] and a.flags.writeable
+            and (a.flags.c_contiguous or t["layout"] != "C")):
+        return a  # (a dtype equal to the signature's, not the same object: an array from a pickle)
+    # an input (read-only in some signature, or passed read-only now, which numba would have compiled
+    # as read-only, so that the kernel cannot write it): the kernel reads a contiguous copy of the type
+    if t["readonly"] or (isinstance(a, np.ndarray) and not a.flags.writeable):
+        a = np.asarray(a, dtype=t["dtype"])
+        if a.ndim == t["ndim"]:
+            return np.ascontiguousarray(a) if t["layout"] == "C" else a
+    kind = ("C-contiguous " if t["layout"] == "C" else "") + ("writeable " if not t["readonly"] else "")
+    raise TypeError(f"kernel {name}: argument {i} must be a {kind}{t['dtype']} array of {t['ndim']} "
+                    "dimensions")
+
+
+def export_name(fn: Callable[..., Any]) -> str:
+    """The name of ``fn``'s function in the extension module: ``<module>__<name>``."""
+    return f"{fn.__module__.rsplit('.', 1)[-1]}__{fn.__name__}"
+
+
+def ahead_of_time() -> bool:
+    """Whether this process runs the kernels of the extension module (module doc)."""
+    return ahead_of_time_module() is not None
+
+
+def ahead_of_time_module() -> Any:
+    """The extension module if it is current and wanted here, else ``None`` (looked for once)."""
+    global _aot
+    if _aot is None:
+        _aot = _load() or False
+    return _aot or None
+
+
+_RECORD: dict[str, Any] = {}
+
+
+def _record() -> dict[str, Any]:
+    return _RECORD
+
+
+def _load() -> Any:
+    if os.environ.get(ENV, "").strip().lower() == "jit":
+        return None
+    try:
+        with open(os.path.join(_HERE, RECORD), encoding="utf-8") as fh:
+            record = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or not isinstance(record.get("signatures"), dict):
+        return None
+    expected = {**fingerprint(), "file": _file()}
+    if {k: record.get(k) for k in expected} != expected:
+        return None
+    try:
+        module = importlib.import_module(f"{__package__}.{MODULE}")
+    except ImportError:
+        return None
+    _RECORD.update(record)
+    return module
+
+
+def _file() -> str:
+    """The extension module's file name for this interpreter."""
+    return MODULE + (sysconfig.get_config_var("EXT_SUFFIX") or "")
+
+
+def writeable_type(t: Any) -> Any:
+    """A numba argument type with its read-only flag cleared (the module's functions take both)."""
+    from numba.core import types
+
+    return t.copy(readonly=False) if isinstance(t, types.Array) else t
+
+
+def argument_spec(t: Any, readonly: bool) -> Any:
+    """An argument type of a kernel's signature as the record holds it (:func:`_guarded`): an array
+    ``readonly`` is one the kernel only reads."""
+    from numba.core import types
+
+    if isinstance(t, types.Array):
+        return {"dtype": str(t.dtype), "ndim": t.ndim, "layout": t.layout, "readonly": readonly}
+    if str(t) not in ("float64", "int64", "bool", "complex128"):
+        raise RuntimeError(f"an argument of type {t} has no check in pipeline.kernels")
+    return str(t)
+
+
+def fingerprint() -> dict[str, str]:
+    """What the extension module was compiled for: the kernels' sources, numpy's version, the CPU."""
+    digest = hashlib.sha256()
+    for name in SOURCES:
+        with open(os.path.join(_HERE, name), "rb") as fh:
+            digest.update(name.encode() + b"\0" + fh.read() + b"\0")
+    return {"sources": digest.hexdigest(), "numpy": np.__version__, "python": sys.version.split()[0],
+            "cpu": _cpu()}
+
+
+def _cpu() -> str:
+    """This CPU's model and instruction-set extensions (the module is compiled for them)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+            lines = {}
+            for line in fh:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "flags", "Features", "CPU part") and key not in lines:
+                    lines[key] = " ".join(value.split())
+                if not line.strip() and lines:
+                    break
+    except OSError:
+        lines = {}
+    text = "; ".join(f"{k}: {v}" for k, v in sorted(lines.items()))
+    return hashlib.sha256(f"{platform.machine()} {platform.processor()} {text}".encode()).hexdigest()
+
+
+def write_module(cc: Any, directory: str, signatures: dict[str, list[Any]]) -> str:
+    """Compile ``cc`` (numba's :class:`numba.pycc.CC` of :data:`MODULE`, its exports added) into
+    ``directory`` and write the record beside it (:func:`pipeline.compiled.build_ahead_of_time`); the
+    module's file name. Each file appears whole or not at all."""
+    file = _file()
+    with tempfile.TemporaryDirectory(prefix="fourbar-aot-", dir=directory) as tmp:
+        cc.output_dir = tmp
+        cc.compile()
+        os.replace(os.path.join(tmp, file), os.path.join(directory, file))
+        record = os.path.join(tmp, RECORD)
+        with open(record, "w", encoding="utf-8") as fh:
+            json.dump({**fingerprint(), "file": file, "signatures": signatures}, fh, indent=1)
+        os.replace(record, os.path.join(directory, RECORD))
+    return file
+
+
+def caller(dispatcher: Any, n: int) -> Callable[..., Any]:
+    """A function of ``n`` arguments that calls ``dispatcher``: what the extension module exports, so
+    that the kernel inside keeps :data:`OPTIONS` (pycc would compile the kernel's own Python function
+    with its default error model)."""
+    args = ", ".join(f"a{i}" for i in range(n))
+    namespace: dict[str, Any] = {"kernel": dispatcher}
+    exec(f"def call({args}):\n    return kernel({args})\n", namespace)  # noqa: S102 - generated arity
+    return namespace["call"]
