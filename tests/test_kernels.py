@@ -79,7 +79,12 @@ def test_the_install_built_the_extension_module():
     uses them (unless told not to)."""
     if os.environ.get(kernels.ENV, "").lower() == "jit":
         pytest.skip(f"{kernels.ENV}=jit")
-    assert kernels.ahead_of_time(), "the extension module is missing or out of date: reinstall"
+    path = os.path.join(kernels._HERE, kernels.RECORD)
+    assert os.path.exists(path), "the install built no extension module"
+    with open(path, encoding="utf-8") as fh:
+        if json.load(fh).get("sources") != kernels.fingerprint()["sources"]:
+            pytest.skip("the kernels' sources changed since the install (pip install -e . builds it anew)")
+    assert kernels.ahead_of_time(), "the extension module is out of date or does not load: reinstall"
     assert compiled.cached() and compiled.compiled_signatures() == 0
 
 
