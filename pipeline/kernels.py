@@ -33,6 +33,7 @@ import sys
 import sysconfig
 import tempfile
 from collections.abc import Callable
+from types import FunctionType
 from typing import Any
 
 import numpy as np
@@ -81,11 +82,23 @@ class _Deferred:
         self.__doc__ = fn.__doc__
 
     def __call__(self, *args: Any) -> Any:
+        return self.dispatcher()(*args)
+
+    def dispatcher(self) -> Any:
+        """numba's dispatcher of this kernel, made on first use: a copy of the function whose globals
+        give numba the dispatchers of the other deferred kernels it calls (numba cannot call this
+        stand-in). Not cached on disk (a copy's globals are not its module's)."""
         if self._jitted is None:
             from numba import njit
 
-            self._jitted = njit(**OPTIONS)(self.py_func)
-        return self._jitted(*args)
+            fn = self.py_func
+            env = dict(fn.__globals__)
+            copy = FunctionType(fn.__code__, env, fn.__name__, fn.__defaults__, fn.__closure__)
+            self._jitted = njit(**{**OPTIONS, "cache": False})(copy)
+            for key, value in env.items():  # (numba reads them when it compiles, on the first call)
+                if isinstance(value, _Deferred):
+                    env[key] = value.dispatcher()
+        return self._jitted
 
 
 def _guarded(fn: Callable[..., Any], compiled: Callable[..., Any], spec: list[Any]) -> Callable[..., Any]:

@@ -180,3 +180,18 @@ def test_a_kernel_only_kernels_call_still_runs_from_python():
 
     assert callable(_sq_dist)
     assert getattr(_sq_dist, "__name__", "") == "_sq_dist"
+
+
+@needs_module
+def test_a_kernel_outside_the_module_that_calls_another_compiles_from_python():
+    """``_refine_one`` calls ``_sq_dist``: both stand-ins, numba gets their dispatchers."""
+    from pipeline.drivable import _refine_one, _sq_dist
+
+    assert hasattr(_refine_one, "dispatcher") and hasattr(_sq_dist, "dispatcher")
+    assert "_sq_dist" in _refine_one.py_func.__code__.co_names
+    frame = (0j, 1 + 0j, 0.3 + 0.1j, 0.7 + 0.2j, 0.3, 0.9, 1.0, 0.1, 0.2 + 0.1j, 1.0)
+    target = (0.4 + 0.5j, 0.8 + 0.6j)
+    phi, f = _refine_one(*frame, *target, 0.5, 0.0, 3.0, 30)
+    assert 0.0 <= phi <= 3.0 and np.isfinite(f)
+    assert f == _sq_dist(*frame, phi, *target)[0] <= _sq_dist(*frame, 0.5, *target)[0]
+    assert _refine_one.dispatcher() is _refine_one.dispatcher()
