@@ -28,8 +28,13 @@ import subprocess
 import sys
 import time
 
-from setuptools import build_meta as _setuptools
-from setuptools.build_meta import (  # noqa: F401 (the hooks this backend leaves to setuptools)
+# pip put this folder (``backend-path``) first on the path to import this module; left there, the
+# package's modules would hide the standard library's of the same name (``html``) from setuptools
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+
+from setuptools import build_meta as _setuptools  # noqa: E402 (after the path is mended)
+from setuptools.build_meta import (  # noqa: F401, E402 (the hooks this backend leaves to setuptools)
     build_sdist,
     get_requires_for_build_editable,
     get_requires_for_build_sdist,

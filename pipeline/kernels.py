@@ -105,9 +105,8 @@ def _guarded(fn: Callable[..., Any], compiled: Callable[..., Any], spec: list[An
     """``compiled`` (an extension module's function, which trusts its arguments' types: a strided
     array where it expects a contiguous one is read wrong) behind a check of each argument against its
     signature ``spec``: an input array of another layout or type is converted (as numba would have
-    compiled another signature for it), a scalar converted to its type, and a writeable array the
-    kernel may write that does not match is refused with TypeError (its writes would be lost in a
-    copy)."""
+    compiled another signature for it), a scalar converted to its type, and an array the kernel may
+    write that does not match (or is read-only) is refused with TypeError."""
     lines: list[str] = []
     env: dict[str, Any] = {"compiled": compiled, "ndarray": np.ndarray, "convert": _convert, "spec": spec}
     for i, t in enumerate(spec):
@@ -138,9 +137,10 @@ def _convert(a: Any, t: dict[str, Any], name: str, i: int) -> Any:
     if (isinstance(a, np.ndarray) and a.dtype == t["dtype"] and a.ndim == t["ndim"] and a.flags.writeable
             and (a.flags.c_contiguous or t["layout"] != "C")):
         return a  # (a dtype equal to the signature's, not the same object: an array from a pickle)
-    # an input (read-only in some signature, or passed read-only now, which numba would have compiled
-    # as read-only, so that the kernel cannot write it): the kernel reads a contiguous copy of the type
-    if t["readonly"] or (isinstance(a, np.ndarray) and not a.flags.writeable):
+    # an input (read-only in some signature: the kernel cannot write it): it reads a contiguous copy of
+    # the type. Any other array may be an output: written in a copy, the caller would never see it (a
+    # read-only one, written in place, would change memory that must not change)
+    if t["readonly"]:
         a = np.asarray(a, dtype=t["dtype"])
         if a.ndim == t["ndim"]:
             return np.ascontiguousarray(a) if t["layout"] == "C" else a
@@ -160,11 +160,16 @@ def ahead_of_time() -> bool:
 
 
 def ahead_of_time_module() -> Any:
-    """The extension module if it is current and wanted here, else ``None`` (looked for once)."""
-    global _aot
+    """The extension module if it is current and wanted here, else ``None`` (looked for once, as the
+    first kernel is defined: the sources' hash then is that of the code this process compiles)."""
+    global _aot, _imported_sources
     if _aot is None:
+        _imported_sources = _sources_hash()
         _aot = _load() or False
     return _aot or None
+
+
+_imported_sources = ""  # the hash of :data:`SOURCES` as this process imported them
 
 
 _RECORD: dict[str, Any] = {}
@@ -184,15 +189,31 @@ def _load() -> Any:
         return None
     if not isinstance(record, dict) or not isinstance(record.get("signatures"), dict):
         return None
-    expected = {**fingerprint(), "file": _file()}
+    expected = {**fingerprint(_imported_sources), "file": _file()}
     if {k: record.get(k) for k in expected} != expected:
         return None
     try:
+        with open(os.path.join(_HERE, record["file"]), "rb") as fh:
+            if hashlib.sha256(fh.read()).hexdigest() != record.get("module_sha256"):
+                return None  # not the module this record was written for
         module = importlib.import_module(f"{__package__}.{MODULE}")
-    except ImportError:
+    except (OSError, ImportError):
+        return None
+    if not all(hasattr(module, name) and _valid_spec(spec) for name, spec in record["signatures"].items()):
         return None
     _RECORD.update(record)
     return module
+
+
+def _valid_spec(spec: Any) -> bool:
+    """Whether a kernel's argument list in the record is one :func:`_guarded` can check."""
+    scalars = ("float64", "int64", "bool", "complex128")
+    return isinstance(spec, list) and all(
+        t in scalars if isinstance(t, str) else
+        isinstance(t, dict) and set(t) == {"dtype", "ndim", "layout", "readonly"}
+        and t["dtype"] in ("float64", "int64") and type(t["ndim"]) is int and 0 <= t["ndim"] <= 8
+        and t["layout"] in ("C", "A") and type(t["readonly"]) is bool
+        for t in spec)
 
 
 def _file() -> str:
@@ -219,14 +240,19 @@ def argument_spec(t: Any, readonly: bool) -> Any:
     return str(t)
 
 
-def fingerprint() -> dict[str, str]:
-    """What the extension module was compiled for: the kernels' sources, numpy's version, the CPU."""
+def fingerprint(sources: str | None = None) -> dict[str, str]:
+    """What the extension module was compiled for: the kernels' sources (their hash now, or
+    ``sources``), numpy's version, the CPU."""
+    return {"sources": sources or _sources_hash(), "numpy": np.__version__, "python": sys.version.split()[0],
+            "cpu": _cpu()}
+
+
+def _sources_hash() -> str:
     digest = hashlib.sha256()
     for name in SOURCES:
         with open(os.path.join(_HERE, name), "rb") as fh:
             digest.update(name.encode() + b"\0" + fh.read() + b"\0")
-    return {"sources": digest.hexdigest(), "numpy": np.__version__, "python": sys.version.split()[0],
-            "cpu": _cpu()}
+    return digest.hexdigest()
 
 
 def _cpu() -> str:
@@ -250,15 +276,27 @@ def _cpu() -> str:
 def write_module(cc: Any, directory: str, signatures: dict[str, list[Any]]) -> str:
     """Compile ``cc`` (numba's :class:`numba.pycc.CC` of :data:`MODULE`, its exports added) into
     ``directory`` and write the record beside it (:func:`pipeline.compiled.build_ahead_of_time`); the
-    module's file name. Each file appears whole or not at all."""
+    module's file name. Each file appears whole or not at all, the record last (the old one removed
+    first), with the hash of the module it describes. The sources must be those this process
+    imported: an edit during the build would be recorded for a module compiled from the old code."""
     file = _file()
     with tempfile.TemporaryDirectory(prefix="fourbar-aot-", dir=directory) as tmp:
         cc.output_dir = tmp
         cc.compile()
-        os.replace(os.path.join(tmp, file), os.path.join(directory, file))
+        ahead_of_time_module()  # (the import-time hash, if no kernel was defined yet)
+        if _sources_hash() != _imported_sources:
+            raise RuntimeError("the kernels' sources changed while they were compiled")
+        with open(os.path.join(tmp, file), "rb") as fh:
+            digest = hashlib.sha256(fh.read()).hexdigest()
         record = os.path.join(tmp, RECORD)
         with open(record, "w", encoding="utf-8") as fh:
-            json.dump({**fingerprint(), "file": file, "signatures": signatures}, fh, indent=1)
+            json.dump({**fingerprint(_imported_sources), "file": file, "module_sha256": digest,
+                       "signatures": signatures}, fh, indent=1)
+        try:
+            os.remove(os.path.join(directory, RECORD))
+        except FileNotFoundError:
+            pass
+        os.replace(os.path.join(tmp, file), os.path.join(directory, file))
         os.replace(record, os.path.join(directory, RECORD))
     return file
 

@@ -93,3 +93,15 @@ def test_the_step_can_be_skipped(monkeypatch):
     monkeypatch.setenv("FOURBAR_NO_PRECOMPILE", "1")
     monkeypatch.setattr(build_backend.subprocess, "run", lambda *a, **k: pytest.fail("compiled"))
     assert build_backend.compile_kernels(str(ROOT)) is False
+
+
+def test_the_backend_leaves_the_standard_library_visible():
+    """pip imports the backend with ``pipeline/`` first on the path (``backend-path``), where
+    ``html.py`` would hide the standard library's ``html`` from setuptools (an older setuptools failed
+    so in a build without isolation)."""
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import build_backend, html; "
+            "print(hasattr(html, 'escape'), sys.argv[1] in sys.path)")
+    p = subprocess.run([sys.executable, "-c", code, str(ROOT / "pipeline")], capture_output=True, text=True,
+                       cwd=ROOT.parent)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["True", "False"]

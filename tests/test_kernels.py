@@ -88,20 +88,51 @@ def test_the_install_built_the_extension_module():
     assert compiled.cached() and compiled.compiled_signatures() == 0
 
 
+@needs_module
 def test_the_module_is_used_only_where_its_record_matches(monkeypatch, tmp_path):
-    record = {**kernels.fingerprint(), "file": kernels._file(), "signatures": {}}
+    """The package's record and module copied elsewhere load (the control); any change to the record,
+    or another module beside it, does not."""
+    here = kernels._HERE
+    with open(os.path.join(here, kernels.RECORD), encoding="utf-8") as fh:
+        record = json.load(fh)
+    shutil.copy(os.path.join(here, record["file"]), tmp_path / record["file"])
     monkeypatch.setattr(kernels, "_HERE", str(tmp_path))
     assert kernels._load() is None, "no record"
-    for change in ({"sources": "0" * 64}, {"numpy": "0.0"}, {"cpu": "another"}, {"file": "x.so"},
-                   {"signatures": None}):
-        (tmp_path / kernels.RECORD).write_text(json.dumps({**record, **change}))
-        monkeypatch.setattr(kernels, "fingerprint", lambda: {k: record[k] for k in ("sources", "numpy",
-                                                                                   "python", "cpu")})
-        assert kernels._load() is None, change
+
+    def load(rec: dict) -> object:
+        (tmp_path / kernels.RECORD).write_text(json.dumps(rec))
+        return kernels._load()
+
+    assert load(record) is not None, "the control: the same record and module"
+    name = next(iter(record["signatures"]))
+    for change in ({"sources": "0" * 64}, {"numpy": "0.0"}, {"python": "3.0.0"}, {"cpu": "another"},
+                   {"file": "x.so"}, {"module_sha256": "0" * 64}, {"signatures": None},
+                   {"signatures": {**record["signatures"], "closest__nothing": []}},
+                   {"signatures": {**record["signatures"], name: [{"dtype": "float16"}]}},
+                   {"signatures": {**record["signatures"], name: "float64"}}):
+        assert load({**record, **change}) is None, change
     (tmp_path / kernels.RECORD).write_text("{not json")
+    assert kernels._load() is None
+    assert load(record) is not None
+    with open(tmp_path / record["file"], "ab") as fh:  # another module than the record's
+        fh.write(b"\0")
     assert kernels._load() is None
     monkeypatch.setenv(kernels.ENV, "jit")
     assert kernels._load() is None
+
+
+def test_a_build_refuses_sources_edited_while_it_compiled(monkeypatch, tmp_path):
+    class Compiler:  # (numba's pycc.CC, as far as write_module uses it)
+        output_dir = ""
+
+        def compile(self):
+            with open(os.path.join(self.output_dir, kernels._file()), "wb"):
+                pass
+
+    monkeypatch.setattr(kernels, "_imported_sources", "0" * 64)
+    with pytest.raises(RuntimeError, match="changed while they were compiled"):
+        kernels.write_module(Compiler(), str(tmp_path), {})
+    assert not list(tmp_path.iterdir()), "nothing written"
 
 
 def test_the_fingerprint_follows_the_kernels_sources(monkeypatch, tmp_path):
@@ -152,14 +183,23 @@ def test_arguments_the_module_was_not_compiled_for_are_converted_or_refused():
     for bad_out in (np.zeros((6, 8)).T, np.zeros((8, 6), dtype=np.float32), np.zeros(48)):
         with pytest.raises(TypeError, match="_arcs_kernel: argument 2 must be a C-contiguous writeable"):
             drivable._arcs_kernel(s, 0.5, bad_out)
-    # a read-only array where the signature has a writeable one: an input (numba would compile it
-    # read-only, and refuse a kernel that writes it), read from a writeable copy
+    # a read-only array where the kernel may write: refused (numba would refuse a kernel that writes it;
+    # written in place, memory that must not change would), however it was made
+    frozen_out = np.zeros((8, 6))
+    frozen_out.setflags(write=False)
+    over_bytes = np.frombuffer(bytes(8 * 48)).reshape(8, 6)
+    for out in (frozen_out, over_bytes, np.zeros((8, 6), dtype=np.int64)):
+        with pytest.raises(TypeError, match="writeable"):
+            drivable._arcs_kernel(s, 0.5, out)
+    assert not over_bytes.any()
+    # an array that went through a pickle (a dtype equal to the signature's, not the same object)
+    import pickle
+
     from pipeline import evolution
 
     fb, X, Yq, L, Linv_T = _rows_inputs()
     expected = evolution._rows(fb, X, Yq, L, Linv_T)
-    Linv_T.setflags(write=False)
-    again = evolution._rows(fb, X, Yq, L, Linv_T)
+    again = evolution._rows(fb, *(pickle.loads(pickle.dumps(a)) for a in (X, Yq, L, Linv_T)))
     assert all(np.array_equal(a, b) for a, b in zip(again, expected, strict=True))
 
 
