@@ -121,7 +121,9 @@ def build_ahead_of_time(directory: str | None = None) -> str:
     _warm_poses()  # every kernel loaded in this process, from the cache
     _warm_rows()
     cc = CC(kernels.MODULE)
-    cc.target_cpu = "host"
+    # this machine's CPU where the record can tell it from another (Linux's /proc/cpuinfo), else the
+    # generic one of its architecture (a module that moves to another CPU of the same name still runs)
+    cc.target_cpu = "host" if kernels.cpu_known() else ""
     cc.verbose = False
     signatures = {}
     for dispatcher in KERNELS:

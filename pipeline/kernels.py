@@ -8,8 +8,9 @@ Every kernel of the synthesis is a numba function (``@kernel``, in :mod:`pipelin
 * into numba's on-disk cache, which a process loads in about half a second (numba's import and
   its typing registries are most of that, whatever the kernels), and
 * into an extension module, ``pipeline/_kernels_aot`` (numba's ahead-of-time compiler,
-  :mod:`numba.pycc`, for this machine's CPU), which imports in a millisecond without numba: the
-  kernels called from Python (:data:`pipeline.compiled.KERNELS`) are its functions, each with the one
+  :mod:`numba.pycc`, for this machine's CPU where the record can tell CPUs apart, on Linux, else for
+  the architecture's generic one), which imports in a millisecond without numba: the kernels called
+  from Python (:data:`pipeline.compiled.KERNELS`) are its functions, each with the one
   signature the package calls it with, and the kernels they call are compiled into them.
 
 A process uses the extension module when its record (``_kernels_aot.json``) matches the sources of
@@ -253,6 +254,11 @@ def _sources_hash() -> str:
         with open(os.path.join(_HERE, name), "rb") as fh:
             digest.update(name.encode() + b"\0" + fh.read() + b"\0")
     return digest.hexdigest()
+
+
+def cpu_known() -> bool:
+    """Whether :func:`fingerprint` tells this CPU's instruction-set extensions from another's (Linux)."""
+    return os.path.exists("/proc/cpuinfo")
 
 
 def _cpu() -> str:
