@@ -10,7 +10,8 @@ CPU, not on the file's path or time. So the kernels can be compiled once when th
 
 From that cache the step then builds the extension module of :mod:`pipeline.kernels` (numba's
 ahead-of-time compiler; it needs a C compiler): a run that imports it needs neither numba's import nor
-its cache (about 0.7 s less per process). Where that part fails the cache alone serves.
+its cache (0.75 s of numba's start; a whole run takes about 0.3 s less). Where that part fails the
+cache alone serves.
 
 The build environment holds the same numba, numpy and scipy that pip resolves for the install (the
 ``requires`` of ``pyproject.toml``), so the first ``fourbar run`` after an install loads the kernels
