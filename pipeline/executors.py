@@ -222,7 +222,7 @@ def _signals_held() -> Iterator[None]:
     (Ctrl-C's, :mod:`pipeline.cli`'s) would otherwise run inside the interpreter's at-fork hooks,
     which swallow the exception ("Exception ignored in _releaseLock"), and the interrupt would be lost
     (a run killed then went on to the end). The signal is delivered when the hold ends; a child starts
-    with the mask as it was (:func:`_release_in_child`). Only for a fork without exec: a process exec'd
+    with the mask as it was (:func:`_in_child`). Only for a fork without exec: a process exec'd
     inside the hold would keep the signals blocked (an exec keeps the mask; no at-fork hook runs)."""
     global _held_mask
     if threading.current_thread() is not threading.main_thread() or _held_mask is not None:
@@ -236,14 +236,40 @@ def _signals_held() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
-def _release_in_child() -> None:
+_CHILD_RESETS: list[Callable[[], None]] = []
+
+
+def reset_in_children(fn: Callable[[], None]) -> None:
+    """Have ``fn`` run in every child forked from this process, first thing, while the signals of a
+    hold (:func:`_signals_held`) are still blocked: a handler it resets (:mod:`pipeline.cli`'s
+    SIGTERM) is reset before a signal that arrived meanwhile is delivered. (An at-fork hook of one's
+    own runs after this module's, which would deliver the signal to the inherited handler: raising
+    inside the hooks, it would be ignored, and the child would not end.)"""
+    if fn not in _CHILD_RESETS:
+        _CHILD_RESETS.append(fn)
+
+
+def _in_child() -> None:
+    """At-fork hook in a child: :func:`reset_in_children`'s functions, then the mask as it was before
+    the hold."""
     global _held_mask
+    for fn in _CHILD_RESETS:
+        with contextlib.suppress(Exception):
+            fn()
     if _held_mask is not None:
         mask, _held_mask = _held_mask, None
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
-os.register_at_fork(after_in_child=_release_in_child)
+os.register_at_fork(after_in_child=_in_child)
+
+
+def _held_if_forking(pool: ProcessPoolExecutor) -> contextlib.AbstractContextManager[None]:
+    """:func:`_signals_held` for a pool whose workers are forks of this process, else nothing (a pool
+    of the fork server: nothing is forked here, and the server itself must not start inside a hold)."""
+    ctx = getattr(pool, "_mp_context", None)
+    forking = ctx is not None and ctx.get_start_method() == FORK
+    return _signals_held() if forking else contextlib.nullcontext()
 
 
 def _watch_parent(pid: int) -> None:
@@ -398,7 +424,8 @@ class ProcessExecutor(_Base):
                  attempts: list[int], results: dict[int, Outcome], on_done: OnDone | None) -> bool:
         """Run ``items[idx]`` on ``pool``; store finished outcomes; return whether the pool broke."""
         try:
-            futures: dict[Future[Any], int] = {pool.submit(fn, items[i]): i for i in idx}
+            with _held_if_forking(pool):  # (the first submission to a new pool starts its workers)
+                futures: dict[Future[Any], int] = {pool.submit(fn, items[i]): i for i in idx}
         except BrokenProcessPool:
             return True
         broken = False
@@ -581,9 +608,10 @@ class SideProcess(InlineCalls):
             process = ctx.Process(target=_side_main, args=([there for _, there in pipes], self._prepare),
                                   name="fourbar-side", daemon=True)
             process.start()
-        for _, there in pipes:
-            there.close()  # only the side process (or its lane) holds that end now: its death ends the pipe
-        self._process, self._conns = process, [here for here, _ in pipes]
+            # recorded before a signal held meanwhile is raised, so that close() ends the process
+            self._process, self._conns = process, [here for here, _ in pipes]
+            for _, there in pipes:
+                there.close()  # only the side process (or its lane) holds that end: its death ends the pipe
 
     def start_forked(self) -> bool:
         """Start the side process now by forking this process, if no other thread runs; whether it

@@ -364,6 +364,71 @@ def test_no_process_started_here_holds_back_signals(how, tmp_path):
     assert all(int(m) & held == 0 for m in masks), f"blocked masks {masks} (here, workers, side)"
 
 
+SIGNAL_IN_THE_HOOKS = """
+import os, signal, sys, time
+# runs first in the child, while the signals held over the fork are blocked: a SIGTERM pending there
+os.register_at_fork(after_in_child=lambda: os.kill(os.getpid(), signal.SIGTERM))
+from pipeline import cli, executors
+
+with cli._terminating_as_interrupts(), executors._signals_held():
+    pid = os.fork()
+    if pid == 0:
+        time.sleep(2.0)
+        os._exit(0)
+_, status = os.waitpid(pid, 0)
+print(os.WTERMSIG(status) if os.WIFSIGNALED(status) else f"exit {os.WEXITSTATUS(status)}")
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forks")
+def test_a_signal_held_over_a_fork_ends_the_child_with_the_default_handler(tmp_path):
+    """A SIGTERM that reaches a child while the signals of the fork are held is delivered once the
+    command's handler is reset there: the child ends. (Delivered before, to the inherited handler, it
+    raised inside the at-fork hooks, which ignore exceptions, and the child lived on.)"""
+    import subprocess
+
+    script = tmp_path / "hooks.py"
+    script.write_text(SIGNAL_IN_THE_HOOKS)
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == str(int(signal.SIGTERM)), p.stderr
+
+
+SIDE_INTERRUPTED = """
+import multiprocessing.process as mp, os, signal, sys
+from pipeline.executors import ProcessExecutor, side_calls
+
+start = mp.BaseProcess.start
+def start_then_interrupt(self):  # a Ctrl-C while the side process starts, held over its fork
+    start(self)
+    os.kill(os.getpid(), signal.SIGINT)
+mp.BaseProcess.start = start_then_interrupt
+
+ex = ProcessExecutor(workers=1)
+side = side_calls(ex)
+try:
+    side.start(fork=True)
+except KeyboardInterrupt:
+    pass
+recorded = side._process is not None
+side.close(stop=True)
+print(recorded, side._process is None)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forks")
+def test_a_side_process_interrupted_as_it_starts_is_ended(tmp_path):
+    """The interrupt held over the side process's fork is raised after the fork: the process is
+    recorded by then, so that ``close`` ends it (it was not, and the exit waited on it for ever)."""
+    import subprocess
+
+    script = tmp_path / "side_interrupted.py"
+    script.write_text(SIDE_INTERRUPTED)
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["True", "True"]
+
+
 # --- side calls: work beside the pool, in order ------------------------------------------------------
 def write_after(path: str, text: str, delay: float) -> str:
     time.sleep(delay)

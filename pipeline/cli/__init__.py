@@ -102,8 +102,10 @@ def _terminating_as_interrupts() -> Iterator[None]:
         return
     global _reset_at_fork, _terminated_by
     _terminated_by = None
-    if not _reset_at_fork:  # a child forked at any moment (a worker before its initializer runs)
-        os.register_at_fork(after_in_child=_reset_in_child)
+    if not _reset_at_fork:  # a child forked at any moment (a worker before its initializer runs),
+        from ..executors import reset_in_children  # before the signals held over a fork are let in
+
+        reset_in_children(_reset_in_child)
         _reset_at_fork = True
     # a signal the caller ignores (``nohup`` sets SIGHUP so) stays ignored, here and in the children
     previous = {s: signal.signal(s, _terminate) for s in TERMINATING if signal.getsignal(s) is signal.SIG_DFL}
