@@ -51,6 +51,10 @@ SOURCES = ("kernels.py", "closest.py", "drivable.py", "evolution.py", "penalties
            "errors.py", "fourbar.py", "metric.py", "se2.py")
 #: ``FOURBAR_KERNELS=jit``: numba's JIT even where the extension module is current.
 ENV = "FOURBAR_KERNELS"
+#: The argument types the record (and :func:`_guarded`'s checks) know: scalars, each with the Python
+#: conversion it gets, and the element types of arrays.
+_SCALARS = {"float64": "float", "int64": "index", "bool": "bool", "complex128": "complex"}
+_ARRAY_DTYPES = ("float64", "int64")
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 _aot: Any = None  # the extension module, once looked for (False: not used in this process)
@@ -69,7 +73,7 @@ def kernel(fn: Callable[..., Any]) -> Any:
     compiled = getattr(module, name, None)
     if compiled is None:
         return _Deferred(fn)
-    return _guarded(fn, compiled, _record()["signatures"][name])
+    return _guarded(fn, compiled, _RECORD["signatures"][name])
 
 
 class _Deferred:
@@ -121,7 +125,7 @@ def _guarded(fn: Callable[..., Any], compiled: Callable[..., Any], spec: list[An
                 test += f" and {a}.flags.writeable"
             lines.append(f"    if not ({test}):\n        {a} = convert({a}, spec[{i}], {fn.__name__!r}, {i})")
         else:
-            scalar = {"float64": "float", "int64": "index", "bool": "bool", "complex128": "complex"}[t]
+            scalar = _SCALARS[t]
             env["index"] = operator.index
             lines.append(f"    if type({a}) is not {'int' if scalar == 'index' else scalar}:\n"
                          f"        {a} = {scalar}({a})")
@@ -173,11 +177,7 @@ def ahead_of_time_module() -> Any:
 _imported_sources = ""  # the hash of :data:`SOURCES` as this process imported them
 
 
-_RECORD: dict[str, Any] = {}
-
-
-def _record() -> dict[str, Any]:
-    return _RECORD
+_RECORD: dict[str, Any] = {}  # the record of the extension module in use
 
 
 def _load() -> Any:
@@ -200,19 +200,19 @@ def _load() -> Any:
         module = importlib.import_module(f"{__package__}.{MODULE}")
     except (OSError, ImportError):
         return None
-    if not all(hasattr(module, name) and _valid_spec(spec) for name, spec in record["signatures"].items()):
-        return None
+    exports = {name for name in dir(module) if not name.startswith("__")}
+    if set(record["signatures"]) != exports or not all(map(_valid_spec, record["signatures"].values())):
+        return None  # (each of the module's functions gets its argument check from the record)
     _RECORD.update(record)
     return module
 
 
 def _valid_spec(spec: Any) -> bool:
     """Whether a kernel's argument list in the record is one :func:`_guarded` can check."""
-    scalars = ("float64", "int64", "bool", "complex128")
     return isinstance(spec, list) and all(
-        t in scalars if isinstance(t, str) else
+        t in _SCALARS if isinstance(t, str) else
         isinstance(t, dict) and set(t) == {"dtype", "ndim", "layout", "readonly"}
-        and t["dtype"] in ("float64", "int64") and type(t["ndim"]) is int and 0 <= t["ndim"] <= 8
+        and t["dtype"] in _ARRAY_DTYPES and type(t["ndim"]) is int and 0 <= t["ndim"] <= 8
         and t["layout"] in ("C", "A") and type(t["readonly"]) is bool
         for t in spec)
 
@@ -234,9 +234,9 @@ def argument_spec(t: Any, readonly: bool) -> Any:
     ``readonly`` is one the kernel only reads."""
     from numba.core import types
 
-    if isinstance(t, types.Array):
+    if isinstance(t, types.Array) and str(t.dtype) in _ARRAY_DTYPES and t.layout in ("C", "A"):
         return {"dtype": str(t.dtype), "ndim": t.ndim, "layout": t.layout, "readonly": readonly}
-    if str(t) not in ("float64", "int64", "bool", "complex128"):
+    if str(t) not in _SCALARS:
         raise RuntimeError(f"an argument of type {t} has no check in pipeline.kernels")
     return str(t)
 

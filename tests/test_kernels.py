@@ -108,6 +108,7 @@ def test_the_module_is_used_only_where_its_record_matches(monkeypatch, tmp_path)
     for change in ({"sources": "0" * 64}, {"numpy": "0.0"}, {"python": "3.0.0"}, {"cpu": "another"},
                    {"file": "x.so"}, {"module_sha256": "0" * 64}, {"signatures": None},
                    {"signatures": {**record["signatures"], "closest__nothing": []}},
+                   {"signatures": {k: v for k, v in record["signatures"].items() if k != name}},
                    {"signatures": {**record["signatures"], name: [{"dtype": "float16"}]}},
                    {"signatures": {**record["signatures"], name: "float64"}}):
         assert load({**record, **change}) is None, change
