@@ -264,12 +264,16 @@ def _in_child() -> None:
 os.register_at_fork(after_in_child=_in_child)
 
 
+def _forks(pool: ProcessPoolExecutor) -> bool:
+    """Whether ``pool``'s workers are forks of this process (not of the fork server)."""
+    ctx = getattr(pool, "_mp_context", None)
+    return ctx is not None and ctx.get_start_method() == FORK
+
+
 def _held_if_forking(pool: ProcessPoolExecutor) -> contextlib.AbstractContextManager[None]:
     """:func:`_signals_held` for a pool whose workers are forks of this process, else nothing (a pool
     of the fork server: nothing is forked here, and the server itself must not start inside a hold)."""
-    ctx = getattr(pool, "_mp_context", None)
-    forking = ctx is not None and ctx.get_start_method() == FORK
-    return _signals_held() if forking else contextlib.nullcontext()
+    return _signals_held() if _forks(pool) else contextlib.nullcontext()
 
 
 def _watch_parent(pid: int) -> None:
@@ -323,7 +327,6 @@ class ProcessExecutor(_Base):
         #: Start the workers by forking this process when no other thread runs in it (at the time a
         #: pool is made; otherwise, and where fork does not exist, through the fork server).
         self.fork = False
-        self._forked = False  # whether the last pool made forks this process
         self._pool: ProcessPoolExecutor | None = None
 
     def start(self) -> None:
@@ -331,13 +334,12 @@ class ProcessExecutor(_Base):
         workers are made at once, before any thread of the pool's); it starts on first use otherwise."""
         if self._pool is None:
             pool = self._shared_pool()
-            if self._forked:
+            if _forks(pool):
                 with _signals_held():
                     pool.submit(int)  # the first submission forks the workers
 
     def _new_pool(self, n: int) -> ProcessPoolExecutor:
         with self._server() as ctx:
-            self._forked = ctx.get_start_method() == FORK
             return ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_watch_parent,
                                        initargs=(os.getpid(),))
 

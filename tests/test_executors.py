@@ -22,6 +22,7 @@ from pipeline.executors import (
     SerialExecutor,
     SideProcess,
     WorkerLost,
+    _forks,
     add_executor_arguments,
     executor_from_args,
     get_executor,
@@ -245,7 +246,7 @@ def _pid(_: int) -> int:
 
 FORKED = """
 import os
-from pipeline.executors import ProcessExecutor, fork_is_safe
+from pipeline.executors import ProcessExecutor, _forks, fork_is_safe
 
 def pid(_):
     return os.getppid()
@@ -255,7 +256,7 @@ if __name__ == "__main__":
     with ProcessExecutor(workers=2) as ex:
         ex.fork = True
         ex.start()
-        print(ex._forked, set(ex.map(pid, range(4))) == {os.getpid()})
+        print(_forks(ex._pool), set(ex.map(pid, range(4))) == {os.getpid()})
 """
 
 
@@ -279,7 +280,7 @@ def test_workers_fork_this_process_only_while_no_other_thread_runs(tmp_path):
         with ProcessExecutor(workers=2) as ex:
             ex.fork = True
             ex.start()
-            assert not ex._forked  # the fork server's children instead
+            assert not _forks(ex._pool)  # the fork server's children instead
             assert [seeded_work(s) for s in SEEDS] == ex.map(seeded_work, SEEDS)
             assert os.getpid() not in ex.map(_pid, range(4))
     finally:
@@ -327,7 +328,7 @@ def test_a_pool_interrupted_as_it_starts_ends_its_workers_and_lets_the_process_e
 
 BLOCKED = """
 import os, sys
-from pipeline.executors import ProcessExecutor, side_calls
+from pipeline.executors import ProcessExecutor, _forks, side_calls
 
 def blocked(_=None):
     with open("/proc/self/status") as fh:
@@ -338,11 +339,12 @@ if __name__ == "__main__":
     ex.fork = sys.argv[1] == "fork"
     with ex:
         ex.start()
+        forked = _forks(ex._pool)
         workers = ex.map(blocked, range(2))
         with side_calls(ex) as side:
             side.submit(blocked)
             side_mask = side.results()
-    print(ex._forked, blocked(), *workers, *side_mask)
+    print(forked, blocked(), *workers, *side_mask)
 """
 
 

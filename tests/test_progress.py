@@ -76,7 +76,7 @@ def _kernels_loaded(_: int) -> bool:
 PRELOADED = """
 import sys, threading
 from pipeline import compiled
-from pipeline.executors import ProcessExecutor
+from pipeline.executors import ProcessExecutor, _forks
 
 def loaded(_):
     return compiled._done is not None and all(m in sys.modules for m in compiled.WORKER_MODULES)
@@ -89,7 +89,7 @@ if __name__ == "__main__":
         compiled.warm_up()
     ex = ProcessExecutor(workers=2)
     compiled.prepare_workers(ex)
-    print(ex._forked, all(ex.map(loaded, range(4))))
+    print(_forks(ex._pool), all(ex.map(loaded, range(4))))
     ex.close()
 """
 

@@ -66,7 +66,6 @@ class Terminated(KeyboardInterrupt):
         self.signum = signum
 
 
-_reset_at_fork = False
 #: The terminating signal that ended the command, if one did (:func:`terminated_by`).
 _terminated_by: int | None = None
 
@@ -100,13 +99,13 @@ def _terminating_as_interrupts() -> Iterator[None]:
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    global _reset_at_fork, _terminated_by
+    global _terminated_by
     _terminated_by = None
-    if not _reset_at_fork:  # a child forked at any moment (a worker before its initializer runs),
-        from ..executors import reset_in_children  # before the signals held over a fork are let in
+    # a child forked at any moment (a worker before its initializer runs) resets them, before the
+    # signals held over a fork are let in (registered once)
+    from ..executors import reset_in_children
 
-        reset_in_children(_reset_in_child)
-        _reset_at_fork = True
+    reset_in_children(_reset_in_child)
     # a signal the caller ignores (``nohup`` sets SIGHUP so) stays ignored, here and in the children
     previous = {s: signal.signal(s, _terminate) for s in TERMINATING if signal.getsignal(s) is signal.SIG_DFL}
     try:
