@@ -595,6 +595,58 @@ def violations(fourbar: FourBar, closest: ClosestPoses, settings: PenaltySetting
     return out
 
 
+#: The requirements that :func:`requirements` judges: those of the settings beyond the defects and
+#: the drivable arc, which a run's report and ``fourbar check`` judge on their own.
+REQUIREMENT_GROUPS = ("transmission", "crank", "lengths")
+
+
+def requirements(fourbar: FourBar, closest: ClosestPoses | None, settings: PenaltySettings,
+                 ordered: bool) -> dict[str, Any]:
+    """The task's own requirements on a four-bar, beyond the defects and the drivable arc: the link
+    lengths within the ``lengths`` bounds, a fully turning crank when ``crank`` is on, and (outside
+    drivable mode, where the arc keeps it) the transmission angle within ``[μ_min, 180° − μ_min]`` at
+    every closest pose when ``transmission`` is on.
+
+    Returns ``{"met", "checked", "broken", "details"}``: whether every checked requirement is met,
+    the groups checked and those broken (names of :data:`REQUIREMENT_GROUPS`), and one sentence per
+    broken bound (``"crank 31.4 above its maximum 0.01"``). The transmission needs the closest poses
+    (``closest`` assembled); the lengths and the crank are judged from the shape alone. With the
+    penalties off nothing is checked."""
+    checked = [g for g in REQUIREMENT_GROUPS if settings.on(g)
+               and not (g == "transmission" and settings.drivable)]
+    broken: list[str] = []
+    details: list[str] = []
+    if "lengths" in checked:
+        lo, hi = settings.groups["lengths"]["min"] or {}, settings.groups["lengths"]["max"] or {}
+        values = dict(zip(LINKS, (fourbar.ground_length, fourbar.crank, fourbar.coupler_length,
+                                  fourbar.follower), strict=True))
+        for link in LINKS:
+            L = float(values[link])
+            if link in lo and not L >= lo[link]:
+                details.append(f"{link} {L:.4g} below its minimum {lo[link]:.4g}")
+            if link in hi and not L <= hi[link]:
+                details.append(f"{link} {L:.4g} above its maximum {hi[link]:.4g}")
+        if details:
+            broken.append("lengths")
+    if "crank" in checked and not crank_turns_fully(fourbar):
+        broken.append("crank")
+        details.append("the crank does not turn fully (the crank requirement is on)")
+    if "transmission" in checked:
+        lo_deg = settings.groups["transmission"]["min_deg"]
+        if closest is None or not closest.assembled:
+            broken.append("transmission")
+            details.append("the transmission angle cannot be judged: the four-bar does not assemble at "
+                           "every target")
+        else:
+            mu = np.degrees(transmission_angles(fourbar, closest.crank_angle, closest.sigma))
+            tol = lo_deg - TRANSMISSION_TOL_DEG
+            if not np.all((mu >= tol) & (mu <= 180.0 - tol)):
+                broken.append("transmission")
+                details.append(f"transmission angle {np.min(mu):.4g}°–{np.max(mu):.4g}° at the closest "
+                               f"poses, outside [{lo_deg:.4g}°, {180.0 - lo_deg:.4g}°]")
+    return {"met": not broken, "checked": checked, "broken": broken, "details": details}
+
+
 
 # --- compiled kernels ----------------------------------------------------------------------------
 # Scalar loops with no allocation, compiled by numba and cached on disk like pipeline.closest's kernel.

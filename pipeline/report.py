@@ -29,7 +29,8 @@ STATUSES = (STATUS_OK, STATUS_DEFECT, STATUS_INCONCLUSIVE, STATUS_FAILED)
 
 #: Top-level keys of a report, in the order they are written.
 REPORT_KEYS = ("schema", "version", "status", "exit_code", "reasons", "task", "fourbar", "lengths",
-               "grashof", "errors", "assembly", "closest", "defects", "drivable", "driver", "folding",
+               "grashof", "errors", "assembly", "closest", "defects", "drivable", "requirements", "driver",
+               "folding",
                "analysis", "simulation", "synthesis", "published", "timings", "files")
 
 #: Top-level keys written only when the run has them (after ``simulation``): ``dynamics`` for a task
@@ -120,15 +121,18 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
 
 def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
                    simulation: Mapping[str, Any] | None, trouble: list[str],
-                   drivable: Mapping[str, Any] | None = None, assembly: str = "") -> tuple[str, list[str]]:
+                   drivable: Mapping[str, Any] | None = None, assembly: str = "",
+                   requirements: Mapping[str, Any] | None = None) -> tuple[str, list[str]]:
     """The run's status and the reasons behind it.
 
     ``verified`` needs: a four-bar that assembles, finite numbers everywhere, no circuit, branch or
     order defect, the closest poses on one drivable arc (when ``drivable`` is given: the report's
-    ``drivable`` object), and a simulation verdict of ``verified``. Otherwise the first failing
-    condition decides: ``failed`` (the four-bar does not assemble, ``assembly`` saying where and why, or
-    numerical trouble), ``defect`` (a defect found by the analysis or confirmed by
-    the simulation), or ``inconclusive`` (the simulation could not decide).
+    ``drivable`` object), every requirement of the task's penalties met (when ``requirements`` is
+    given: :func:`pipeline.penalties.requirements`) and a simulation verdict of ``verified``.
+    Otherwise the first failing condition decides: ``failed`` (the four-bar does not assemble,
+    ``assembly`` saying where and why, or numerical trouble), ``defect`` (a defect found by the
+    analysis or confirmed by the simulation, or a requirement not met), or ``inconclusive`` (the
+    simulation could not decide).
     """
     reasons: list[str] = []
     if not assembled:
@@ -142,6 +146,9 @@ def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
     if drivable is not None and not drivable.get("drivable"):
         found.append("drivable")
         reasons.append("not drivable" + (f": {drivable['reason']}" if drivable.get("reason") else ""))
+    if requirements is not None and requirements.get("met") is False:
+        found.append("requirements")
+        reasons.append("requirement not met: " + "; ".join(requirements.get("details") or ["(unstated)"]))
     sim_verdict = (simulation or {}).get("verdict")
     if simulation is None:
         reasons.append("not simulated")
@@ -180,7 +187,8 @@ def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     assembled = bool(parts.get("assembled", True)) and asm.get("assembled", True) is not False
     status, reasons = overall_status(assembled=assembled, defects=body.get("defects"),
                                      simulation=body.get("simulation"), trouble=trouble,
-                                     drivable=body.get("drivable"), assembly=_assembly_text(asm))
+                                     drivable=body.get("drivable"), assembly=_assembly_text(asm),
+                                     requirements=body.get("requirements"))
     body = finite_or_null(body)
     body["status"] = status
     body["exit_code"] = 0 if status == STATUS_OK else 1

@@ -46,7 +46,7 @@ from .errors import InputError
 from .executors import Executor, InlineCalls, SerialExecutor, SideProcess, side_calls
 from .fourbar import FourBar, grashof
 from .paths import make_folder, output_folder
-from .penalties import PenaltySettings, default_settings
+from .penalties import PenaltySettings, default_settings, requirements
 from .report import assemble, finite_or_null, write_json
 from .synthesis import StartLine, check_callers
 from .task import Task, load_task
@@ -351,6 +351,9 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
                                   "the synthesized four-bar has non-finite parameters"))
     analysis = circuits.analyse(fb, task, closest, mu_min=mu_min).to_json() if assembled else None
     errors = synthesis.pose_errors(task.poses, closest).to_json()
+    # the task's requirements beyond the defects and the arc (link lengths, a turning crank): the
+    # synthesis ranks the starts that meet them first, and a result that meets none is not verified
+    required = requirements(fb, closest, settings, task.ordered) if fb.is_finite() else None
     timings["analysis"] = time.perf_counter() - t
     write_json(path("fourbar"), finite_or_null(fb.to_json()))
 
@@ -412,6 +415,7 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
         "closest": analysis["closest"] if analysis else None,
         "defects": analysis["defects"] if analysis else None,
         "drivable": drivable,
+        "requirements": required,
         "driver": _driver(fb, task, other),
         "folding": analysis["folding"] if analysis else None,
         "analysis": {k: v for k, v in analysis.items() if k not in ("closest", "defects", "folding",

@@ -8,9 +8,11 @@ ground pivot driven: the better pivot is analysed (or the task's ``driver``), an
 reported too. ``--json`` prints
 one JSON object (keys: see :meth:`pipeline.circuits.Analysis.to_json`; with ``--simulate`` also
 ``simulation``, from :func:`pipeline.verify.verify`, of the four-bar driven at the chosen pivot;
-with ``--dynamics`` also ``dynamics``, from :func:`pipeline.dynamics.simulate_dynamics`). Exit status 0
-when there is no defect and it is drivable (and, with ``--simulate``, the simulation verifies it), 1
-otherwise, 2 for bad input.
+with ``--dynamics`` also ``dynamics``, from :func:`pipeline.dynamics.simulate_dynamics`; always
+``requirements``, the task's link-length, crank and transmission requirements,
+:func:`pipeline.penalties.requirements`). Exit status 0 when there is no defect, it is drivable and it
+meets the task's requirements (and, with ``--simulate``, the simulation verifies it), 1 otherwise, 2 for
+bad input.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from ..closest import closest_poses
 from ..drivable import PIVOTS, arc_closest, driven, fit_summary
 from ..errors import InputError
 from ..paths import output_file
-from ..penalties import default_settings
+from ..penalties import default_settings, requirements
 from ..report import dumps
 from ..task import load_fourbar, load_task
 from .run import number as _f  # (short: the summary formats many numbers)
@@ -39,7 +41,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         help="analyse a given four-bar against a task: closest poses, circuits, branches, defects",
         description="Analyse FOURBAR against TASK: Grashof type, closest pose per target (circuit, "
         "branch, crank and transmission angle), circuit/branch/order defects, folding margins C1-C3. "
-        "Exit status 0: no defect and a drivable arc for the task (and, with --simulate, verified); "
+        "Exit status 0: no defect, a drivable arc for the task and the task's requirements (link-length "
+        "bounds, a turning crank) met (and, with --simulate, verified); "
         "1: otherwise; 2: bad input.",
     )
     p.add_argument("task", metavar="TASK", help="a task file (JSON or TOML) or a built-in task name")
@@ -113,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
     if drv:
         drv["other_pivot"] = fits[other]
         drv["on_arc"] = _on_arc(task, on_arc) if on_arc is not None else None
+    out["requirements"] = requirements(fb, a.closest, settings, task.ordered)
     out["driver"] = {"pivot": pivot, "pinned": task.driver != "either", "other_pivot": other,
                      "other_pivot_drivable": fits[other]["drivable"],
                      "note": "the analysis is of the given four-bar with its crank at this pivot"
@@ -124,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         out["dynamics"] = _dynamics(fb, task, on, mu_min)
     # drivable: the crank meets the targets on one drivable arc (the poses a run reports)
     drivable = on_arc is not None
-    ok = (a.assembled and not a.defects.any and drivable
+    ok = (a.assembled and not a.defects.any and drivable and out["requirements"]["met"]
           and (not args.simulate or bool(out["simulation"].get("verified"))))
     ok = ok and (not args.dynamics or out["dynamics"].get("status") == "ok")
     if args.json:
@@ -212,6 +216,10 @@ def summary(out: dict[str, Any], name: str) -> str:
                          f"(here {_f(out['rms']['distance'])})")
         elif dr.get("other_pivot_drivable") is False:
             lines.append(f"       driving {dr.get('other_pivot')} instead: not drivable ({o.get('reason')})")
+    req = out.get("requirements")
+    if req and req.get("checked"):
+        lines.append("requirements (" + ", ".join(req["checked"]) + "): "
+                     + ("met" if req["met"] else "NOT met: " + "; ".join(req["details"])))
     sim = out.get("simulation")
     if sim is not None:
         lines.append(f"simulation: {sim.get('verdict')} (verified {sim.get('verified')}); "
