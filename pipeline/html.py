@@ -18,7 +18,10 @@ What the page shows (the static parts are drawn here as SVG, the moving linkage 
   :func:`pipeline.fourbar.dyad_solve`, ported to the script), and the per-target table: clicking a row
   (or a target) puts the coupler exactly at that target's closest pose (the pose is embedded);
 * the verdict and its reasons, the link lengths, Grashof type and folding margins, the residual
-  history (a small log-scale chart), and the published linkage beside ours when the task has one.
+  history (a small log-scale chart), and the published linkage beside ours when the task has one;
+* for a task with a ``dynamics`` block, the crank torque over the driven range (MuJoCo's, at the
+  task's speed) with its peaks, and a cursor on the curve that follows the linkage: wherever the crank
+  is put (played, slid or a target clicked), the torque and power it needs there are read out.
 
 The driven pivot is ``report["driver"]["pivot"]`` (``"A0"`` or ``"B0"``; A0 when absent); the working
 range is ``report["drivable"]["working_range_deg"]`` (crank angles of the driven link, degrees, from
@@ -78,6 +81,11 @@ PAGE_EXTENT = 1000.0
 #: Size (px) of the residual chart and its inner margin.
 CHART_SIZE = (340, 150)
 CHART_PAD = (46, 10, 10, 26)  # left, top, right, bottom
+#: Samples of the crank torque embedded in the page (a longer sweep is subsampled evenly), the size
+#: (px) of its chart and the chart's inner margin.
+MAX_TORQUE_SAMPLES = 720
+TORQUE_CHART_SIZE = (640, 190)
+TORQUE_CHART_PAD = (62, 10, 10, 30)
 
 _TEMPLATES = resources.files(__package__) / "templates"
 
@@ -186,7 +194,7 @@ def _usable(fb: FourBar | None) -> FourBar | None:
 
 
 def page_data(report: Mapping[str, Any], task: Task, fourbar: FourBar | None,
-              trajectory: Trajectory | None = None) -> dict[str, Any]:
+              trajectory: Trajectory | None = None, dynamics: Any = None) -> dict[str, Any]:
     """The ``view`` object of the page: everything it draws, plain JSON (module doc).
 
     ``fourbar`` (``pivot``, ``size``, the four-bar), ``outline (k, 2)``, ``targets (n, 3)``,
@@ -194,8 +202,9 @@ def page_data(report: Mapping[str, Any], task: Task, fourbar: FourBar | None,
     range, radians, and the assembly sign ``sign``), ``slider`` (``lo``, ``hi``, ``assembles``),
     ``working`` (``from``, ``to``, ``source``), ``frames`` (``pose``, ``angle``, ``sign``, ``step``,
     ``time`` in seconds, ``source``: the simulated motion, or the analytic one without a simulation,
-    whose ``time`` is empty) and
-    ``published`` (``fourbar``, ``closest``: poses) — the last four ``None`` when there is nothing.
+    whose ``time`` is empty),
+    ``published`` (``fourbar``, ``closest``: poses) and ``dynamics`` (:func:`torque_data` of a
+    :class:`pipeline.dynamics.DynamicsResult`) — the last five ``None`` when there is nothing.
     """
     fb = _usable(fourbar)
     pivot = driver_pivot(report)
@@ -204,6 +213,7 @@ def page_data(report: Mapping[str, Any], task: Task, fourbar: FourBar | None,
         "outline": outline(task).tolist(), "targets": task.poses.tolist(), "closest": [],
         "slider": None, "working": None, "frames": None, "published": None,
         "dead_point_tol": DEAD_POINT_TOL, "play_seconds": PLAY_SECONDS, "units": task.units,
+        "dynamics": torque_data(dynamics) if fb is not None and pivot == "A0" else None,
     }
     if fb is None:
         return view
@@ -401,6 +411,102 @@ def residual_chart(history: Any) -> str:
             f'<text x="{left}" y="{H - 8}">0</text>'
             f'<text x="{W - right}" y="{H - 8}" text-anchor="end">{len(y) - 1}</text>'
             f'<text x="{(W + left) / 2}" y="{H - 8}" text-anchor="middle">iteration</text></svg>')
+
+
+def torque_data(dynamics: Any) -> dict[str, Any] | None:
+    """The crank torque of a :class:`pipeline.dynamics.DynamicsResult` for the page, or ``None`` (no
+    result, a failed one, no finite sample): up to :data:`MAX_TORQUE_SAMPLES` steps, evenly, with
+    ``angle`` (rad, unwrapped world angle of A0→A, as the sweep drove it), ``torque`` (N·m), ``power``
+    (W), the assembly sign ``sigma`` of the sweep, ``tolerance`` (rad: how far from the nearest sample
+    the crank may be for the cursor to show, twice the largest gap between samples), ``rpm``, and the
+    chart's pixel coordinates ``x``, ``y`` of each sample (:func:`torque_chart`)."""
+    if dynamics is None or getattr(dynamics, "status", None) != "ok":
+        return None
+    angle = np.asarray(dynamics.crank_angle, dtype=float).reshape(-1)
+    torque = np.asarray(dynamics.torque, dtype=float).reshape(-1)
+    power = np.asarray(dynamics.power, dtype=float).reshape(-1)
+    ok = np.flatnonzero(np.isfinite(angle) & np.isfinite(torque) & np.isfinite(power))
+    if not len(ok):
+        return None
+    idx = ok[frame_indices(len(ok), MAX_TORQUE_SAMPLES)]
+    a, t = angle[idx], torque[idx]
+    gap = float(np.max(np.abs(np.diff(a)))) if len(a) > 1 else 0.0
+    x, y = _torque_pixels(np.degrees(a), t)
+    return {"angle": a.tolist(), "torque": t.tolist(), "power": power[idx].tolist(),
+            "sigma": float(dynamics.range.sigma), "tolerance": 2.0 * gap + 1e-9, "rpm": float(dynamics.rpm),
+            "x": np.round(x, 2).tolist(), "y": np.round(y, 2).tolist()}
+
+
+def _torque_limits(deg: Array, torque: Array) -> tuple[float, float, float, float]:
+    """The chart's crank-angle span (degrees) and torque span (N·m, zero included, 6 % margin)."""
+    a0, a1 = float(np.min(deg)), float(np.max(deg))
+    if a1 - a0 < 1e-9:
+        a0, a1 = a0 - 1.0, a1 + 1.0
+    t0, t1 = min(float(np.min(torque)), 0.0), max(float(np.max(torque)), 0.0)
+    pad = 0.06 * (t1 - t0) if t1 > t0 else 1.0
+    return a0, a1, t0 - pad, t1 + pad
+
+
+def _torque_pixels(deg: Array, torque: Array) -> tuple[Array, Array]:
+    W, H = TORQUE_CHART_SIZE
+    left, top, right, bottom = TORQUE_CHART_PAD
+    a0, a1, t0, t1 = _torque_limits(deg, torque)
+    return (left + (W - left - right) * (deg - a0) / (a1 - a0),
+            top + (H - top - bottom) * (t1 - torque) / (t1 - t0))
+
+
+def torque_chart(data: Mapping[str, Any]) -> str:
+    """The crank torque against the crank angle (:func:`torque_data`) as an SVG line chart, with the
+    zero line and a hidden cursor (``#torque-cursor``, ``#torque-dot``) that the page's script moves."""
+    W, H = TORQUE_CHART_SIZE
+    left, top, right, bottom = TORQUE_CHART_PAD
+    deg, torque = np.degrees(np.asarray(data["angle"])), np.asarray(data["torque"])
+    a0, a1, t0, t1 = _torque_limits(deg, torque)
+    y_zero = top + (H - top - bottom) * t1 / (t1 - t0)
+    pts = " ".join(f"{x:.2f},{y:.2f}" for x, y in zip(data["x"], data["y"], strict=True))
+    return (f'<svg id="torque-chart" viewBox="0 0 {W} {H}" width="{W}" height="{H}" role="img" '
+            'aria-label="crank torque in newton metres against the crank angle in degrees">'
+            f'<rect class="frame" x="{left}" y="{top}" width="{W - left - right}" '
+            f'height="{H - top - bottom}"/>'
+            f'<line class="zero" x1="{left}" y1="{y_zero:.2f}" x2="{W - right}" y2="{y_zero:.2f}"/>'
+            f'<polyline class="torque" points="{pts}"/>'
+            f'<g id="torque-marker" visibility="hidden"><line id="torque-cursor" class="cursor" x1="0" '
+            f'y1="{top}" x2="0" y2="{H - bottom}"/><circle id="torque-dot" r="3.5" cx="0" cy="0"/></g>'
+            f'<text x="{left - 4}" y="{top + 8}" text-anchor="end">{t1:.3g} N·m</text>'
+            f'<text x="{left - 4}" y="{H - bottom}" text-anchor="end">{t0:.3g} N·m</text>'
+            + (f'<text x="{left - 4}" y="{y_zero + 3:.2f}" text-anchor="end">0</text>'
+               if top + 14 < y_zero < H - bottom - 12 else "")
+            + f'<text x="{left}" y="{H - 10}">{a0:.1f}°</text>'
+            f'<text x="{W - right}" y="{H - 10}" text-anchor="end">{a1:.1f}°</text>'
+            f'<text x="{(W + left) / 2}" y="{H - 10}" text-anchor="middle">crank angle at A0 (world, '
+            'continuous over the sweep)</text></svg>')
+
+
+def _dynamics_section(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
+    """The page's torque section: the chart and the report's peaks; the reason when the sweep
+    failed; nothing for a task without a ``dynamics`` block."""
+    dyn = report.get("dynamics")
+    if not isinstance(dyn, Mapping):
+        return ""
+    data = view.get("dynamics")
+    if dyn.get("status") != "ok" or not data:
+        why = escape(str(dyn.get("reason") or "no torque samples"))
+        return f'<section id="dynamics"><h2>Crank torque</h2><p>not computed: {why}</p></section>'
+    pins = dyn.get("pin_peak_N") or {}
+    vw = dyn.get("virtual_work") or {}
+    pairs = [("peak torque", f'{_fmt(dyn.get("torque_peak_Nm"), ".4g", " N·m")} at '
+                             f'{_fmt(dyn.get("torque_peak_crank_angle_deg"), ".1f", "°")}'),
+             ("RMS torque", _fmt(dyn.get("torque_rms_Nm"), ".4g", " N·m")),
+             ("peak power", f'{_fmt(dyn.get("power_peak_W"), ".4g", " W")} at '
+                            f'{_fmt(dyn.get("power_peak_crank_angle_deg"), ".1f", "°")}'),
+             ("peak pin loads", ", ".join(f"{escape(k)} {_fmt(v, '.4g', ' N')}" for k, v in pins.items())),
+             ("against virtual work", f'largest difference {_fmt(vw.get("max_error_over_peak"), ".2%")} '
+                                      "of the peak")]
+    rpm = _fmt(dyn.get("rpm"), ".4g")
+    return (f'<section id="dynamics"><h2>Crank torque at {rpm} rpm (MuJoCo, constant crank speed)</h2>'
+            f"{torque_chart(data)}"
+            '<p class="readout" id="torque-readout">put the crank on the driven range to read its torque</p>'
+            f"{_kv(pairs)}</section>")
 
 
 # --- HTML -------------------------------------------------------------------------------------------
@@ -647,6 +753,7 @@ def render(report: Mapping[str, Any], view: Mapping[str, Any]) -> str:
         figures=_figures(view, curves, pub_curves, box), targets=targets,
         linkage=_linkage(report, view), comparison=comparison,
         chart=residual_chart(synthesis.get("history")) or "<p>no history</p>",
+        dynamics=_dynamics_section(report, view),
         synthesis=escape(f"{synthesis.get('status', '—')}, {synthesis.get('starts', '—')} starts, seed "
                          f"{synthesis.get('seed', '—')}"),
         slider_lo=repr(math.degrees(slider["lo"])), slider_hi=repr(math.degrees(slider["hi"])),
@@ -668,9 +775,10 @@ def _page(title: str, body: str, tail: str = "") -> str:
 
 
 def write_page(path: str | os.PathLike[str], report: Mapping[str, Any], task: Task, fourbar: FourBar | None,
-               trajectory: Trajectory | None = None) -> int:
-    """Write the page of a run to ``path`` (UTF-8); returns its size in bytes."""
-    text = render(report, page_data(report, task, fourbar, trajectory))
+               trajectory: Trajectory | None = None, dynamics: Any = None) -> int:
+    """Write the page of a run to ``path`` (UTF-8); returns its size in bytes. ``dynamics``: the run's
+    :class:`pipeline.dynamics.DynamicsResult`, whose torque the page plots."""
+    text = render(report, page_data(report, task, fourbar, trajectory, dynamics))
     raw = text.encode("utf-8")
     with open(path, "wb") as fh:
         fh.write(raw)

@@ -437,7 +437,8 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
     t = time.perf_counter()
     from .html import write_page
 
-    write_page(path("html"), report, task, fb, getattr(verification, "trajectory", None))
+    write_page(path("html"), report, task, fb, getattr(verification, "trajectory", None),
+               None if isinstance(dyn, dict) else dyn)
     report["timings"]["html"] = time.perf_counter() - t
     log(f"wrote {FILES['html']} in {report['timings']['html']:.2f} s")
     report["timings"]["total"] = time.perf_counter() - t0  # the whole run's wall time, the page's too

@@ -637,3 +637,115 @@ def test_a_linkage_of_any_size_and_place_is_drawn_in_the_page_frame(runs, opened
         np.testing.assert_allclose(o.points("#coupler"), _coupler_of(fb2, c["pose"]), rtol=0,
                                    atol=POSE_TOL * fb2.size)
     assert o.errors == []
+
+
+# --- the crank torque of a task with a dynamics block -------------------------------------------------
+@pytest.fixture(scope="module")
+def dynamics_run(tmp_path_factory: pytest.TempPathFactory) -> RunOutcome:
+    """A real run of the Hsieh task (in millimetres) with the default dynamics block at 60 rpm."""
+    base = tmp_path_factory.mktemp("dynamics")
+    obj = json.loads(Path(builtin_task_path("hsieh2017-9")).read_text(encoding="utf-8"))
+    obj.update(units="mm", dynamics={"rpm": 60})
+    path = base / "task.json"
+    path.write_text(json.dumps(obj), encoding="utf-8")
+    return execute(path, out=base / "runs", starts=STARTS, seed=0, executor=SerialExecutor())
+
+
+def _csv_torque(run: RunOutcome) -> tuple[np.ndarray, np.ndarray]:
+    """Crank angle (degrees, wrapped, as written) and torque of every step of ``dynamics.csv``."""
+    import csv
+
+    with open(Path(run.run_dir) / "dynamics.csv", encoding="utf-8", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return (np.array([float(r["crank_angle_deg"]) for r in rows]),
+            np.array([float(r["torque_Nm"]) for r in rows]))
+
+
+def test_torque_data_is_the_sweep_subsampled_and_none_without_one():
+    from pipeline.html import MAX_TORQUE_SAMPLES, TORQUE_CHART_PAD, TORQUE_CHART_SIZE, torque_data
+
+    assert torque_data(None) is None
+    fake = type("R", (), {})()
+    fake.status, fake.rpm = "failed", 60.0
+    assert torque_data(fake) is None
+    n = 2001
+    fake.status = "ok"
+    fake.crank_angle = np.linspace(0.3, 0.3 + 2 * np.pi, n)
+    fake.torque = np.sin(fake.crank_angle) - 0.2
+    fake.power = 2 * np.pi * fake.torque
+    fake.torque[7] = np.nan  # a non-finite step is left out
+    fake.range = type("W", (), {"sigma": -1.0})()
+    d = torque_data(fake)
+    assert d is not None and len(d["angle"]) == MAX_TORQUE_SAMPLES
+    assert d["sigma"] == -1.0 and all(np.isfinite(d["torque"]))
+    assert d["angle"][0] == fake.crank_angle[0] and d["angle"][-1] == fake.crank_angle[-1]
+    step = np.max(np.diff(d["angle"]))
+    assert math.isclose(d["tolerance"], 2 * step + 1e-9, rel_tol=1e-12)
+    W, H = TORQUE_CHART_SIZE
+    left, top, right, bottom = TORQUE_CHART_PAD
+    assert left <= min(d["x"]) and max(d["x"]) <= W - right
+    assert top <= min(d["y"]) and max(d["y"]) <= H - bottom
+    # larger torque is higher on the chart (smaller y)
+    k_max, k_min = int(np.argmax(d["torque"])), int(np.argmin(d["torque"]))
+    assert d["y"][k_max] < d["y"][k_min]
+
+
+def test_the_page_of_a_dynamics_run_plots_its_torque(dynamics_run, runs):
+    report = _report(dynamics_run)
+    assert report["dynamics"]["status"] == "ok"
+    text = (Path(dynamics_run.run_dir) / PAGE_FILE).read_text(encoding="utf-8")
+    view = _embedded(text)["view"]
+    deg, torque = _csv_torque(dynamics_run)
+    d = view["dynamics"]
+    assert len(d["angle"]) == min(len(deg), 720)
+    # the embedded samples are the CSV's steps (wrapped the same way), torque to the bit
+    wrapped = np.degrees(np.angle(np.exp(1j * np.asarray(d["angle"]))))
+    idx = [int(np.argmin(np.abs(deg - w))) for w in wrapped]
+    np.testing.assert_allclose(deg[idx], wrapped, atol=1e-9)
+    np.testing.assert_array_equal(torque[idx], d["torque"])
+    assert 'id="torque-chart"' in text and 'id="dynamics"' in text
+    pts = re.search(r'<polyline class="torque" points="([^"]*)"', text).group(1).split()
+    assert len(pts) == len(d["angle"])
+    assert f'{report["dynamics"]["torque_peak_Nm"]:.4g} N·m' in text
+    # a run without a dynamics block has no torque section
+    plain = (Path(runs["hsieh2017-9"].run_dir) / PAGE_FILE).read_text(encoding="utf-8")
+    assert 'id="dynamics"' not in plain and _embedded(plain)["view"]["dynamics"] is None
+
+
+def test_a_failed_sweep_shows_its_reason(dynamics_run):
+    report = {**_report(dynamics_run), "dynamics": {"status": "failed", "reason": "MuJoCo <refused>"}}
+    task = load_task(Path(dynamics_run.run_dir) / "task.json")
+    text = render(report, page_data(report, task, FourBar.from_json(report["fourbar"])))
+    assert "not computed: MuJoCo &lt;refused&gt;" in text and 'id="torque-chart"' not in text
+
+
+def test_the_torque_cursor_follows_the_crank(dynamics_run, opened):
+    """At each target's closest pose (a click on its row) the page reads out the torque that
+    ``dynamics.csv`` has at that crank angle (interpolated between the steps; the page takes its
+    nearest embedded sample), and hides the cursor on the other assembly sign."""
+    report = _report(dynamics_run)
+    deg, torque = _csv_torque(dynamics_run)
+    order = np.argsort(deg)
+    peak = float(np.max(np.abs(torque)))
+    o = opened(Path(dynamics_run.run_dir) / PAGE_FILE)
+    lo = float(o.page.get_attribute("#crank", "min"))
+    for j, c in enumerate(report["closest"]):
+        o.page.click(f'#targets tbody tr[data-target="{j}"]')
+        assert o.page.get_attribute("#torque-marker", "visibility") == "visible"
+        text = o.page.inner_text("#torque-readout")
+        shown = float(re.search(r"torque (\S+) N·m", text).group(1))
+        expect = float(np.interp(c["crank_angle_deg"], deg[order], torque[order]))
+        assert abs(shown - expect) <= 0.03 * peak, (j, text, expect)
+    # the other assembly sign is not the swept motion: no torque there
+    c = report["closest"][0]
+    o.set_crank(lo + (c["crank_angle_deg"] - lo) % 360.0, -c["sigma"])
+    assert o.page.get_attribute("#torque-marker", "visibility") == "hidden"
+    assert "off the driven range" in o.page.inner_text("#torque-readout")
+    # playing moves the cursor along the curve
+    o.page.click("#play")
+    first = o.page.get_attribute("#torque-marker", "data-sample")
+    o.page.wait_for_function(
+        "(s) => document.getElementById('torque-marker').getAttribute('data-sample') !== s", arg=first,
+        timeout=5000)
+    o.page.click("#play")
+    assert o.errors == []

@@ -80,8 +80,42 @@
   var frames = view.frames;
   var d = fb ? dyad(fb, view.pivot) : null;
 
+  // The crank torque at the crank's angle (view.dynamics: the sweep's samples, unwrapped angles):
+  // the nearest sample on the sweep's assembly sign, the cursor on the chart and the readout; hidden
+  // where the crank is off the driven range (or the linkage does not assemble there).
+  var dyn = view.dynamics;
+  function wrapRad(a) { return a - 2 * Math.PI * Math.round(a / (2 * Math.PI)); }
+  function showTorque(angle, sign, assembled) {
+    var marker = $("torque-marker"), readout = $("torque-readout");
+    if (!dyn || !marker || !readout) { return; }
+    var best = -1, gap = Infinity;
+    if (assembled && sign * dyn.sigma > 0) {
+      for (var k = 0; k < dyn.angle.length; k++) {
+        var g = Math.abs(wrapRad(angle - dyn.angle[k]));
+        if (g < gap) { gap = g; best = k; }
+      }
+    }
+    if (best < 0 || gap > dyn.tolerance) {
+      marker.setAttribute("visibility", "hidden");
+      marker.removeAttribute("data-sample");
+      readout.textContent = "torque: the crank is off the driven range here (σ = " +
+        (dyn.sigma < 0 ? "−1" : "+1") + ", " + dyn.rpm + " rpm)";
+      return;
+    }
+    $("torque-cursor").setAttribute("x1", dyn.x[best]);
+    $("torque-cursor").setAttribute("x2", dyn.x[best]);
+    $("torque-dot").setAttribute("cx", dyn.x[best]);
+    $("torque-dot").setAttribute("cy", dyn.y[best]);
+    marker.setAttribute("visibility", "visible");
+    marker.setAttribute("data-sample", String(best));
+    readout.textContent = "at φ = " + fmt(wrapDeg(dyn.angle[best] * DEG), 1) + "°: torque " +
+      dyn.torque[best].toPrecision(4) + " N·m, power " + dyn.power[best].toPrecision(4) + " W (" +
+      dyn.rpm + " rpm)";
+  }
+
   function showPose(pose, angle, sign) {
     drawLinkage("", fb, pose);
+    showTorque(angle, sign, !!pose);
     state.angle = angle;
     state.sign = sign;
     slider.value = String(angle * DEG);
