@@ -24,7 +24,20 @@ __version__ = "0.1.0"
 
 
 def synthesize(task, **kwargs):  # type: ignore[no-untyped-def]
-    """Multi-start synthesis of a four-bar for a task: see :func:`pipeline.synthesis.synthesize`."""
+    """Multi-start synthesis of a four-bar for a task (:func:`pipeline.synthesis.synthesize`, imported
+    on the first call so that ``import pipeline`` stays light)::
+
+        synthesize(task, *, starts=8, seed=0, initial=None, penalties=None, executor=None,
+                   max_iterations=100, tolerance=1e-13, keep=3, progress=None,
+                   check_derivatives=False) -> SynthesisResult
+
+    ``task`` a :class:`Task` (:func:`load_task`); ``starts`` evolutions (1 to 10000) seeded by
+    ``seed``, from generated four-bars or from ``initial`` (a :class:`FourBar`) and its perturbations;
+    ``penalties`` a :class:`pipeline.penalties.PenaltySettings` (default: the task's, in drivable
+    mode); ``executor`` from :mod:`pipeline.executors` (default serial); ``keep`` distinct results
+    returned as ``candidates``; ``progress(line)`` called with a line per stage. The result has
+    ``fourbar``, ``closest``, ``errors``, ``status``, ``history``, ``feasible`` and ``candidates``.
+    Bad arguments raise :class:`InputError`."""
     from .synthesis import synthesize as _synthesize
 
     return _synthesize(task, **kwargs)

@@ -32,6 +32,7 @@ the four-bar folds (change point).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,6 +41,7 @@ from numpy.typing import ArrayLike
 
 from .closest import ClosestPoses, closest_poses
 from .drivable import Drivability, crank_labels, judge
+from .errors import InputError
 from .fourbar import (
     FourBar,
     Grashof,
@@ -425,12 +427,36 @@ def _num(x: Any) -> float | None:
     return x if np.isfinite(x) else None
 
 
+def check_inputs(fourbar: Any, task: Any, closest: Any) -> None:
+    """Raise :class:`InputError` unless ``fourbar`` is a :class:`FourBar`, ``task`` has the ``poses``
+    ``(n, 3)`` and ``metric`` of a :class:`pipeline.task.Task`, and ``closest`` is ``None`` or the
+    :class:`ClosestPoses` of those ``n`` targets (what :func:`analyse` and
+    :func:`pipeline.verify.verify` take)."""
+    from .metric import Metric
+
+    if not isinstance(fourbar, FourBar):
+        raise InputError("fourbar", "must be a FourBar (see pipeline.load_fourbar), not "
+                                    f"{type(fourbar).__name__}")
+    poses = getattr(task, "poses", None)
+    if not isinstance(getattr(task, "metric", None), Metric) or not isinstance(poses, np.ndarray) \
+            or poses.ndim != 2 or poses.shape[1] != 3:
+        raise InputError("task", f"must be a Task (see pipeline.load_task), not {type(task).__name__}")
+    if closest is not None and (not isinstance(closest, ClosestPoses)
+                                or np.shape(closest.pose) != poses.shape):
+        raise InputError("closest", f"must be the ClosestPoses of the task's {len(poses)} targets "
+                                    "(see pipeline.closest_poses), or None")
+
+
 def analyse(fourbar: FourBar, task: Any, closest: ClosestPoses | None = None, mu_min: float = 0.0
             ) -> Analysis:
     """The full analysis of ``fourbar`` against ``task`` (a :class:`pipeline.task.Task`): Grashof type,
     closest poses (computed globally unless given), defects, transmission angles, folding margins, and
     whether the closest poses lie on one drivable arc with transmission bound ``mu_min`` (radians),
-    the crank at A0 (:func:`pipeline.drivable.judge`)."""
+    the crank at A0 (:func:`pipeline.drivable.judge`). Arguments of another kind raise
+    :class:`InputError` (:func:`check_inputs`)."""
+    check_inputs(fourbar, task, closest)
+    if isinstance(mu_min, bool) or not isinstance(mu_min, (int, float)) or not 0.0 <= mu_min < math.pi / 2:
+        raise InputError("mu_min", f"must be an angle in radians from 0 to below π/2, not {mu_min!r}")
     if closest is None:
         closest = closest_poses(fourbar, task.poses, task.metric)
     d = defects(fourbar, closest, bool(task.ordered))

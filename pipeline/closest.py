@@ -152,7 +152,8 @@ def closest_poses(
     Global over all circuits and branches (module doc). ``warm_start`` (a previous result for the same
     targets) adds its poses as candidates; with ``global_search=False`` only those are refined (the
     global search runs anyway when there is no usable warm start).
-    A four-bar that does not assemble gives ``distance = inf`` and NaN poses.
+    A four-bar that does not assemble gives ``distance = inf`` and NaN poses. Targets that are not
+    finite numbers raise :class:`InputError`.
     """
     if not isinstance(fourbar, FourBar) or not isinstance(metric, Metric):
         raise InputError("fourbar" if not isinstance(fourbar, FourBar) else "metric",
@@ -164,6 +165,8 @@ def closest_poses(
     if q.ndim not in (1, 2) or q.shape[-1] != 3:
         raise InputError("poses", f"must be one pose [x, y, θ] or a list of them, not shape {q.shape}")
     q = q.reshape(-1, 3)
+    if not np.all(np.isfinite(q)):
+        raise InputError("poses", "must be finite numbers (no NaN or infinity)")
     lp = loops(fourbar)
     if not lp or len(q) == 0:
         return _empty(len(q))

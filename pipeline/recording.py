@@ -574,7 +574,9 @@ def write_motion(
         for attr in ("crank_angle", "sigma", "circuit", "distance"):
             if hasattr(closest, attr):
                 vals = np.asarray(getattr(closest, attr), dtype=float)
-                target_rec[f"closest_{attr}"] = [v if math.isfinite(v) else None for v in vals.tolist()]
+                whole = attr in ("sigma", "circuit")  # (labels: written as integers)
+                target_rec[f"closest_{attr}"] = [(int(v) if whole else v) if math.isfinite(v) else None
+                                                 for v in vals.tolist()]
         if reached_list is not None:
             target_rec["reached"] = reached_list
         if metric is not None:

@@ -48,7 +48,7 @@ from .fourbar import FourBar, grashof
 from .paths import make_folder, output_folder
 from .penalties import PenaltySettings, default_settings, requirements
 from .report import assemble, finite_or_null, write_json
-from .synthesis import StartLine, check_callers
+from .synthesis import MAX_STARTS, StartLine, check_callers
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -67,8 +67,6 @@ DEFAULT_SEED = 0
 #: the synthesis the workers' cores are free, and the figures (about 0.6 s of drawing in all) are
 #: independent of each other.
 FIGURE_LANES = 2
-#: Largest number of starts accepted.
-MAX_STARTS = 10_000
 
 #: The files of a complete run directory, by role.
 FILES = {

@@ -54,8 +54,8 @@ EXPLORING = (1, 2)
 EXPLORE_ALL_POSES = 6
 #: Redraws of a generated start without a drivable arc (drivable mode) before it is used anyway.
 MAX_REDRAWS = 50
-#: Upper bound on the number of starts accepted.
-MAX_STARTS = 100_000
+#: Upper bound on the number of starts accepted (by the library and by ``fourbar run`` alike).
+MAX_STARTS = 10_000
 #: The random stream of the exact starts' subsets: ``default_rng([seed, EXACT_STREAM])``.
 EXACT_STREAM = 12
 

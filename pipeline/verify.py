@@ -43,8 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from .circuits import assembly, cyclically_ordered, defects, loop_parameter
+from .circuits import assembly, check_inputs, cyclically_ordered, defects, loop_parameter
 from .closest import ClosestPoses, closest_poses
+from .errors import InputError
 from .fourbar import (
     FourBar,
     circuit_of,
@@ -56,6 +57,7 @@ from .fourbar import (
 )
 from .metric import Metric
 from .mjcf import ModelError, build_mjcf, write_mjcf
+from .paths import output_file
 from .se2 import Array
 from .simulate import DEAD_POINT_STOP, DEFAULT_STEPS, crank_stops, simulate
 from .trajectory import Trajectory
@@ -82,6 +84,12 @@ JUNCTION_FACTOR = 2.0
 END_DWELL = 0.02
 #: Steps of each dead-point-zone extension, and the fraction of them spent holding the target angle.
 EXTENSION_STEPS = 200
+#: Bounds of a sweep's ``steps`` and ``stop`` (:func:`verify`): a sweep of fewer steps does not move
+#: the crank (its tolerance would come from a motion that never happened), one of more would not fit
+#: in memory; ``stop`` is a fraction of the linkage's size.
+MIN_STEPS = 2
+MAX_STEPS = 1_000_000
+MAX_STOP = 0.5
 EXTENSION_DWELL = 0.3
 
 
@@ -234,7 +242,18 @@ def verify(
 ) -> Verification:
     """Verify ``fourbar`` against ``task`` (a :class:`pipeline.task.Task`: ``poses``, ``metric``,
     ``ordered``) by a MuJoCo sweep of its crank (module doc). ``closest`` defaults to
-    :func:`pipeline.closest.closest_poses`; ``mjcf_path`` receives the model text."""
+    :func:`pipeline.closest.closest_poses`; ``mjcf_path`` receives the model text; ``steps`` (from
+    :data:`MIN_STEPS` to :data:`MAX_STEPS`) and ``stop`` (a fraction of the linkage's size, below
+    :data:`MAX_STOP`) shape the sweep (:func:`pipeline.simulate.simulate`). Arguments of another kind
+    raise :class:`InputError` naming the argument."""
+    check_inputs(fourbar, task, closest)
+    if (isinstance(steps, bool) or not isinstance(steps, (int, np.integer))
+            or not MIN_STEPS <= steps <= MAX_STEPS):
+        raise InputError("steps", f"must be a whole number from {MIN_STEPS} to {MAX_STEPS}, not {steps!r}")
+    if isinstance(stop, bool) or not isinstance(stop, (int, float)) or not 0.0 < stop < MAX_STOP:
+        raise InputError("stop", f"must be a number above 0 and below {MAX_STOP:g}, not {stop!r}")
+    if mjcf_path is not None:
+        output_file(mjcf_path, "mjcf_path")
     metric: Metric = task.metric
     poses = np.asarray(task.poses, dtype=float)
     ordered = bool(getattr(task, "ordered", False))
