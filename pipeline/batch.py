@@ -34,7 +34,15 @@ from functools import partial
 from typing import Any
 
 from .errors import InputError
-from .executors import DaskExecutor, Executor, Outcome, SerialExecutor, WorkerLost, get_executor
+from .executors import (
+    DaskExecutor,
+    Executor,
+    Outcome,
+    SerialExecutor,
+    WorkerLost,
+    ended_cleanly,
+    get_executor,
+)
 from .html import INDEX_FILE, write_index
 from .paths import make_folder
 from .task import Task, load_task
@@ -156,7 +164,14 @@ def _runner_execute() -> Callable[..., Any]:
 
 def run_task(item: _Item, execute: Callable[..., Any] | None = None) -> tuple[BatchRow, Shipped | None]:
     """Run one task of a batch (in a worker): its row and, when ``item.ship``, its run directory
-    (:class:`Shipped`). Never raises for the task's own trouble."""
+    (:class:`Shipped`). Never raises for the task's own trouble. A worker process stopped while it
+    runs (SIGTERM: the batch was interrupted) removes the run's temporary folder and ends
+    (:func:`pipeline.executors.ended_cleanly`)."""
+    with ended_cleanly():
+        return _run_task(item, execute)
+
+
+def _run_task(item: _Item, execute: Callable[..., Any] | None) -> tuple[BatchRow, Shipped | None]:
     execute = execute or _runner_execute()
     t0 = time.perf_counter()
     out = tempfile.mkdtemp(prefix="fourbar-batch-") if item.ship else item.out
@@ -305,6 +320,9 @@ def _run_rows(tasks: list[str], ex: Executor, *, out: str, starts: int | None, s
         if items:
             ex.run(fn, items, on_done=on_done)
     except KeyboardInterrupt:  # the tasks not finished yet get their row; the summary is still written
+        # the workers' tasks are ended now (what they half-wrote removed), not waited for: a task
+        # queued or running must not finish a run directory after its row says "interrupted"
+        ex.stop()
         for item in items:
             rows.setdefault(item.index, BatchRow(item.index, item.task, item.spec.name, status=INTERRUPTED,
                                                  exit_code=1,

@@ -130,6 +130,8 @@ class Executor(Protocol):
 
     def close(self) -> None: ...
 
+    def stop(self) -> None: ...
+
 
 class _Base:
     name = "base"
@@ -145,6 +147,11 @@ class _Base:
 
     def close(self) -> None:
         """Free the executor's resources (idempotent)."""
+
+    def stop(self) -> None:
+        """End the work now, on an interrupt: what is queued is dropped and what runs is ended (local
+        workers: :meth:`ProcessExecutor.stop`); by default the same as :meth:`close`."""
+        self.close()
 
     def __enter__(self) -> Any:
         return self
@@ -208,6 +215,34 @@ def _end_workers(procs: list[Any]) -> None:
     for p in alive:
         with contextlib.suppress(Exception):
             p.join(timeout=5.0)
+
+
+class Stopped(BaseException):
+    """Raised in a worker's task by SIGTERM under :func:`ended_cleanly` (not an :class:`Exception`:
+    a task's own error handling must not take it for a failure of its own)."""
+
+
+def _raise_stopped(_signum: int, _frame: Any) -> None:
+    raise Stopped
+
+
+@contextlib.contextmanager
+def ended_cleanly() -> Iterator[None]:
+    """In a worker process's main thread, while a task runs: SIGTERM (an executor's :meth:`stop`, a
+    kill) raises :class:`Stopped` where the task is, so that its clean-up runs (a run removes its
+    temporary folder), and then ends the worker with status ``128 + SIGTERM``. The worker of a pool
+    catches every exception of a task and goes on to the next one, so the exception alone would not
+    end it. Elsewhere (this process's own main thread, a thread of a Dask worker) nothing changes."""
+    if multiprocessing.parent_process() is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_stopped)
+    try:
+        yield
+    except Stopped:
+        os._exit(128 + signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 #: Signals held back while this process forks (:func:`_signals_held`).
@@ -382,6 +417,21 @@ class ProcessExecutor(_Base):
             pass
         finally:
             _end_workers(procs)
+
+    def stop(self) -> None:
+        """End the pool without waiting for its items: the queued ones are dropped and the workers
+        terminated (SIGTERM: a task run under :func:`ended_cleanly` removes what it had half-written
+        first), then joined. :meth:`close` waits for the items already handed to the workers (a
+        pool queues one more than it has workers), which for a batch's tasks is whole runs: an
+        interrupted batch went on for seconds and finished runs its summary called interrupted. The
+        next :meth:`run` makes a new pool."""
+        pool, self._pool = self._pool, None
+        if pool is None:
+            return
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        with contextlib.suppress(RuntimeError):
+            pool.shutdown(wait=False, cancel_futures=True)
+        _end_workers(procs)
 
     def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
             on_done: OnDone | None = None) -> list[Outcome]:

@@ -229,3 +229,39 @@ def test_cli_prints_the_table_and_exits_1_when_a_task_fails(tmp_path, capsys):
     assert main(["batch", str(bad), "--executor", "serial", "--out", str(out), "--json"]) == 1
     doc = json.loads(capsys.readouterr().out)
     assert doc["exit_code"] == 1 and doc["rows"][0]["status"] == BAD_INPUT
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_an_interrupted_batch_ends_its_running_tasks_at_once(tmp_path, sig, code):
+    """Ctrl-C or SIGTERM while the workers run real tasks: the command ends within seconds, no task
+    finishes a run directory after the signal (its row says interrupted), no temporary folder and no
+    process is left. (Before, the pool was shut down gracefully: the running and the queued tasks
+    ran to the end, several seconds, and left complete run directories the summary called
+    interrupted.)"""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "pipeline", "batch", *["hsieh2017-59"] * 4, "--starts", "32",
+           "--executor", "processes", "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while not (out.is_dir() and any(n.startswith(".tmp-") for n in os.listdir(out))):  # a task runs
+        assert p.poll() is None and time.monotonic() < deadline, "no task started"
+        time.sleep(0.02)
+    t = time.monotonic()
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=30)
+    took = time.monotonic() - t
+    assert p.returncode == code, err
+    assert took < 5.0, f"the batch took {took:.1f} s to end"
+    time.sleep(1.0)  # a worker left alive would still be writing
+    names = os.listdir(out)
+    assert not [n for n in names if n.startswith(".tmp-")], names
+    rows = read_csv(next(str(out / n) for n in names if n.endswith(".csv")))
+    finished = {r["run_dir"] for r in rows if r["status"] != INTERRUPTED}
+    dirs = {str(out / n) for n in names if os.path.isdir(out / n)}
+    assert dirs == finished, "a run directory the summary does not list as finished"
+    alive = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+    assert alive == []
