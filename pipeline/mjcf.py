@@ -332,9 +332,11 @@ def compile_model(xml: str) -> mujoco.MjModel:
 
 
 def write_mjcf(path: str | os.PathLike[str], xml: str) -> None:
-    """Write the MJCF text to ``path`` (UTF-8)."""
-    with open(os.fspath(path), "w", encoding="utf-8") as fh:
-        fh.write(xml)
+    """Write the MJCF text to ``path`` (UTF-8), whole or not at all
+    (:func:`pipeline.paths.write_atomically`)."""
+    from .paths import write_atomically
+
+    write_atomically(path, xml)
 
 
 def loop_gap(model: mujoco.MjModel, data: mujoco.MjData) -> float:

@@ -9,6 +9,7 @@ traceback half way through a run.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 
@@ -69,4 +70,48 @@ def output_file(path: str | os.PathLike[str], field: str) -> str:
         raise InputError(field, f"cannot write {p}: {why}")
     if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(p) and not os.access(p, os.W_OK)):
         raise InputError(field, f"cannot write {p} (permission denied)")
+    _probe(p, field)
     return p
+
+
+def _probe(path: str, field: str) -> None:
+    """What the access test cannot tell (``/proc`` and ``/sys``, where root passes it; a read-only
+    mount): the file opened for writing without a change (made and removed again when it did not
+    exist; never truncated, never waiting on a FIFO)."""
+    existed = os.path.lexists(path)
+    flags = os.O_WRONLY | os.O_NONBLOCK | (0 if existed else os.O_CREAT | os.O_EXCL)
+    try:
+        os.close(os.open(path, flags, 0o666))
+    except OSError as e:
+        raise InputError(field, f"cannot write {path}: {e.strerror or e}") from None
+    if not existed:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+
+
+def write_atomically(path: str | os.PathLike[str], data: str | bytes) -> None:
+    """Write ``data`` (text as UTF-8) to ``path`` whole or not at all: into a temporary file beside it,
+    flushed to the disk, then renamed over ``path``; on any failure (a full disk, an interrupt) the
+    temporary file is removed and ``path`` is as it was. Raises the ``OSError``."""
+    p = os.fspath(path)
+    raw = data.encode("utf-8") if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix="-" + os.path.basename(p)[-40:],
+                               dir=os.path.dirname(os.path.abspath(p)))
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(raw)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.chmod(tmp, 0o666 & ~current_umask())  # (mkstemp makes it private)
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def current_umask() -> int:
+    """The process's umask (read by setting it and back: 0o022 meanwhile, a common one)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask

@@ -111,12 +111,11 @@ def dumps(obj: Any, *, compact: bool = False) -> str:
 
 
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
-    """Write ``obj`` as strict JSON (see :func:`dumps`) and fsync it."""
-    text = dumps(obj) + "\n"
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
+    """Write ``obj`` as strict JSON (see :func:`dumps`), whole or not at all, flushed to the disk
+    (:func:`pipeline.paths.write_atomically`)."""
+    from .paths import write_atomically
+
+    write_atomically(path, dumps(obj) + "\n")
 
 
 def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,

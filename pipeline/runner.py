@@ -45,7 +45,7 @@ from .drivable import arc_closest, pivot_fits
 from .errors import InputError
 from .executors import Executor, InlineCalls, SerialExecutor, SideProcess, side_calls
 from .fourbar import FourBar, grashof
-from .paths import make_folder, output_folder
+from .paths import current_umask, make_folder, output_folder
 from .penalties import PenaltySettings, default_settings, requirements
 from .report import assemble, finite_or_null, write_json
 from .synthesis import MAX_STARTS, StartLine, check_callers
@@ -227,7 +227,7 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
 def _publish(tmp: str, out: str, base: str) -> str:
     """Rename the finished temporary folder to ``out/base`` (``base-2``, … if taken), with the
     permissions of a folder made normally (``mkdtemp`` makes it private)."""
-    os.chmod(tmp, 0o777 & ~_umask())
+    os.chmod(tmp, 0o777 & ~current_umask())
     for k in range(1, 1000):
         dest = os.path.join(out, base if k == 1 else f"{base}-{k}")
         if os.path.lexists(dest):
@@ -241,12 +241,6 @@ def _publish(tmp: str, out: str, base: str) -> str:
         _fsync_dir(out)
         return dest
     raise FileExistsError(f"no free run directory name for {base} in {out}")
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def _fsync_dir(path: str) -> None:

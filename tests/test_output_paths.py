@@ -166,3 +166,111 @@ def test_an_error_that_is_not_about_the_run_directory_stays_an_error(tmp_path, m
     with pytest.raises(FileNotFoundError):
         execute(builtin_task_path("hsieh2017-9"), out=out, starts=1, executor=SerialExecutor())
     assert os.listdir(out) == []
+
+
+# --- what the access test cannot tell, and writes that fail half way ----------------------------------
+SYS_FILE = "/sys/fourbar-cannot-write-here.xml"  # root passes os.access there; the write fails
+
+
+@pytest.mark.skipif(not os.path.isdir("/sys/kernel"), reason="no sysfs here")
+def test_a_path_that_passes_the_access_test_but_cannot_be_written_is_refused_first(place, capsys):
+    """``check --simulate --mjcf`` and ``bench --json`` into sysfs: exit 2 with one line before any
+    work (they printed a PermissionError traceback after the simulation or the benchmark)."""
+    with pytest.raises(InputError, match="cannot write") as e:
+        output_file(SYS_FILE, "--mjcf")
+    assert e.value.field == "--mjcf"
+    code = main(["check", "hsieh2017-9", "--fourbar", str(place / "fb.json"), "--simulate",
+                 "--mjcf", SYS_FILE])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "--mjcf" in err and "Traceback" not in err
+    code = main(["bench", "html", "--json", SYS_FILE])
+    err = capsys.readouterr().err
+    assert code == 2 and "--json" in err and "running" not in err
+
+
+def test_the_probe_changes_nothing(tmp_path):
+    kept = tmp_path / "kept.txt"
+    kept.write_text("old")
+    output_file(kept, "--json")
+    assert kept.read_text() == "old"
+    output_file(tmp_path / "new.txt", "--json")
+    assert not (tmp_path / "new.txt").exists()
+
+
+def test_a_write_that_fails_half_way_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch):
+    """A full disk at the flush (ENOSPC from fsync, as a small tmpfs gives it) while writing the MJCF
+    model or a JSON file: the file is as it was (here: absent, or the old text) and no temporary
+    file is left beside it."""
+    import errno
+
+    from pipeline.mjcf import write_mjcf
+    from pipeline.report import write_json
+
+    def full(_fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    old = tmp_path / "model.xml"
+    old.write_text("<old/>")
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(OSError, match="No space"):
+        write_mjcf(old, "<mujoco/>" * 1000)
+    with pytest.raises(OSError, match="No space"):
+        write_json(tmp_path / "report.json", {"a": 1})
+    assert old.read_text() == "<old/>"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.xml"]
+    monkeypatch.undo()
+    write_json(tmp_path / "report.json", {"a": 1})
+    assert json.loads((tmp_path / "report.json").read_text()) == {"a": 1}
+    assert oct((tmp_path / "report.json").stat().st_mode & 0o777) == oct(0o666 & ~_umask())
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def test_exact_on_a_full_disk_is_exit_2_and_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    import errno
+
+    import pipeline.burmester_plot as bp
+
+    def full(*_a, **_k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(bp, "plot_burmester", full)
+    out = tmp_path / "ex"
+    assert main(["exact", "hsieh2017-59", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    last = err.splitlines()[-1]  # (after the warning that five of the 59 poses are used)
+    assert last.startswith("fourbar exact: error: --out") and "No space left" in last
+    assert "Traceback" not in err and not out.exists()
+
+
+def test_an_unforeseen_os_error_is_one_line_and_exit_2(monkeypatch, capsys):
+    """An OSError that no check foresaw (a file that vanished mid-command) is one line, exit 2."""
+    from pipeline import cli
+
+    def vanished(_args):
+        raise FileNotFoundError(2, "No such file or directory", "/somewhere/gone")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: _Fixed(parser, vanished))
+    assert main(["exact", "hsieh2017-59"]) == 2
+    err = capsys.readouterr().err
+    assert err == "fourbar exact: error: No such file or directory: /somewhere/gone\n"
+
+
+class _Fixed:
+    """A parser whose parsed arguments run ``fn`` (an unforeseen OSError inside a command)."""
+
+    def __init__(self, parser, fn):
+        self.parser, self.fn = parser, fn
+
+    def parse_args(self, argv):
+        args = self.parser.parse_args(argv)
+        args._run = self.fn
+        return args
+
+    def print_help(self):
+        self.parser.print_help()

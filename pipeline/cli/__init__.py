@@ -136,6 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except OSError as e:  # what no check could foresee (a disk that fills, a file that vanishes)
+        where = f": {e.filename}" if e.filename else ""
+        print(f"fourbar {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 2
 
 
 def entry() -> NoReturn:

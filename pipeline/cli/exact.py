@@ -13,6 +13,7 @@ Exit status 0 when at least one four-bar exists, 1 when none, 2 for bad input.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shutil
 import sys
@@ -63,9 +64,12 @@ def _check_out(out: str) -> None:
 
 
 def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
-    """Both files, or none: written in a temporary folder beside ``out`` and moved in."""
+    """Both files, or none: written in a temporary folder beside ``out`` and moved in. A failure to
+    write (a full disk) is :class:`InputError` on ``--out``, and a folder ``out`` made here is
+    removed again."""
     from ..burmester_plot import plot_burmester
 
+    made = not os.path.exists(out)
     tmp = make_folder(out, "--out", temporary=".tmp-exact-")
     try:
         with open(os.path.join(tmp, JSON_NAME), "w", encoding="utf-8") as fh:
@@ -73,8 +77,15 @@ def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
         plot_burmester(os.path.join(tmp, FIGURE_NAME), task, ex)
         for name in (JSON_NAME, FIGURE_NAME):
             os.replace(os.path.join(tmp, name), os.path.join(out, name))
-    finally:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        if made:
+            with contextlib.suppress(OSError):
+                os.rmdir(out)  # (only if empty: a file already moved in stays)
+        if isinstance(e, OSError):
+            raise InputError("--out", f"cannot write in {out}: {e.strerror or e}") from None
+        raise
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 def run(args: argparse.Namespace) -> int:
