@@ -156,8 +156,14 @@ class Task:
         return out
 
 
+#: What a document of each kind holds (the message for an empty file).
+EXPECTED = {"task": "a JSON object with a 'poses' list",
+            "fourbar": "a JSON object with ground, coupler, crank and follower (or a report.json)"}
+
+
 def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
-    """Parse a JSON or TOML file; unreadable, empty or malformed files raise :class:`InputError`."""
+    """Parse a JSON or TOML file; unreadable, empty or malformed files, and a JSON object with a key
+    given twice, raise :class:`InputError`."""
     p = os.fspath(path)
     too_big = InputError(what, f"{p} is larger than {MAX_FILE_BYTES // 2**20} MiB")
     try:
@@ -177,7 +183,7 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
     except OSError as e:
         raise InputError(what, f"cannot read {p}: {e.strerror or e}") from None
     if not raw.strip():
-        raise InputError(what, f"{p} is empty; expected a JSON object with a 'poses' list")
+        raise InputError(what, f"{p} is empty; expected {EXPECTED.get(what, 'a JSON or TOML document')}")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError:
@@ -189,7 +195,8 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
             raise InputError(what, f"{p} is not valid TOML ({e})") from None
         return _check_text(doc, what)
     try:
-        obj = json.loads(text, parse_constant=lambda name: _reject_constant(name, what))
+        obj = json.loads(text, parse_constant=lambda name: _reject_constant(name, what),
+                         object_pairs_hook=lambda pairs: _unique_keys(pairs, what))
     except InputError:
         raise
     except (ValueError, RecursionError) as e:  # (JSONDecodeError is a ValueError; so is an integer
@@ -219,6 +226,17 @@ def _check_text(obj: Any, what: str) -> Any:
             if isinstance(x, (dict, list)):
                 stack.append((x, where))
     return obj
+
+
+def _unique_keys(pairs: list[tuple[str, Any]], what: str) -> dict[str, Any]:
+    """A JSON object whose keys are all different (TOML refuses a repeated key itself; JSON would keep
+    the last one silently, so that a typo's twin could pass unnoticed)."""
+    seen: set[str] = set()
+    for k, _ in pairs:
+        if k in seen:
+            raise InputError(what, f"the key {k!r} appears twice in one object; give it once")
+        seen.add(k)
+    return dict(pairs)
 
 
 def _reject_constant(name: str, what: str) -> float:

@@ -145,3 +145,11 @@ def test_the_model_is_not_written_over_a_built_in_task(tmp_path, capsys):
             fh.write(before)
     err = capsys.readouterr().err.splitlines()
     assert code == 2 and "TASK" in err[0] and after == before
+
+
+def test_an_empty_four_bar_file_says_what_a_four_bar_file_holds(tmp_path, capsys):
+    empty = tmp_path / "fb.json"
+    empty.write_text("")
+    assert main(["check", "hsieh2017-9", "--fourbar", str(empty)]) == 2
+    err = capsys.readouterr().err
+    assert "fourbar:" in err and "ground, coupler, crank and follower" in err and "'poses'" not in err

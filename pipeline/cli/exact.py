@@ -38,7 +38,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
         description="Exact synthesis (Burmester theory): every real RR dyad through five poses of TASK "
         "(with more poses: the five most spread, named in a warning) and every four-bar from a pair of "
         "them, with its Grashof type, circuit/branch/order defects and drivability at the five poses "
-        "(either ground pivot driven; transmission angle within [30°, 150°]) and its residual (metric "
+        "(either ground pivot driven; transmission angle within the task's bound, by default [30°, 150°]) "
+        "and its residual (metric "
         "RMS) over all the task's targets. Exit status 0: at least one four-bar; 1: none; 2: bad input.",
     )
     p.add_argument("task", metavar="TASK", help="a task file (JSON or TOML) or a built-in task name")
