@@ -28,7 +28,15 @@ error a few time constants after the start, so :data:`PREROLL_STEPS` lead-in ste
 are simulated and dropped. The step is the range's duration over at least :data:`MIN_STEPS` (at
 most 2 ms, whole nanoseconds); the equalities' time constant is 4 steps (``SOLREF_TIMESTEPS``): the
 error against virtual work shrinks with its square (measured 1.3 % at 0.004 s, 0.08 % at 0.001 s on
-the thesis' linkage). Per step, after
+the thesis' linkage). A rocking crank's range that starts near its dead-point stop leaves room for
+fewer lead-in steps, and the start transient there is large (the accelerations grow towards the dead
+point): on the Hsieh poses 0–4 in a 20° drivable arc, 39 lead-in steps of 2000 left MuJoCo's torque
+60 % off virtual work at the first reported step, 26 % low at the peak. So the sweep is judged: its
+torque must agree with virtual work within :data:`VIRTUAL_WORK_TOL` of the peak at every reported
+step; a sweep that misses is run again with twice the steps (a shorter step: a shorter time constant,
+a smaller following error and more lead-in steps in the same room), at most :data:`MAX_REFINEMENTS`
+times (that case: 1.07 % at 4000 steps, 0.43 % at 8000), and one that still misses is ``failed``.
+Per step, after
 ``mj_forward`` and ``mj_rnePostConstraint`` at the step's own state:
 
 * **torque**: the drive row's ``efc_force`` (the generalized force of the joint equality on the crank
@@ -75,6 +83,17 @@ MOTOR_INERTIA_RATIO = 1e6
 #: term J̇q̇ of its constraint acceleration, so the loop settles into a small following error over a
 #: few time constants (SOLREF_TIMESTEPS steps each) after the start; 60 steps are 15 of them.
 PREROLL_STEPS = 60
+#: MuJoCo's torque agrees with the virtual-work torque at every reported step within this fraction
+#: of the peak torque, or the sweep is refined and at last failed (the bound of the issue that asked
+#: for the dynamics: 1 % of the peak at every step).
+VIRTUAL_WORK_TOL = 0.01
+#: Times a sweep that misses :data:`VIRTUAL_WORK_TOL` is run again with twice the steps (so at most
+#: 2⁴ = 16 times the first sweep's steps).
+MAX_REFINEMENTS = 4
+#: The peak torque the agreement is measured against is at least this fraction of the linkage's own
+#: torque scale (inertia × ω² + weight × size, :attr:`MassModel.torque_scale`): a balanced linkage
+#: needs next to no torque, and its rounding noise over its peak says nothing.
+TORQUE_SCALE_FLOOR = 1e-3
 #: Health: the loop-closure gap must stay below this fraction of the linkage size, else the forces
 #: are not those of the linkage (very light links under a heavy payload let MuJoCo's soft loop open).
 GAP_LIMIT = 1e-3
@@ -85,6 +104,11 @@ MIN_SPEED = 1e-12
 #: The x, y force entries of a spatial force in MuJoCo's ``[rotation(3), translation(3)]`` layout
 #: (``cfrc_int``).
 FORCE_XY = slice(3, 5)
+#: The report keys the sweep measures: ``null`` (every number inside them) in the object of a failed
+#: sweep, whose numbers are not the linkage's; its setting (range, steps, masses) and ``reason`` stay.
+MEASURED_KEYS = ("torque_peak_Nm", "torque_peak_crank_angle_deg", "torque_max_Nm", "torque_min_Nm",
+                 "torque_rms_Nm", "power_peak_W", "power_peak_crank_angle_deg", "power_max_W", "pin_peak_N",
+                 "pin_peak_crank_angle_deg", "virtual_work", "health")
 #: Columns of ``dynamics.csv``.
 CSV_COLUMNS = ("time_s", "crank_angle_deg", "crank_speed_rad_s", "torque_Nm", "power_W", "pin_A0_N",
                "pin_A_N", "pin_B_N", "pin_B0_N")
@@ -124,6 +148,12 @@ class MassModel:
         """``Σ (m L² + I_zz)`` over the bodies (kg·m²): the linkage's inertia, for the motor's."""
         L = self.fourbar.size
         return float(sum(b.mass * L * L + b.izz for b in self.inertials.values()))
+
+    def torque_scale(self, omega: float) -> float:
+        """N·m: ``inertia_scale · ω² + Σ m · |g| · size``, what driving the linkage at ``omega``
+        (rad/s) takes in order of magnitude."""
+        weight = sum(b.mass for b in self.inertials.values()) * float(np.hypot(*self.gravity))
+        return self.inertia_scale * omega * omega + weight * self.fourbar.size
 
 
 def mass_model(fourbar: FourBar, spec: Any) -> MassModel:
@@ -353,7 +383,9 @@ class DynamicsResult:
 
     def to_json(self) -> dict[str, Any]:
         """The report's ``dynamics`` object (README): peaks and where, RMS, the masses used, the
-        agreement with virtual work, health. Non-finite numbers become ``None``."""
+        agreement with virtual work, health. Non-finite numbers become ``None``, and so does every
+        number of :data:`MEASURED_KEYS` of a failed sweep (but MuJoCo's ``health.warnings``, the
+        diagnosis)."""
         deg = _wrap_deg(self.crank_angle)
 
         def peak(x: Array) -> tuple[float | None, float | None]:
@@ -405,6 +437,9 @@ class DynamicsResult:
                        "speed_drift_rad_s": _nanfn(lambda x: np.nanmax(np.abs(x - self.omega)),
                                                    self.crank_speed)},
         }
+        if self.status != "ok":
+            out.update({k: _nulls(out[k]) for k in MEASURED_KEYS})
+            out["health"]["warnings"] = dict(self.warnings)
         return _finite(out)
 
     def write_csv(self, path: str | os.PathLike[str]) -> None:
@@ -434,6 +469,11 @@ def _nanfn(fn: Callable[[Array], Any], x: Array) -> float | None:
     return float(fn(x[np.isfinite(x)]))
 
 
+def _nulls(obj: Any) -> Any:
+    """``obj`` with every value ``None`` (a dict keeps its keys, so the object keeps its shape)."""
+    return {k: _nulls(v) for k, v in obj.items()} if isinstance(obj, dict) else None
+
+
 def _finite(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {k: _finite(v) for k, v in obj.items()}
@@ -453,14 +493,55 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
     (``ordered``: the task's order sets the direction) in MuJoCo, and read the torque and pin forces
     at every step (module doc). ``None`` when there is no working range (the four-bar does not
     assemble, or the closest poses span no crank angle). ``working`` replaces :func:`working_range`
-    (e.g. the working range of a drivable arc: its ends must stay clear of the crank's dead points)."""
+    (e.g. the working range of a drivable arc: its ends must stay clear of the crank's dead points).
+    A sweep whose torque misses virtual work by more than :data:`VIRTUAL_WORK_TOL` of its peak is run
+    again with twice the steps, at most :data:`MAX_REFINEMENTS` times; one that still misses is
+    ``failed`` (module doc)."""
     wr = working if working is not None else working_range(fourbar, closest, ordered, stop=stop)
     if wr is None or wr.span < MIN_RANGE:
         return None
     mm = mass_model(fourbar, spec)
     omega = wr.direction * float(spec.rpm) * 2.0 * math.pi / 60.0
+    first = max(int(min_steps), math.ceil(wr.span / abs(omega) / MAX_TIMESTEP))
+    steps = first
+    while True:
+        res = _sweep(fourbar, spec, wr, mm, omega, steps, stop, progress)
+        miss = _disagreement(res) if res.status == "ok" else None
+        if miss is None or steps >= first << MAX_REFINEMENTS:
+            break
+        if progress is not None:
+            progress(f"dynamics: the torque is {miss[0]:.3g} of its peak off virtual work at {steps} steps "
+                     f"(bound {VIRTUAL_WORK_TOL:g}); again with {2 * steps}")
+        steps *= 2
+    if miss is not None:
+        res.status = "failed"
+        res.reason = (f"MuJoCo's torque is {miss[0]:.3g} of its peak off the virtual-work torque at crank "
+                      f"{miss[1]:.1f}° (bound {VIRTUAL_WORK_TOL:g}) even at {steps} steps ({res.lead_in} "
+                      f"lead-in): MuJoCo's start transient or following error, not the linkage's torque")
+    elif res.status == "ok" and steps > first:
+        res.reason += (f"; refined from {first} steps, which missed virtual work by more than "
+                       f"{VIRTUAL_WORK_TOL:g} of the peak")
+    return res
+
+
+def _disagreement(res: DynamicsResult) -> tuple[float, float] | None:
+    """``(error over the peak, crank angle in degrees)`` at the step where MuJoCo's torque is furthest
+    from the virtual-work torque, when that misses :data:`VIRTUAL_WORK_TOL` of the peak (at least
+    :data:`TORQUE_SCALE_FLOOR` of the linkage's torque scale); ``None`` when it agrees."""
+    err = np.abs(res.torque - res.virtual_work)
+    peak = max(float(np.max(np.abs(res.torque))), TORQUE_SCALE_FLOOR * res.mass.torque_scale(res.omega))
+    k = int(np.argmax(err))  # (a NaN, where virtual work has no answer, is a miss)
+    if err[k] <= VIRTUAL_WORK_TOL * peak:
+        return None
+    return float(err[k] / peak), float(_wrap_deg(res.crank_angle[k]))
+
+
+def _sweep(fourbar: FourBar, spec: Any, wr: WorkingRange, mm: MassModel, omega: float, steps: int,
+           stop: float, progress: Callable[[str], None] | None) -> DynamicsResult:
+    """One MuJoCo sweep of :func:`simulate_dynamics` over ``wr`` in ``steps`` steps at ``omega`` (rad/s,
+    signed), after its lead-in; ``status`` ``"failed"`` on MuJoCo warnings, non-finite numbers or an
+    open loop (the agreement with virtual work is judged by the caller)."""
     duration = wr.span / abs(omega)
-    steps = max(int(min_steps), math.ceil(duration / MAX_TIMESTEP))
     dt = max(round(duration / steps * 1e9), 1) * 1e-9  # whole nanoseconds (the MCAP log's clock)
     pre = _preroll(fourbar, wr, abs(omega) * dt, stop)
     phi_sim = wr.start - wr.direction * pre * abs(omega) * dt
@@ -523,8 +604,8 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
     vw = virtual_work_torque(mm, rows["phi"], wr.sigma, omega)
     status, reason = "ok", f"{steps} steps, {math.degrees(wr.span):.1f}° at {spec.rpm:g} rpm"
     if pre < PREROLL_STEPS:
-        reason += (f"; only {pre} lead-in steps (the range starts at a dead-point stop), so the first "
-                   "steps carry MuJoCo's start transient")
+        reason += (f"; only {pre} lead-in steps (the range starts near a dead-point stop): the first "
+                   "steps may carry MuJoCo's start transient, within the bound on virtual work")
     finite = all(np.all(np.isfinite(x)) for x in (tau_ccw, pins, rows["phi"], rows["omega"]))
     gap_max = float(np.max(rows["gap"])) if finite else math.inf
     if warnings or not finite:

@@ -122,17 +122,20 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
 def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
                    simulation: Mapping[str, Any] | None, trouble: list[str],
                    drivable: Mapping[str, Any] | None = None, assembly: str = "",
-                   requirements: Mapping[str, Any] | None = None) -> tuple[str, list[str]]:
+                   requirements: Mapping[str, Any] | None = None,
+                   dynamics: Mapping[str, Any] | None = None) -> tuple[str, list[str]]:
     """The run's status and the reasons behind it.
 
     ``verified`` needs: a four-bar that assembles, finite numbers everywhere, no circuit, branch or
     order defect, the closest poses on one drivable arc (when ``drivable`` is given: the report's
     ``drivable`` object), every requirement of the task's penalties met (when ``requirements`` is
-    given: :func:`pipeline.penalties.requirements`) and a simulation verdict of ``verified``.
+    given: :func:`pipeline.penalties.requirements`), a simulation verdict of ``verified`` and, for a
+    task that asked for its dynamics (``dynamics``: the report's ``dynamics`` object, ``None`` without
+    a ``dynamics`` block), a sweep of status ``ok``.
     Otherwise the first failing condition decides: ``failed`` (the four-bar does not assemble,
     ``assembly`` saying where and why, or numerical trouble), ``defect`` (a defect found by the
     analysis or confirmed by the simulation, or a requirement not met), or ``inconclusive`` (the
-    simulation could not decide).
+    simulation could not decide, or the dynamics sweep failed: the task's torque is not known).
     """
     reasons: list[str] = []
     if not assembled:
@@ -155,6 +158,8 @@ def overall_status(*, assembled: bool, defects: Mapping[str, Any] | None,
     elif sim_verdict != "verified":
         why = simulation.get("reason") or ""
         reasons.append(f"simulation {sim_verdict}" + (f": {why}" if why else ""))
+    if dynamics is not None and dynamics.get("status") != "ok":
+        reasons.append(f"dynamics {dynamics.get('status')}: {dynamics.get('reason') or '(unstated)'}")
     if found or sim_verdict == "defect":
         return STATUS_DEFECT, reasons
     if reasons:
@@ -188,7 +193,8 @@ def assemble(parts: Mapping[str, Any]) -> dict[str, Any]:
     status, reasons = overall_status(assembled=assembled, defects=body.get("defects"),
                                      simulation=body.get("simulation"), trouble=trouble,
                                      drivable=body.get("drivable"), assembly=_assembly_text(asm),
-                                     requirements=body.get("requirements"))
+                                     requirements=body.get("requirements"),
+                                     dynamics=to_jsonable(parts.get("dynamics")))
     body = finite_or_null(body)
     body["status"] = status
     body["exit_code"] = 0 if status == STATUS_OK else 1

@@ -381,7 +381,7 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
         if verification.trajectory is not None:  # None: MuJoCo could not model it (the verdict says)
             t = time.perf_counter()
             _record(path("mcap"), task, fb, closest, verification, analysis, errors, seed, n_starts,
-                    settings, None if isinstance(dyn, dict) else dyn)
+                    settings, _measured(dyn))
             timings["recording"] = time.perf_counter() - t
             log(f"wrote {FILES['mcap']} in {timings['recording']:.2f} s")
 
@@ -436,7 +436,7 @@ def _stages(task: Task, tmp: str, *, n_starts: int, seed: int, settings: Penalty
     from .html import write_page
 
     write_page(path("html"), report, task, fb, getattr(verification, "trajectory", None),
-               None if isinstance(dyn, dict) else dyn)
+               _measured(dyn))
     report["timings"]["html"] = time.perf_counter() - t
     log(f"wrote {FILES['html']} in {report['timings']['html']:.2f} s")
     report["timings"]["total"] = time.perf_counter() - t0  # the whole run's wall time, the page's too
@@ -499,7 +499,8 @@ def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min
               figures: InlineCalls) -> Any:
     """The dynamics sweep (:mod:`pipeline.dynamics`) and its files: ``dynamics.csv``, ``dynamics.xml``
     and ``torque.png`` (sent to ``figures``, like the run's other figures). ``None`` when there is no
-    working range, a failed ``dynamics`` object when the sweep raised."""
+    working range, a failed ``dynamics`` object when the sweep raised. A failed sweep writes only
+    ``dynamics.xml``: the model is what to open to see why, its numbers are not the linkage's."""
     from . import mjcf, plots
 
     assert task.dynamics is not None
@@ -512,13 +513,22 @@ def _dynamics(fb: FourBar, task: Task, closest: Any, tmp: str, log: _Log, mu_min
     if dyn is None:
         log("dynamics: no working range")
         return None
-    dyn.write_csv(os.path.join(tmp, DYNAMICS_FILES["dynamics_csv"]))
     mjcf.write_mjcf(os.path.join(tmp, DYNAMICS_FILES["mjcf_dynamics"]), dyn.mjcf)
+    if dyn.status != "ok":
+        log(f"dynamics: failed ({dyn.reason})")
+        return dyn
+    dyn.write_csv(os.path.join(tmp, DYNAMICS_FILES["dynamics_csv"]))
     figures.submit(plots.plot_torque, os.path.join(tmp, DYNAMICS_FILES["figure_torque"]), dyn,
                    title=f"{task.name}: crank torque and power at {task.dynamics.rpm:g} rpm")
     s = dyn.to_json()
-    log(f"dynamics: {s['status']}; peak torque {s['torque_peak_Nm']} N·m, peak power {s['power_peak_W']} W")
+    log(f"dynamics: ok; peak torque {s['torque_peak_Nm']} N·m, peak power {s['power_peak_W']} W")
     return dyn
+
+
+def _measured(dyn: Any) -> Any:
+    """The dynamics sweep's result when its numbers are the linkage's (status ``ok``), for the MCAP log
+    and the page; ``None`` for a failed sweep (its steps would be junk) or none."""
+    return dyn if getattr(dyn, "status", None) == "ok" else None
 
 
 def dynamics_sweep(fb: FourBar, spec: Any, closest: Any, mu_min: float, ordered: bool,

@@ -22,8 +22,10 @@ import pytest
 from pipeline.closest import closest_poses
 from pipeline.dynamics import (
     CSV_COLUMNS,
+    MEASURED_KEYS,
     PINS,
     PREROLL_STEPS,
+    VIRTUAL_WORK_TOL,
     mass_model,
     simulate_dynamics,
     virtual_work_torque,
@@ -151,6 +153,25 @@ class Truth:
         return x[:8].reshape(4, 2), x[8]
 
 
+#: A run's four-bar for the thesis' poses 0–4 in a drivable arc of transmission ≥ 20° (from `fourbar run`
+#: with 4 starts): its working range starts 2° after the crank's dead-point stop, room for 39 lead-in
+#: steps of a 2000-step sweep.
+HSIEH_ARC = FourBar.from_json({"ground": [[6.699557356012588, 6.3260553503982155],
+                                          [1.8694834982918793, 11.513976841890086]],
+                               "coupler": [[-1.8717309817283487, -3.7312313388304283],
+                                           [-5.130537240249741, -9.232075554933491]],
+                               "crank": 9.371686977728816, "follower": 6.665253263732013})
+#: A run's four-bar (metres, coupler 23 m long) for ``UNSTABLE_TASK``, which MuJoCo cannot integrate at
+#: 100,000 rpm (BADQACC at the first step).
+UNSTABLE = FourBar.from_json({"ground": [[8.802889576556685, 23.544691978526885],
+                                         [3.9418397748878338, 3.338745971362103]],
+                              "coupler": [[14.535789931913131, 21.11590542784306],
+                                          [4.293088932567392, 0.5747368357054062]],
+                              "crank": 4.393947220981211, "follower": 2.5303143286172327})
+UNSTABLE_TASK = {"poses": [[0, 0, 0], [1, 0, 0.1], [2, 1, 0.2], [3, 1, 0.4], [2, 3, 0.5]], "units": "m",
+                 "dynamics": {"rpm": 100000}}
+
+
 def _task(fb: FourBar, phis, *, units="m", ordered=True, sigma=1.0, **dynamics):
     poses = configuration(fb, np.asarray(phis, dtype=float), sigma).pose
     return task_from_json({"poses": poses.tolist(), "units": units, "ordered": ordered,
@@ -163,6 +184,24 @@ def _hsieh(**dynamics):
     obj["dynamics"] = dynamics
     task = task_from_json(obj)
     return task, task.published_solution
+
+
+def _hsieh_arc_task():
+    obj = json.loads((TASKS / "hsieh2017-9.json").read_text())
+    return task_from_json({"poses": obj["poses"][:5], "angle_unit": obj["angle_unit"], "ordered": True,
+                           "units": "mm", "penalties": {"transmission": {"min_deg": 20}}, "dynamics": {}})
+
+
+def _sweep_as_run(fb, task):
+    """The dynamics sweep as `fourbar run` does it: the closest poses on the drivable arc."""
+    from pipeline.drivable import arc_closest
+    from pipeline.penalties import default_settings
+    from pipeline.runner import dynamics_sweep
+
+    mu_min = default_settings(task.penalties).transmission_bound
+    on_arc = arc_closest(fb, task.poses, task.metric, mu_min, task.ordered, driver="A0")
+    assert on_arc is not None
+    return dynamics_sweep(fb, task.dynamics, on_arc.on_circuits(), mu_min, task.ordered)
 
 
 def _run(fb, task):
@@ -299,7 +338,87 @@ def test_links_too_light_for_the_soft_loop_are_a_failed_status_not_a_result():
     cp = closest_poses(CRANK_ROCKER, task.poses, task.metric)
     dyn = simulate_dynamics(CRANK_ROCKER, task.dynamics, cp, ordered=True)
     assert dyn is not None and dyn.status == "failed" and "loop gap" in dyn.reason
-    assert dyn.to_json()["status"] == "failed"
+    _assert_no_numbers(dyn.to_json())
+
+
+def _assert_no_numbers(j):
+    """A failed sweep's report object: status, reason and the setting, every measured number null."""
+    def numbers(x):
+        if isinstance(x, dict):
+            return [v for y in x.values() for v in numbers(y)]
+        return [x] if isinstance(x, (int, float)) and not isinstance(x, bool) else []
+
+    json.dumps(j, allow_nan=False)
+    assert j["status"] == "failed" and j["reason"]
+    assert set(MEASURED_KEYS) <= set(j)
+    assert numbers({k: v for k, v in j.items() if k in MEASURED_KEYS and k != "health"}) == []
+    assert j["health"]["max_gap_m"] is None and j["health"]["speed_drift_rad_s"] is None
+    assert j["pin_peak_N"] == {p: None for p in PINS}
+    # the setting stays: what was asked for and the masses used
+    assert j["rpm"] > 0 and j["steps"] > 0 and j["links"]["coupler"]["mass_kg"] > 0
+
+
+def test_an_unstable_sweep_reports_its_failure_not_its_junk():
+    task = task_from_json(UNSTABLE_TASK)
+    dyn = _sweep_as_run(UNSTABLE, task)
+    assert dyn is not None and dyn.status == "failed" and "BADQACC" in dyn.reason
+    j = dyn.to_json()
+    _assert_no_numbers(j)
+    assert j["health"]["warnings"] == {"BADQACC": 1}  # the diagnosis stays
+
+
+def test_a_range_that_starts_near_a_dead_point_stop_agrees_with_virtual_work_at_every_step():
+    """The thesis' poses 0–4 in a 20° drivable arc: 39 lead-in steps of 2000 left MuJoCo's start
+    transient in the data (60 % of the peak off virtual work at the first step, the peak 26 % low)
+    under the status ok; the sweep is refined until it agrees (8000 steps)."""
+    task = _hsieh_arc_task()
+    dyn = _sweep_as_run(HSIEH_ARC, task)
+    assert dyn is not None and dyn.status == "ok", dyn.reason
+    assert not dyn.range.full and dyn.lead_in == PREROLL_STEPS and dyn.steps > 2001
+    truth = Truth(HSIEH_ARC, task.dynamics, dyn.range.sigma)
+    tau_vw = truth.virtual_work(dyn.crank_angle, dyn.omega) * dyn.range.direction
+    peak = np.max(np.abs(tau_vw))
+    assert np.max(np.abs(dyn.torque - tau_vw)) <= TORQUE_TOL * peak
+    j = dyn.to_json()
+    assert abs(j["torque_peak_Nm"]) == pytest.approx(peak, rel=TORQUE_TOL)
+    assert j["virtual_work"]["max_error_over_peak"] <= VIRTUAL_WORK_TOL
+    assert "refined from 2000 steps" in j["reason"]
+
+
+def test_a_sweep_off_virtual_work_is_failed(monkeypatch):
+    """Without refinements the same sweep misses the bound: failed, its reason saying by how much."""
+    import pipeline.dynamics as dynamics
+
+    monkeypatch.setattr(dynamics, "MAX_REFINEMENTS", 0)
+    dyn = _sweep_as_run(HSIEH_ARC, _hsieh_arc_task())
+    assert dyn is not None and dyn.status == "failed"
+    assert "off the virtual-work torque" in dyn.reason and "even at 2000 steps" in dyn.reason
+    _assert_no_numbers(dyn.to_json())
+
+
+def test_a_run_whose_dynamics_failed_is_inconclusive_without_junk_files(tmp_path):
+    from pipeline.recording import TOPIC_DYNAMICS
+    from pipeline.runner import execute
+
+    task_path = tmp_path / "task.json"
+    task_path.write_text(json.dumps(UNSTABLE_TASK))
+    outcome = execute(str(task_path), out=tmp_path / "runs", starts=4)  # as `fourbar run --starts 4`
+    rep, run = outcome.report, Path(outcome.run_dir)
+    assert rep["dynamics"]["status"] == "failed", rep["fourbar"]
+    _assert_no_numbers(rep["dynamics"])
+    assert rep["status"] == "inconclusive" and rep["exit_code"] == 1
+    assert any(r.startswith("dynamics failed: ") for r in rep["reasons"])
+    # no files from junk numbers; the model is written (it is what to open to see why)
+    assert not (run / "dynamics.csv").exists() and not (run / "torque.png").exists()
+    assert rep["files"]["mjcf_dynamics"] == "dynamics.xml" and (run / "dynamics.xml").stat().st_size
+    assert "dynamics_csv" not in rep["files"] and "figure_torque" not in rep["files"]
+    compile_model((run / "dynamics.xml").read_text())
+    from mcap.reader import make_reader
+
+    with open(run / "motion.mcap", "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    assert TOPIC_DYNAMICS not in {c.topic for c in summary.channels.values()}
 
 
 # --- masses, model, outputs -------------------------------------------------------------------------------

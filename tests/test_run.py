@@ -29,7 +29,15 @@ from pipeline.closest import closest_poses
 from pipeline.errors import InputError
 from pipeline.executors import SerialExecutor
 from pipeline.fourbar import FourBar, configuration, grashof
-from pipeline.report import REPORT_KEYS, STATUS_DEFECT, STATUS_FAILED, STATUS_OK, assemble, dumps
+from pipeline.report import (
+    REPORT_KEYS,
+    STATUS_DEFECT,
+    STATUS_FAILED,
+    STATUS_INCONCLUSIVE,
+    STATUS_OK,
+    assemble,
+    dumps,
+)
 from pipeline.runner import FILES, TMP_PREFIX, execute, safe_name
 from pipeline.task import load_fourbar, load_task, task_from_json
 
@@ -341,6 +349,21 @@ def test_report_defect_is_exit_1_with_reason() -> None:
     assert r["status"] == STATUS_DEFECT and r["exit_code"] == 1 and "circuit defect" in r["reasons"]
     r = assemble(_parts(simulation={"verdict": "inconclusive", "reason": "near a change point"}))
     assert r["exit_code"] == 1 and any("near a change point" in x for x in r["reasons"])
+
+
+def test_a_failed_dynamics_sweep_is_not_verified() -> None:
+    """A task that asked for its torque and did not get it is inconclusive (exit 1), its reason the
+    sweep's; an ok sweep, or a task without a dynamics block (no object), stays verified."""
+    failed = {"status": "failed", "reason": "MuJoCo warnings {'BADQACC': 1}", "torque_peak_Nm": None}
+    r = assemble(_parts(dynamics=failed))
+    assert (r["status"], r["exit_code"]) == (STATUS_INCONCLUSIVE, 1)
+    assert r["reasons"] == ["dynamics failed: MuJoCo warnings {'BADQACC': 1}"]
+    assert r["dynamics"] == failed
+    assert assemble(_parts(dynamics={"status": "ok", "reason": "2000 steps"}))["status"] == STATUS_OK
+    assert assemble(_parts(dynamics=None))["status"] == STATUS_OK
+    # a defect still decides first; the dynamics reason is kept beside it
+    r = assemble(_parts(dynamics=failed, defects={"circuit": True, "branch": False, "order": False}))
+    assert r["status"] == STATUS_DEFECT and r["reasons"][-1].startswith("dynamics failed: ")
 
 
 def test_report_never_holds_nan() -> None:
