@@ -12,9 +12,11 @@
    summary section, so a lost first chunk does not orphan the later ones while the summary survives.
 
 :func:`recover` writes a clean, indexed file of what the scan salvaged (plus a ``fourbar.salvage``
-metadata record saying what was lost). :func:`motion_summary` and :func:`plot_motion` work from the
-file's own contents only: the ``/fourbar/state`` messages and the ``fourbar.*`` metadata written by
-:mod:`pipeline.recording`.
+metadata record saying what was lost), all or nothing (:func:`~pipeline.paths.written_whole`, as the
+plot). :func:`motion_summary` and :func:`plot_motion` work from the file's own contents only: the
+``/fourbar/state`` messages and the ``fourbar.*`` metadata written by :mod:`pipeline.recording`. What
+the run recorded (a target reached) and what the log shows are reported apart: a truncated log keeps
+the metadata of the whole run but not the whole motion.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from .errors import InputError
+from .paths import written_whole
 from .recording import CHUNK_SIZE, TOPIC_CLOSEST, TOPIC_DYNAMICS, TOPIC_STATE, TOPIC_TARGETS
 from .report import dumps
 from .se2 import Array, to_affine, wrap
@@ -369,7 +372,14 @@ def check_index(path: Path, contents: Contents) -> tuple[dict[str, Any] | None, 
 # --- the motion -------------------------------------------------------------------------------------
 @dataclass
 class TargetCheck:
-    """One target: the recorded verdict and closest pose, and the nearest logged pose recomputed."""
+    """One target: the run's recorded verdict and closest pose, the nearest logged pose recomputed, and
+    whether the logged motion shows the verdict.
+
+    ``reached`` is what the run recorded (it judged the whole simulation, dead-point extensions
+    included); ``in_log`` is what the file shows: whether the recorded closest pose lies within
+    ``log_tolerance`` of the logged motion (``log_distance``, measured as the run measured "reached":
+    :func:`_distance_to_log`). None where it cannot be judged (no closest pose recorded).
+    """
 
     index: int
     pose: list[float]
@@ -381,6 +391,10 @@ class TargetCheck:
     position_error: float
     angle_error_deg: float
     distance: float | None  # in the recorded metric, if the file has one
+    log_distance: float | None = None  # closest pose to the logged motion (the metric, else position)
+    log_tolerance: float | None = None
+    log_tolerance_source: str | None = None  # "recorded" (the run's) or "logged step" (LOG_STEP_TOLERANCE)
+    in_log: bool | None = None
 
 
 @dataclass
@@ -398,6 +412,10 @@ class Motion:
     max_gap_step: int
     targets: list[TargetCheck]
     target_source: str
+    #: Targets recorded as reached whose closest pose the logged motion does not come near (in_log
+    #: False): the log does not show what the metadata claims (a truncated or salvaged log, or a target
+    #: reached in a dead-point extension, which is not logged).
+    reached_not_in_log: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -535,10 +553,70 @@ def _nearest_poses(pose: Array, targets: Array, G: Array | None
     return best, dpos, dang, None if G is None else dist
 
 
+#: The metric of a file without a usable recorded one, for :func:`_distance_to_log`: position only
+#: (``tr(D G Dᵀ)`` of an affine difference ``D`` is then the squared translation).
+POSITION_G = np.diag([0.0, 0.0, 1.0])
+#: Source of the tolerance of :attr:`TargetCheck.in_log` when the file records none (a log written
+#: before ``reach_tolerance`` was recorded, or without a metric): one step of the logged motion, its
+#: longest segment. A closest pose farther than that from the logged polyline is not on the logged
+#: motion at the log's own resolution. Looser than a run's tolerance (which such a file does not hold):
+#: it tells a log that lost the stretch of a target from one that holds it, not a near miss.
+LOG_STEP_TOLERANCE = "logged step"
+
+
+def _metric_points(pose: Array, G: Array) -> Array:
+    """Poses ``(T, 3)`` as points ``(T, 6)`` where the metric ``G`` is Euclidean: the affine matrix
+    ``X`` times a factor ``F`` of ``G`` (``F Fᵀ = G``), so ``‖(X − Y) F‖ = √tr((X − Y) G (X − Y)ᵀ)``, and
+    a straight segment between two points is the one between the affine matrices."""
+    with np.errstate(all="ignore"):  # a huge recorded metric overflows: non-finite, then not judged
+        w, V = np.linalg.eigh(0.5 * G + 0.5 * G.T)
+        F = V * np.sqrt(np.maximum(w, 0.0))
+        return (to_affine(pose) @ F).reshape(len(pose), 6)
+
+
+def _distance_to_log(points: Array, step: np.ndarray, targets: Array) -> tuple[Array, float]:
+    """Distance from each target point ``(n, D)`` to the logged motion through ``points (T, D)`` (in
+    log-time order): the polyline joining consecutive steps, as the run measured "reached" (a logged
+    step lies up to half a segment from a pose the motion passes through). Two logged poses are joined
+    only if their steps are consecutive, so no segment crosses a stretch the file lost. Targets are
+    taken a block at a time (:data:`NEAREST_BLOCK` pairs). Also returns the longest segment."""
+    out = np.zeros(len(targets))
+    rows = max(1, NEAREST_BLOCK // max(len(points), 1))
+    with np.errstate(all="ignore"):  # (as in _metric_points)
+        D = np.zeros_like(points)
+        joined = np.diff(step) == 1
+        D[:-1][joined] = np.diff(points, axis=0)[joined]
+        dd = (D * D).sum(-1)
+        for lo in range(0, len(targets), rows):
+            rel = targets[lo:lo + rows, None, :] - points[None]  # (rows, T, D)
+            u = np.divide((rel * D).sum(-1), dd, out=np.zeros(rel.shape[:2]), where=dd > 0)
+            t = np.clip(u, 0.0, 1.0)[..., None]
+            out[lo:lo + rows] = np.linalg.norm(rel - t * D, axis=-1).min(axis=1)
+        longest = float(np.sqrt(dd.max())) if len(dd) else 0.0
+    return out, longest
+
+
+def _tolerances(v: Any, n: int) -> list[float | None]:
+    """The recorded reach tolerance of each of ``n`` targets; None where there is none (a ``null``, or
+    anything but a finite number ≥ 0) or the record is not a list of ``n``."""
+    if not isinstance(v, list) or len(v) != n:
+        return [None] * n
+    out: list[float | None] = []
+    for x in v:
+        try:
+            t = _number(x)
+        except DECODE_ERRORS:
+            t = -1.0
+        out.append(t if t >= 0 else None)
+    return out
+
+
 def motion_summary(c: Contents) -> Motion | None:
     """The motion from the file alone: crank range, largest loop gap, and per target the recorded
-    verdict and the nearest logged coupler pose (in the recorded metric if any, else by position).
-    None if no state message could be read."""
+    verdict, the nearest logged coupler pose (in the recorded metric if any, else by position) and
+    whether the logged motion comes within the reach tolerance of its recorded closest pose
+    (:class:`TargetCheck`; the run's ``reach_tolerance`` if recorded with a metric, else
+    :data:`LOG_STEP_TOLERANCE`). None if no state message could be read."""
     s = state_series(c)
     if len(s.step) == 0:
         return None
@@ -561,14 +639,28 @@ def motion_summary(c: Contents) -> Motion | None:
 
     checks = []
     best, dpos, dang, dist = _nearest_poses(s.pose, targets, G)
+    metric_ok = G is not None and bool(np.all(np.isfinite(G)))
+    log_G = G if metric_ok else POSITION_G
+    recorded_tol = _tolerances(_json_field(meta, "fourbar.targets", "reach_tolerance") if metric_ok
+                               else None, len(targets))  # (in the metric's units)
+    n_closest = 0 if closest is None else min(len(closest), len(targets))
+    log_d, step_len = _distance_to_log(_metric_points(s.pose, log_G), s.step,
+                                       _metric_points(closest[:n_closest], log_G)) \
+        if closest is not None else (np.zeros(0), 0.0)
     for j, k in enumerate(best.tolist()):
         r = reached[j] if isinstance(reached, list) and j < len(reached) else None
+        ld = float(log_d[j]) if j < n_closest and math.isfinite(log_d[j]) else None
+        rt = recorded_tol[j]
+        tol, tol_source = (None, None) if ld is None else \
+            (step_len, LOG_STEP_TOLERANCE) if rt is None else (rt, "recorded")
         checks.append(TargetCheck(
             index=j, pose=targets[j].tolist(), reached=None if r is None else bool(r),
             closest=closest[j].tolist() if closest is not None and j < len(closest) else None,
             nearest_step=int(s.step[k]), nearest_time=float(s.log_ns[k]) * 1e-9,
             nearest_pose=s.pose[k].tolist(), position_error=float(dpos[j]),
-            angle_error_deg=float(np.degrees(dang[j])), distance=None if dist is None else float(dist[j])))
+            angle_error_deg=float(np.degrees(dang[j])), distance=None if dist is None else float(dist[j]),
+            log_distance=ld, log_tolerance=tol, log_tolerance_source=tol_source,
+            in_log=None if ld is None or tol is None or not math.isfinite(tol) else ld <= tol))
     unwrapped = np.unwrap(s.crank)
     swept = float(np.sum(np.abs(np.diff(unwrapped)))) if len(unwrapped) > 1 else 0.0
     kmax = int(np.argmax(s.gap))
@@ -577,7 +669,8 @@ def motion_summary(c: Contents) -> Motion | None:
                   crank_min=float(np.min(s.crank)), crank_max=float(np.max(s.crank)), crank_swept=swept,
                   crank_turns=float((unwrapped[-1] - unwrapped[0]) / (2 * np.pi)),
                   max_gap=float(s.gap[kmax]), max_gap_step=int(s.step[kmax]), targets=checks,
-                  target_source=source)
+                  target_source=source,
+                  reached_not_in_log=[t.index for t in checks if t.reached and t.in_log is False])
 
 
 def dynamics_summary(c: Contents) -> dict[str, Any] | None:
@@ -608,14 +701,24 @@ def dynamics_summary(c: Contents) -> dict[str, Any] | None:
 
 
 # --- the report ------------------------------------------------------------------------------------
+#: Name of the metadata record :func:`recover` writes.
+SALVAGE_RECORD = "fourbar.salvage"
+#: The fields of a salvage record that are counts (the rest are text, ``problems`` a JSON list).
+SALVAGE_COUNTS = ("messages", "dropped_messages", "lost_chunks")
+
+
 @dataclass
 class Inspection:
     """What ``fourbar inspect`` reports. ``intact`` is False for any damage (``problems`` says what);
-    every other figure describes what could still be read."""
+    every other figure describes what could still be read. ``status`` is ``"damaged"``, ``"recovered"``
+    (an intact file :func:`recover` wrote from a damaged one: ``salvage`` is its salvage record, what
+    the original lost) or ``"intact"``."""
 
     path: str
     size: int
     intact: bool
+    status: str
+    salvage: dict[str, Any] | None
     problems: list[str]
     library: str | None
     profile: str | None
@@ -651,6 +754,23 @@ class Inspection:
         n = self.messages_on(TOPIC_STATE)
         return (f"none of the {n} {TOPIC_STATE} messages decodes as fourbar.State JSON" if n else
                 f"the file holds no {TOPIC_STATE} messages")
+
+
+def salvage_record(c: Contents) -> dict[str, Any] | None:
+    """The file's ``fourbar.salvage`` record (:func:`recover`), counts as integers and ``problems`` as
+    a list where they decode (else kept as the text recorded); None if it has none."""
+    rec: dict[str, Any] | None = c.metadata_dict().get(SALVAGE_RECORD)
+    if rec is None:
+        return None
+    for key in SALVAGE_COUNTS:
+        try:
+            rec[key] = int(rec[key])
+        except (KeyError, ValueError):
+            pass
+    problems = _json_field({SALVAGE_RECORD: rec}, SALVAGE_RECORD, "problems")
+    if isinstance(problems, list):
+        rec["problems"] = problems
+    return rec
 
 
 #: What a path that is not a regular file is instead (by its ``stat`` file type).
@@ -711,8 +831,10 @@ def inspect_mcap(path: str | Path) -> tuple[Inspection, Contents]:
     chunks = {"count": len(c.chunks), "lost": sum(1 for ch in c.chunks if not ch.ok),
               "compression": dict(comp), "compressed_bytes": sum(ch.compressed for ch in c.chunks),
               "uncompressed_bytes": sum(ch.uncompressed for ch in c.chunks if ch.ok)}
+    salvage = salvage_record(c)
+    status = "damaged" if problems else "intact" if salvage is None else "recovered"
     rep = Inspection(
-        path=str(p), size=c.size, intact=not problems, problems=problems,
+        path=str(p), size=c.size, intact=not problems, status=status, salvage=salvage, problems=problems,
         library=c.header.library if c.header else None, profile=c.header.profile if c.header else None,
         message_count=len(c.messages), start_ns=min(all_t) if all_t else None,
         end_ns=max(all_t) if all_t else None, channels=channels,
@@ -733,8 +855,14 @@ def format_report(rep: Inspection) -> str:
 
     comp = ", ".join(f"{k}: {v}" for k, v in rep.chunks["compression"].items())
     lines = [f"file:        {rep.path} ({rep.size} bytes)",
-             f"status:      {'intact' if rep.intact else 'DAMAGED'}"]
+             f"status:      {STATUS_TEXT[rep.status]}"]
     lines += [f"  problem:   {q}" for q in rep.problems]
+    sv = rep.salvage
+    if sv is not None:
+        lines.append(f"  salvaged:  from {sv.get('source', '?')}: {sv.get('messages', '?')} messages kept, "
+                     f"{sv.get('dropped_messages', '?')} dropped, {sv.get('lost_chunks', '?')} chunk(s) lost")
+        lost = sv.get("problems")
+        lines += [f"  original:  {q}" for q in (lost if isinstance(lost, list) else [lost] if lost else [])]
     lines += [f"library:     {'—' if rep.library is None else rep.library}",
               f"profile:     {'—' if rep.profile is None else repr(rep.profile)}",
               f"messages:    {rep.message_count}",
@@ -777,25 +905,54 @@ def format_report(rep: Inspection) -> str:
               f"{math.degrees(m.crank_swept):.3f}° (net {m.crank_turns:.4g} turns)",
               f"  max gap:   {m.max_gap:.3e} at step {m.max_gap_step}",
               f"  targets:   {len(m.targets)} (from {m.target_source})"]
+    partial = rep.status != "intact"  # the log is what survived of a damaged one
+    if m.reached_not_in_log:
+        lines.append(f"  NOT SHOWN: {len(m.reached_not_in_log)} target(s) recorded as reached are not within "
+                     + ("the part of the log that survived" if partial else "the logged motion")
+                     + f": {', '.join(map(str, m.reached_not_in_log))}")
     for tc in m.targets:
-        verdict = {True: "reached", False: "NOT reached", None: "no verdict recorded"}[tc.reached]
         dist = "" if tc.distance is None else f", metric distance {tc.distance:.3e}"
-        lines.append(f"    [{tc.index}] {verdict}; nearest logged pose at step {tc.nearest_step} "
-                     f"(t = {tc.nearest_time:.6g} s): position error {tc.position_error:.3e}, angle error "
-                     f"{tc.angle_error_deg:.3f}°{dist}")
+        lines.append(f"    [{tc.index}] {_log_verdict(tc, partial)}; nearest logged pose at step "
+                     f"{tc.nearest_step} (t = {tc.nearest_time:.6g} s): position error "
+                     f"{tc.position_error:.3e}, angle error {tc.angle_error_deg:.3f}°{dist}")
     return "\n".join(lines)
+
+
+#: The ``status:`` line of the text report, by :attr:`Inspection.status`.
+STATUS_TEXT = {"intact": "intact", "damaged": "DAMAGED",
+               "recovered": f"intact, RECOVERED from a damaged log (what survived of it; {SALVAGE_RECORD})"}
+
+
+def _log_verdict(tc: TargetCheck, partial: bool) -> str:
+    """What the run recorded for a target and, separately, what the log shows (``partial``: the log
+    is what survived of a damaged one)."""
+    recorded = {True: "recorded as reached", False: "recorded as NOT reached",
+                None: "no verdict recorded"}[tc.reached]
+    if tc.log_distance is None:
+        return f"{recorded}; the log cannot show it (no closest pose recorded)"
+    tol = "—" if tc.log_tolerance is None else f"{tc.log_tolerance:.3e}"
+    measured = (f"its closest pose is {tc.log_distance:.3e} from the logged motion "
+                f"(tolerance {tol}, {tc.log_tolerance_source})")
+    if tc.reached and tc.in_log is False:
+        where = "the part of the log that survived" if partial else "the logged motion (which holds no " \
+            "dead-point extension)"
+        return f"{recorded}; NOT within {where}: {measured}"
+    if tc.in_log:
+        return f"{recorded}; the log shows it: {measured}"
+    return f"{recorded}; {measured}"
 
 
 # --- recovery and plot -----------------------------------------------------------------------------
 def recover(c: Contents, out: str | Path) -> int:
     """Write what the scan salvaged as a clean, indexed MCAP file (messages in log-time order; messages
-    of unknown channels dropped) with a ``fourbar.salvage`` metadata record. Returns the number of
-    messages written."""
+    of unknown channels dropped) with a ``fourbar.salvage`` metadata record. The file appears whole or
+    not at all (a full disk or an interrupt leaves no truncated file that would then read as damaged).
+    Returns the number of messages written."""
     out = Path(out)
     if out.resolve() == c.path.resolve():
         raise InputError("--recover", "must name a new file, not the damaged input")
     written = 0
-    with open(out, "wb") as fh:
+    with written_whole(out) as fh:
         w = Writer(fh, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
         lib = c.header.library if c.header else "unknown"
         w.start(profile=c.header.profile if c.header else "", library=lib)
@@ -812,7 +969,7 @@ def recover(c: Contents, out: str | Path) -> int:
             w.add_metadata(md.name, dict(md.metadata))
         for a in c.attachments:
             w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
-        w.add_metadata("fourbar.salvage", {
+        w.add_metadata(SALVAGE_RECORD, {
             "source": c.path.name, "messages": str(written),
             "dropped_messages": str(len(c.messages) - written),
             "lost_chunks": str(sum(1 for ch in c.chunks if not ch.ok)),
@@ -823,7 +980,7 @@ def recover(c: Contents, out: str | Path) -> int:
 
 def plot_motion(c: Contents, out: str | Path) -> None:
     """Crank angle against time, and the coupler path with the targets (and the recorded closest
-    poses), from the file's contents only; written as a PNG to ``out``."""
+    poses), from the file's contents only; written as a PNG to ``out``, whole or not at all."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -864,6 +1021,7 @@ def plot_motion(c: Contents, out: str | Path) -> None:
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=8, loc="best")
         fig.tight_layout()
-        fig.savefig(out, dpi=110, format="png")
+        with written_whole(out) as fh:
+            fig.savefig(fh, dpi=110, format="png")
     finally:
         plt.close(fig)

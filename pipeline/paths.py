@@ -4,13 +4,17 @@ Every option that names an output (``--out DIR``, ``--mjcf FILE``, ``--plot FILE
 ``--json FILE``) is checked here first, so that a file where a folder should be (``--out F/sub`` with
 ``F`` a regular file), a missing folder, a folder where a file should be or a folder without write
 permission is one :class:`~pipeline.errors.InputError` naming the option, never an ``OSError``
-traceback half way through a run.
+traceback half way through a run. :func:`written_whole` then writes such a file so that it is never
+left half-written.
 """
 
 from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import BinaryIO
 
 from .errors import InputError
 
@@ -70,3 +74,38 @@ def output_file(path: str | os.PathLike[str], field: str) -> str:
     if not os.access(folder, os.W_OK | os.X_OK) or (os.path.exists(p) and not os.access(p, os.W_OK)):
         raise InputError(field, f"cannot write {p} (permission denied)")
     return p
+
+
+#: Tries at a free temporary name beside the file :func:`written_whole` writes (a name is random, so a
+#: clash is only another writer's temporary of the same file).
+TEMPORARY_TRIES = 100
+
+
+@contextmanager
+def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
+    """A binary file to write ``path`` through, all or nothing: it is a temporary ``.NAME.*.tmp`` in
+    the same folder (made with the permissions of a file opened normally), flushed, fsynced and renamed
+    to ``path`` only when the block ends without error. On any error, a full disk or an interrupt
+    (Ctrl-C, SIGTERM) included, the temporary is removed and ``path`` is left as it was."""
+    folder, name = os.path.split(os.path.abspath(os.fspath(path)))
+    for _ in range(TEMPORARY_TRIES):
+        tmp = os.path.join(folder, f".{name}.{os.urandom(4).hex()}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            break
+        except FileExistsError:
+            continue
+    else:
+        raise FileExistsError(f"no free temporary name for {name} in {folder}")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise

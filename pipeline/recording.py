@@ -22,7 +22,8 @@ topic                     schema                     content
 ========================  =========================  ==================================================
 
 Metadata records (string values; numbers as ``repr``, structures as JSON): ``fourbar.linkage``,
-``fourbar.trajectory``, ``fourbar.targets`` (poses, closest poses, reached flags, metric), ``fourbar.run``
+``fourbar.trajectory``, ``fourbar.targets`` (poses, closest poses, reached flags and the tolerance each
+was judged with, metric), ``fourbar.run``
 (the run's parameters), ``fourbar.results`` and ``fourbar.recording`` (complete or not, steps written).
 The MJCF is the attachment ``fourbar.xml``.
 
@@ -502,6 +503,7 @@ def write_motion(
     metadata: Mapping[str, Any] | None = None,
     results: Mapping[str, Any] | None = None,
     reached: Iterable[bool] | None = None,
+    tolerance: ArrayLike | None = None,
     metric: Any = None,
     chunk_size: int = CHUNK_SIZE,
     flush_every: int = FLUSH_EVERY,
@@ -510,8 +512,11 @@ def write_motion(
     """Write a simulated motion to the MCAP file ``path`` (layout in the module doc).
 
     ``targets (n, 3)`` target poses; ``closest`` the closest poses ``(n, 3)`` or a
-    :class:`~pipeline.closest.ClosestPoses` (its crank angles, signs, circuits and distances are
-    recorded too); ``reached (n,)`` per-target flags from the verifier, if any; ``metric`` a
+    :class:`~pipeline.closest.ClosestPoses` (its crank angles, signs, circuits and distances are recorded
+    too); ``reached (n,)`` per-target flags from the verifier, if any, and ``tolerance (n,)`` the metric
+    distance within which each was judged reached (recorded as ``reach_tolerance``, a non-finite one or
+    ``None`` as ``null``, so that ``fourbar inspect`` can say whether the logged motion shows the verdict
+    with the run's own measure; it needs ``metric``, the tolerance's units); ``metric`` a
     :class:`~pipeline.metric.Metric` (its ``G`` is recorded, so ``fourbar inspect`` measures the nearest
     logged pose in it); ``metadata`` the run's parameters (record ``fourbar.run``); ``results`` its
     results (``fourbar.results``); ``mjcf`` the model (attachment ``fourbar.xml``); ``dynamics`` a
@@ -549,6 +554,17 @@ def write_motion(
             raise InputError("reached", f"must be one flag per target, not {reached!r}"[:160]) from None
         if len(reached_list) != len(tgt):
             raise InputError("reached", f"needs one flag per target ({len(tgt)}), got {len(reached_list)}")
+    tol_list = None
+    if tolerance is not None:
+        try:
+            tol_arr = np.asarray(tolerance, dtype=float)  # (None: NaN)
+        except (TypeError, ValueError, OverflowError):
+            raise InputError("tolerance", f"must be one number per target, not {tolerance!r}"[:160]) from None
+        if tol_arr.shape != (len(tgt),) or np.any(tol_arr < 0):
+            raise InputError("tolerance", f"needs one distance ≥ 0 per target ({len(tgt)})")
+        if metric is None:
+            raise InputError("tolerance", "is a distance in the metric: give the metric too")
+        tol_list = [v if math.isfinite(v) else None for v in tol_arr.tolist()]
     n_ok, stopped = _finite_prefix(trajectory)
     ns = steps * dt_ns
     t0 = int(ns[0]) if len(ns) else 0
@@ -579,6 +595,8 @@ def write_motion(
                                                  for v in vals.tolist()]
         if reached_list is not None:
             target_rec["reached"] = reached_list
+        if tol_list is not None:
+            target_rec["reach_tolerance"] = tol_list
         if metric is not None:
             target_rec["metric_G"] = np.asarray(getattr(metric, "G", metric), dtype=float)
         rec.add_metadata("fourbar.targets", target_rec)

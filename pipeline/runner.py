@@ -553,10 +553,12 @@ def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification:
 
     sim = verification.to_json()
     per_target = sim.get("per_target") or []
-    reached = [bool(t.get("reached")) for t in per_target] if len(per_target) == len(task.poses) else None
+    whole = len(per_target) == len(task.poses)
+    reached = [bool(t.get("reached")) for t in per_target] if whole else None
+    tolerance = [t.get("tolerance") for t in per_target] if whole else None
     recording.write_motion(
         mcap_path, verification.trajectory, fourbar=fb, targets=task.poses, closest=closest,
-        mjcf=getattr(verification, "mjcf", None), reached=reached, metric=task.metric,
+        mjcf=getattr(verification, "mjcf", None), reached=reached, tolerance=tolerance, metric=task.metric,
         metadata={"task": task.name, "starts": n_starts, "seed": seed,
                   "penalties": settings.to_json(), "version": __version__},
         results={"errors": errors, "defects": (analysis or {}).get("defects"),

@@ -391,3 +391,194 @@ def test_special_files_are_refused_without_reading_them(tmp_path, kind):
                        text=True, timeout=60, preexec_fn=limit_memory)
     assert p.returncode == 2 and p.stdout == "" and "Traceback" not in p.stderr
     assert p.stderr == f"fourbar inspect: error: FILE: {str(arg)!r} is a {kind}; give a regular .mcap file\n"
+
+
+# --- what the run recorded against what the log shows ---------------------------------------------
+#: The reach tolerance recorded with ``tolerant``: the closest poses are logged poses (distance 0).
+TOLERANCE = 1e-6
+
+
+@pytest.fixture(scope="module")
+def tolerant(tmp_path_factory, written):
+    """The ``written`` log again, with the run's reach tolerance recorded."""
+    _path, traj, targets = written
+    path = tmp_path_factory.mktemp("tolerant") / "tol.mcap"
+    write_motion(path, traj, fourbar=FB, targets=targets, closest=traj.coupler_pose[TARGET_STEPS],
+                 reached=[True, False, True], tolerance=[TOLERANCE] * 3, metric=METRIC,
+                 chunk_size=SMALL_CHUNK)
+    return path
+
+
+def surviving_states(path):
+    """The ``/fourbar/state`` messages of a possibly truncated file, read by the mcap library's stream
+    reader up to where it fails: ``(step, log_time, pose)`` in log-time order."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel
+
+    topics, rows = {}, []
+    with open(path, "rb") as f:
+        try:
+            for r in StreamReader(f).records:
+                if isinstance(r, Channel):
+                    topics[r.id] = r.topic
+                elif isinstance(r, Message) and topics.get(r.channel_id) == "/fourbar/state":
+                    d = json.loads(r.data)
+                    p = d["coupler_pose"]
+                    rows.append((d["step"], r.log_time, [p["x"], p["y"], p["theta"]]))
+        except (McapError, EOFError, ValueError):
+            pass  # the truncation
+    return sorted(rows, key=lambda r: r[1])
+
+
+def distance_to_polyline(states, pose):
+    """Brute force: the metric distance (the verifier's embedding) from ``pose`` to every logged pose
+    and every segment between consecutive steps, and the longest such segment."""
+    best, longest = math.inf, 0.0
+    q = METRIC.embed(pose)
+    for i, (step, _t, p) in enumerate(states):
+        a = METRIC.embed(p)
+        best = min(best, float(np.linalg.norm(q - a)))
+        if i + 1 < len(states) and states[i + 1][0] == step + 1:
+            d = METRIC.embed(states[i + 1][2]) - a
+            longest = max(longest, float(np.linalg.norm(d)))
+            u = min(max(float(np.dot(q - a, d) / np.dot(d, d)), 0.0), 1.0)
+            best = min(best, float(np.linalg.norm(q - a - u * d)))
+    return best, longest
+
+
+@pytest.mark.parametrize("recorded", [True, False])
+def test_a_truncated_log_does_not_show_what_it_lost(written, request, capsys, tmp_path, recorded):
+    """Cut before the last target's step, the log still reads "reached" for it from the metadata, but
+    says that the part that survived does not come near it (by the recorded tolerance, or without one
+    by the longest logged step); the recovered file says the same and that it was salvaged."""
+    path = request.getfixturevalue("tolerant") if recorded else written[0]
+    _p, traj, _targets = written
+    closest = traj.coupler_pose[TARGET_STEPS]
+    rc, out, _err = run_cli(capsys, path, "--json")  # intact: the log shows every target it reached
+    rep = json.loads(out)
+    assert rc == 0 and rep["status"] == "intact" and rep["salvage"] is None
+    assert rep["motion"]["reached_not_in_log"] == []
+    assert [t["in_log"] for t in rep["motion"]["targets"]][::2] == [True, True]
+
+    # cut inside the chunk that holds the last target's step (logged steps count from 1)
+    last_ns = (TARGET_STEPS[2] + 1) * round(DT * 1e9)
+    start = next(s for s, _e, end_ns in chunk_spans(path) if end_ns >= last_ns)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[:start + 100])
+    states = surviving_states(cut)
+    assert TARGET_STEPS[1] + 1 < states[-1][0] < TARGET_STEPS[2] + 1  # between targets 1 and 2
+    rc, out, _err = run_cli(capsys, cut, "--json")
+    rep = json.loads(out)
+    assert rc == 2 and rep["status"] == "damaged"
+    m = rep["motion"]
+    assert m["steps"] == len(states)
+    assert [t["reached"] for t in m["targets"]] == [True, False, True]  # what the run recorded
+    for t, q in zip(m["targets"], closest, strict=True):
+        d, longest = distance_to_polyline(states, q)
+        assert t["log_distance"] == pytest.approx(d, abs=1e-9)
+        tol = TOLERANCE if recorded else longest
+        assert t["log_tolerance"] == pytest.approx(tol, rel=1e-9)
+        assert t["log_tolerance_source"] == ("recorded" if recorded else "logged step")
+        assert t["in_log"] == (d <= tol)
+    assert [t["in_log"] for t in m["targets"]] == [True, True, False]
+    assert m["reached_not_in_log"] == [2]
+
+    rc, out, _err = run_cli(capsys, cut)
+    assert "target(s) recorded as reached are not within the part of the log that survived: 2" in out
+    line = next(s for s in out.splitlines() if s.strip().startswith("[2]"))
+    assert "recorded as reached; NOT within the part of the log that survived" in line
+    assert next(s for s in out.splitlines() if s.strip().startswith("[1]")).strip().startswith(
+        "[1] recorded as NOT reached")
+
+    rec = tmp_path / "rec.mcap"
+    run_cli(capsys, cut, "--recover", rec)
+    rc, out, _err = run_cli(capsys, rec, "--json")
+    again = json.loads(out)
+    assert rc == 0 and again["intact"] and again["status"] == "recovered"
+    assert again["salvage"]["source"] == "cut.mcap" and again["salvage"]["messages"] == again["message_count"]
+    assert again["salvage"]["problems"] == rep["problems"]
+    assert again["motion"]["reached_not_in_log"] == [2]
+    rc, out, _err = run_cli(capsys, rec)
+    assert "status:      intact, RECOVERED from a damaged log" in out and "salvaged:  from cut.mcap" in out
+    assert "NOT within the part of the log that survived" in out
+
+
+def test_reach_tolerance_is_checked_when_written(written, tmp_path):
+    from pipeline.errors import InputError
+
+    _p, traj, targets = written
+    kw = {"fourbar": FB, "targets": targets, "closest": traj.coupler_pose[TARGET_STEPS]}
+    for bad, says in [({"tolerance": [1.0, 2.0], "metric": METRIC}, "per target"),
+                      ({"tolerance": [1.0, -1.0, 1.0], "metric": METRIC}, "≥ 0"),
+                      ({"tolerance": [1.0] * 3}, "metric")]:
+        with pytest.raises(InputError, match=says):
+            write_motion(tmp_path / "x.mcap", traj, **kw, **bad)
+    assert not (tmp_path / "x.mcap").exists()
+    write_motion(tmp_path / "y.mcap", traj, **kw, metric=METRIC, tolerance=[1.0, math.inf, None])
+    meta = {m.name: m.metadata for m in make_reader(open(tmp_path / "y.mcap", "rb")).iter_metadata()}
+    assert json.loads(meta["fourbar.targets"]["reach_tolerance"]) == [1.0, None, None]
+
+
+# --- nothing half-written --------------------------------------------------------------------------
+def folder_listing(folder):
+    return sorted(os.listdir(folder))
+
+
+@pytest.mark.parametrize("failure", ["full disk", "interrupt"])
+def test_recover_that_fails_leaves_no_file(written, capsys, tmp_path, monkeypatch, failure):
+    """A full disk (ENOSPC at the end, with most of the file already written) or Ctrl-C half way
+    leaves neither a truncated OUT.mcap (which inspect would call damaged) nor a temporary; a file
+    already there is left as it was."""
+    import errno
+
+    import pipeline.inspection as inspection
+
+    path, _traj, _t = written
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    kept = out_dir / "kept.mcap"
+    kept.write_bytes(b"earlier")
+    Writer = inspection.Writer
+
+    class Failing(Writer):
+        added = 0
+
+        def add_message(self, *a, **k):
+            self.added += 1
+            if failure == "interrupt" and self.added > STEPS:
+                raise KeyboardInterrupt
+            return super().add_message(*a, **k)
+
+        def finish(self):
+            super().finish()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(inspection, "Writer", Failing)
+    for target in (out_dir / "new.mcap", kept):
+        rc, _out, err = run_cli(capsys, path, "--recover", target)
+        if failure == "full disk":
+            assert rc == 2 and err.count("\n") == 1 and "No space left on device" in err
+        else:
+            assert rc == 130 and "interrupted" in err
+        assert folder_listing(out_dir) == ["kept.mcap"] and kept.read_bytes() == b"earlier"
+    monkeypatch.setattr(inspection, "Writer", Writer)
+    rc, _out, _err = run_cli(capsys, path, "--recover", kept)  # and once it can be written, it is
+    assert rc == 0 and folder_listing(out_dir) == ["kept.mcap"] and inspect_mcap(kept)[0].intact
+
+
+def test_plot_that_fails_leaves_no_file(written, capsys, tmp_path, monkeypatch):
+    import errno
+
+    from matplotlib.figure import Figure
+
+    path, _traj, _t = written
+    save = Figure.savefig
+
+    def full_disk(self, fname, **kw):
+        save(self, fname, **kw)
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(Figure, "savefig", full_disk)
+    rc, _out, err = run_cli(capsys, path, "--plot", tmp_path / "motion.png")
+    assert rc == 2 and "--plot" in err and "No space left on device" in err
+    assert folder_listing(tmp_path) == []
