@@ -4,7 +4,8 @@ Every option that names an output (``--out DIR``, ``--mjcf FILE``, ``--plot FILE
 ``--json FILE``) is checked here first, so that a file where a folder should be (``--out F/sub`` with
 ``F`` a regular file), a missing folder, a folder where a file should be or a folder without write
 permission is one :class:`~pipeline.errors.InputError` naming the option, never an ``OSError``
-traceback half way through a run.
+traceback half way through a run. :func:`written_whole` then writes such a file so that it is never
+left half-written.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
+from typing import BinaryIO
 
 from .errors import InputError
 
@@ -90,24 +93,10 @@ def _probe(path: str, field: str) -> None:
 
 
 def write_atomically(path: str | os.PathLike[str], data: str | bytes) -> None:
-    """Write ``data`` (text as UTF-8) to ``path`` whole or not at all: into a temporary file beside it,
-    flushed to the disk, then renamed over ``path``; on any failure (a full disk, an interrupt) the
-    temporary file is removed and ``path`` is as it was. Raises the ``OSError``."""
-    p = os.fspath(path)
-    raw = data.encode("utf-8") if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix="-" + os.path.basename(p)[-40:],
-                               dir=os.path.dirname(os.path.abspath(p)))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(raw)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~current_umask())  # (mkstemp makes it private)
-        os.replace(tmp, p)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    """Write ``data`` (text as UTF-8) to ``path`` whole or not at all (:func:`written_whole`); raises
+    the ``OSError`` of a failed write, ``path`` left as it was."""
+    with written_whole(path) as fh:
+        fh.write(data.encode("utf-8") if isinstance(data, str) else data)
 
 
 def current_umask() -> int:
@@ -115,3 +104,38 @@ def current_umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+#: Tries at a free temporary name beside the file :func:`written_whole` writes (a name is random, so a
+#: clash is only another writer's temporary of the same file).
+TEMPORARY_TRIES = 100
+
+
+@contextlib.contextmanager
+def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
+    """A binary file to write ``path`` through, all or nothing: it is a temporary ``.NAME.*.tmp`` in
+    the same folder (made with the permissions of a file opened normally), flushed, fsynced and renamed
+    to ``path`` only when the block ends without error. On any error, a full disk or an interrupt
+    (Ctrl-C, SIGTERM) included, the temporary is removed and ``path`` is left as it was."""
+    folder, name = os.path.split(os.path.abspath(os.fspath(path)))
+    for _ in range(TEMPORARY_TRIES):
+        tmp = os.path.join(folder, f".{name}.{os.urandom(4).hex()}.tmp")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            break
+        except FileExistsError:
+            continue
+    else:
+        raise FileExistsError(f"no free temporary name for {name} in {folder}")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
