@@ -90,6 +90,10 @@ VIRTUAL_WORK_TOL = 0.01
 #: Times a sweep that misses :data:`VIRTUAL_WORK_TOL` is run again with twice the steps (so at most
 #: 2⁴ = 16 times the first sweep's steps).
 MAX_REFINEMENTS = 4
+#: No sweep is refined beyond this many steps (each step is kept: about 0.75 kB): a slow crank's first
+#: sweep is already long (a whole turn at 0.1 rpm in 2 ms steps is 300 000), and 16 times that took
+#: minutes and gigabytes; such a sweep that misses the bound is failed at once.
+MAX_REFINED_STEPS = 400_000
 #: The peak torque the agreement is measured against is at least this fraction of the linkage's own
 #: torque scale (inertia × ω² + weight × size, :attr:`MassModel.torque_scale`): a balanced linkage
 #: needs next to no torque, and its rounding noise over its peak says nothing.
@@ -495,8 +499,8 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
     assemble, or the closest poses span no crank angle). ``working`` replaces :func:`working_range`
     (e.g. the working range of a drivable arc: its ends must stay clear of the crank's dead points).
     A sweep whose torque misses virtual work by more than :data:`VIRTUAL_WORK_TOL` of its peak is run
-    again with twice the steps, at most :data:`MAX_REFINEMENTS` times; one that still misses is
-    ``failed`` (module doc)."""
+    again with twice the steps, at most :data:`MAX_REFINEMENTS` times and to :data:`MAX_REFINED_STEPS`
+    steps; one that still misses is ``failed`` (module doc)."""
     wr = working if working is not None else working_range(fourbar, closest, ordered, stop=stop)
     if wr is None or wr.span < MIN_RANGE:
         return None
@@ -507,7 +511,7 @@ def simulate_dynamics(fourbar: FourBar, spec: Any, closest: ClosestPoses, *, ord
     while True:
         res = _sweep(fourbar, spec, wr, mm, omega, steps, stop, progress)
         miss = _disagreement(res) if res.status == "ok" else None
-        if miss is None or steps >= first << MAX_REFINEMENTS:
+        if miss is None or steps >= first << MAX_REFINEMENTS or 2 * steps > MAX_REFINED_STEPS:
             break
         if progress is not None:
             progress(f"dynamics: the torque is {miss[0]:.3g} of its peak off virtual work at {steps} steps "

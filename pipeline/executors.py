@@ -217,6 +217,14 @@ def _end_workers(procs: list[Any]) -> None:
             p.join(timeout=5.0)
 
 
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Shut ``pool`` down without waiting: its queue dropped, its workers terminated and joined."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # (shutdown forgets them)
+    with contextlib.suppress(RuntimeError):
+        pool.shutdown(wait=False, cancel_futures=True)
+    _end_workers(procs)
+
+
 class Stopped(BaseException):
     """Raised in a worker's task by SIGTERM under :func:`ended_cleanly` (not an :class:`Exception`:
     a task's own error handling must not take it for a failure of its own)."""
@@ -426,12 +434,8 @@ class ProcessExecutor(_Base):
         interrupted batch went on for seconds and finished runs its summary called interrupted. The
         next :meth:`run` makes a new pool."""
         pool, self._pool = self._pool, None
-        if pool is None:
-            return
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        with contextlib.suppress(RuntimeError):
-            pool.shutdown(wait=False, cancel_futures=True)
-        _end_workers(procs)
+        if pool is not None:
+            _stop_pool(pool)
 
     def run(self, fn: Callable[[Any], Any], items: Iterable[Any],
             on_done: OnDone | None = None) -> list[Outcome]:
@@ -452,8 +456,10 @@ class ProcessExecutor(_Base):
                     pool = self._new_pool(1)
                     try:
                         self._collect(pool, fn, items, [i], attempts, results, on_done)
-                    finally:
-                        pool.shutdown(wait=True, cancel_futures=True)
+                    except BaseException:  # an interrupt: the item is ended, not waited for
+                        _stop_pool(pool)
+                        raise
+                    pool.shutdown(wait=True, cancel_futures=True)
                 todo = [i for i in todo if i not in results]
                 break
             for i in todo:

@@ -489,9 +489,12 @@ def _dynamics_section(report: Mapping[str, Any], view: Mapping[str, Any]) -> str
     if not isinstance(dyn, Mapping):
         return ""
     data = view.get("dynamics")
-    if dyn.get("status") != "ok" or not data:
-        why = escape(str(dyn.get("reason") or "no torque samples"))
+    if dyn.get("status") != "ok":
+        why = escape(str(dyn.get("reason") or "(unstated)"))
         return f'<section id="dynamics"><h2>Crank torque</h2><p>not computed: {why}</p></section>'
+    if not data:  # (a page of a four-bar driven at B0: the sweep's angles are A0's)
+        return ('<section id="dynamics"><h2>Crank torque</h2><p>the chart follows a crank driven at A0; '
+                "the sweep's numbers are in report.json and dynamics.csv</p></section>")
     pins = dyn.get("pin_peak_N") or {}
     vw = dyn.get("virtual_work") or {}
     pairs = [("peak torque", f'{_fmt(dyn.get("torque_peak_Nm"), ".4g", " N·m")} at '

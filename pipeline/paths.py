@@ -11,7 +11,9 @@ left half-written.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from typing import BinaryIO
@@ -109,17 +111,36 @@ def current_umask() -> int:
 #: Tries at a free temporary name beside the file :func:`written_whole` writes (a name is random, so a
 #: clash is only another writer's temporary of the same file).
 TEMPORARY_TRIES = 100
+#: Bytes of the file's name kept in its temporary's name (a name near the system's limit of 255 bytes
+#: would not take the prefix and suffix).
+TEMPORARY_NAME_BYTES = 120
 
 
 @contextlib.contextmanager
 def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
-    """A binary file to write ``path`` through, all or nothing: it is a temporary ``.NAME.*.tmp`` in
-    the same folder (made with the permissions of a file opened normally), flushed, fsynced and renamed
-    to ``path`` only when the block ends without error. On any error, a full disk or an interrupt
-    (Ctrl-C, SIGTERM) included, the temporary is removed and ``path`` is left as it was."""
-    folder, name = os.path.split(os.path.abspath(os.fspath(path)))
+    """A binary file to write ``path`` through, all or nothing: a temporary ``.NAME.*.tmp`` in the
+    same folder, flushed, fsynced and renamed to ``path`` only when the block ends without error. On
+    any error, a full disk or an interrupt (Ctrl-C, SIGTERM) included, the temporary is removed and
+    ``path`` is left as it was.
+
+    A symbolic link is written through (the file it points to is replaced; the link stays). A file
+    that exists keeps its permission bits (and its owner, where this process may set it); a new one
+    gets those of a file opened normally (``0o666`` less the umask). What is not a regular file (a
+    device such as ``/dev/null``, a FIFO) is written in place, as ``open(path, "wb")`` would: renaming
+    over it would replace the device or the pipe with a plain file."""
+    target = os.path.realpath(os.fspath(path))
+    try:
+        st: os.stat_result | None = os.stat(target)
+    except FileNotFoundError:
+        st = None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        with open(target, "wb") as fh:
+            yield fh
+        return
+    folder, name = os.path.split(target)
+    short = name.encode("utf-8")[:TEMPORARY_NAME_BYTES].decode("utf-8", errors="ignore")
     for _ in range(TEMPORARY_TRIES):
-        tmp = os.path.join(folder, f".{name}.{os.urandom(4).hex()}.tmp")
+        tmp = os.path.join(folder, f".{short}.{os.urandom(4).hex()}.tmp")
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
             break
@@ -132,10 +153,36 @@ def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        if st is not None:
+            os.chmod(tmp, stat.S_IMODE(st.st_mode))
+            with contextlib.suppress(OSError):  # (only root may give a file away)
+                os.chown(tmp, st.st_uid, st.st_gid)
+        os.replace(tmp, target)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
+
+
+#: ``OSError`` numbers that are about the disk, never the program: full, over quota, read-only, broken.
+STORAGE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO})
+#: ``OSError`` numbers that are about a path: about the user's paths unless the path is the program's.
+PATH_ERRORS = frozenset({errno.EACCES, errno.EPERM, errno.ENOENT, errno.ENAMETOOLONG, errno.ENOTDIR,
+                         errno.EISDIR})
+_PACKAGE = os.path.dirname(os.path.abspath(__file__))
+
+
+def about_storage(e: OSError, inside: str | None = None) -> bool:
+    """Whether ``e`` is about where the output goes (a full or read-only disk, a path that cannot be
+    written) rather than a fault of the program, which must stay a traceback (a template missing from
+    the package, say). With ``inside`` (a folder being written), a path error counts only for a path
+    in it; without, for any path outside the package."""
+    if e.errno in STORAGE_ERRORS:
+        return True
+    name = e.filename if isinstance(e.filename, str) else ""
+    if e.errno not in PATH_ERRORS or not name:
+        return False
+    p = os.path.abspath(name)
+    if inside is not None:
+        return p == os.path.abspath(inside) or p.startswith(os.path.abspath(inside) + os.sep)
+    return not p.startswith(_PACKAGE + os.sep)

@@ -45,7 +45,7 @@ from .drivable import arc_closest, pivot_fits
 from .errors import InputError
 from .executors import Executor, InlineCalls, SerialExecutor, SideProcess, side_calls
 from .fourbar import FourBar, grashof
-from .paths import current_umask, make_folder, output_folder
+from .paths import about_storage, current_umask, make_folder, output_folder
 from .penalties import PenaltySettings, default_settings, requirements
 from .report import assemble, finite_or_null, write_json
 from .synthesis import MAX_STARTS, StartLine, check_callers
@@ -159,22 +159,6 @@ class _Log:
         self._fh.close()
 
 
-#: Errors writing the run directory that come from where it is written (a full disk, a quota, a
-#: read-only file system, a failing device): reported as a problem of ``out``, after the folder is
-#: removed; so are a refused or vanished file of the run directory itself (:func:`_about_storage`).
-STORAGE_ERRORS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO})
-FOLDER_ERRORS = frozenset({errno.EACCES, errno.EPERM, errno.ENOENT})
-
-
-def _about_storage(e: OSError, tmp: str) -> bool:
-    """Whether ``e`` is about where the run is written rather than a fault of the program (a missing
-    template, say, which must stay a traceback)."""
-    if e.errno in STORAGE_ERRORS:
-        return True
-    name = e.filename if isinstance(e.filename, str) else ""
-    return e.errno in FOLDER_ERRORS and bool(name) and os.path.abspath(name).startswith(os.path.abspath(tmp))
-
-
 def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] = DEFAULT_OUT,
             starts: int | None = None, seed: int = DEFAULT_SEED, penalties: bool = True,
             executor: Executor | None = None, progress: Progress | None = None) -> RunOutcome:
@@ -218,7 +202,7 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
         if log is not None:
             log.close()
         shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(e, OSError) and _about_storage(e, tmp):  # the disk, not the program
+        if isinstance(e, OSError) and about_storage(e, inside=tmp):  # the disk, not the program
             raise InputError("out", f"cannot write the run directory in {out}: {e.strerror}") from None
         raise
     return RunOutcome(run_dir=run_dir, report=report, exit_code=int(report["exit_code"]))

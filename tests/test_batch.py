@@ -245,7 +245,9 @@ def test_an_interrupted_batch_ends_its_running_tasks_at_once(tmp_path, sig, code
     out = tmp_path / "runs"
     cmd = [sys.executable, "-m", "pipeline", "batch", *["hsieh2017-59"] * 4, "--starts", "32",
            "--executor", "processes", "--out", str(out)]
-    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    mark = f"fourbar-test-{os.getpid()}-{sig}"  # in the environment of every process the batch starts
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "FOURBAR_TEST_MARK": mark})
     deadline = time.monotonic() + 60
     while not (out.is_dir() and any(n.startswith(".tmp-") for n in os.listdir(out))):  # a task runs
         assert p.poll() is None and time.monotonic() < deadline, "no task started"
@@ -263,5 +265,35 @@ def test_an_interrupted_batch_ends_its_running_tasks_at_once(tmp_path, sig, code
     finished = {r["run_dir"] for r in rows if r["status"] != INTERRUPTED}
     dirs = {str(out / n) for n in names if os.path.isdir(out / n)}
     assert dirs == finished, "a run directory the summary does not list as finished"
-    alive = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
-    assert alive == []
+    assert _marked(mark) == [], "a process the batch started is still alive"
+
+
+def _marked(mark: str) -> list[int]:
+    """Live processes whose environment holds ``FOURBAR_TEST_MARK=mark`` (the workers are children of
+    the fork server, not of the batch, so they are found by what they inherited)."""
+    found = []
+    for pid in (int(n) for n in os.listdir("/proc") if n.isdigit()):
+        try:
+            with open(f"/proc/{pid}/environ", "rb") as fh:
+                env = fh.read().split(b"\0")
+            with open(f"/proc/{pid}/stat", "rb") as fh:
+                zombie = fh.read().rsplit(b")", 1)[1].split()[0] == b"Z"
+        except OSError:
+            continue
+        if f"FOURBAR_TEST_MARK={mark}".encode() in env and not zombie:
+            found.append(pid)
+    return found
+
+
+def test_marked_processes_are_found_by_their_environment():
+    """The check of the test above can fail: a process left with the mark is found."""
+    import subprocess
+
+    mark = f"fourbar-test-{os.getpid()}-probe"
+    p = subprocess.Popen(["sleep", "30"], env={**os.environ, "FOURBAR_TEST_MARK": mark})
+    try:
+        assert _marked(mark) == [p.pid]
+    finally:
+        p.kill()
+        p.wait()
+    assert _marked(mark) == []

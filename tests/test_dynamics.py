@@ -593,3 +593,26 @@ def test_run_writes_dynamics_outputs_and_the_mcap_channel(tmp_path):
     schema = load_schema("fourbar.Dynamics")
     for _, m in msgs[::200]:
         jsonschema.validate(m, schema)
+
+
+def test_refinement_stops_at_its_step_bound(monkeypatch):
+    """A sweep is never refined past MAX_REFINED_STEPS (a slow crank's first sweep is long already:
+    16 times it took minutes and gigabytes): here a bound below the second sweep leaves one sweep,
+    failed."""
+    import pipeline.dynamics as dynamics
+
+    calls: list[int] = []
+    sweep = dynamics._sweep
+
+    def counted(*args):
+        calls.append(args[5])  # (the steps)
+        return sweep(*args)
+
+    monkeypatch.setattr(dynamics, "_sweep", counted)
+    monkeypatch.setattr(dynamics, "MAX_REFINED_STEPS", 3000)
+    dyn = _sweep_as_run(HSIEH_ARC, _hsieh_arc_task())
+    assert calls == [2000] and dyn is not None and dyn.status == "failed"
+    monkeypatch.setattr(dynamics, "MAX_REFINED_STEPS", 8000)
+    calls.clear()
+    dyn = _sweep_as_run(HSIEH_ARC, _hsieh_arc_task())
+    assert calls[0] == 2000 and max(calls) <= 8000 and dyn.status == "ok"

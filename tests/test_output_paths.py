@@ -274,3 +274,67 @@ class _Fixed:
 
     def print_help(self):
         self.parser.print_help()
+
+
+def test_a_whole_write_goes_through_a_link_and_keeps_the_file_s_mode(tmp_path):
+    from pipeline.paths import write_atomically
+
+    real = tmp_path / "real.json"
+    real.write_text("old")
+    os.chmod(real, 0o600)
+    link = tmp_path / "link.json"
+    link.symlink_to(real)
+    write_atomically(link, "new")
+    assert link.is_symlink() and os.readlink(link) == str(real)
+    assert real.read_text() == "new" and oct(real.stat().st_mode & 0o777) == oct(0o600)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.json", "real.json"]
+
+
+def test_a_whole_write_to_a_pipe_writes_into_it(tmp_path):
+    """A FIFO (or a device) is written in place: renaming over it would put a plain file there."""
+    import threading
+
+    from pipeline.paths import write_atomically
+
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()))
+    reader.start()
+    write_atomically(fifo, "through the pipe")
+    reader.join(timeout=10)
+    assert got == [b"through the pipe"]
+    assert stat_is_fifo(fifo)
+
+
+def stat_is_fifo(p) -> bool:
+    import stat
+
+    return stat.S_ISFIFO(os.lstat(p).st_mode)
+
+
+def test_a_whole_write_of_a_name_near_the_limit(tmp_path):
+    from pipeline.paths import write_atomically
+
+    long = tmp_path / ("m" * 250 + ".xml")
+    write_atomically(long, "<mujoco/>")
+    assert long.read_text() == "<mujoco/>" and len(list(tmp_path.iterdir())) == 1
+
+
+def test_an_os_error_of_the_program_stays_a_traceback(monkeypatch):
+    """A file missing from the package is a fault of the program, not bad input: it is raised."""
+    from pipeline import cli
+    from pipeline.paths import about_storage
+
+    inside = os.path.join(os.path.dirname(cli.__file__), "..", "templates", "gone.html")
+    e = FileNotFoundError(2, "No such file or directory", inside)
+    assert not about_storage(e)
+    assert about_storage(FileNotFoundError(2, "No such file or directory", "/elsewhere/x.json"))
+
+    def missing(_args):
+        raise e
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: _Fixed(parser, missing))
+    with pytest.raises(FileNotFoundError):
+        main(["exact", "hsieh2017-59"])

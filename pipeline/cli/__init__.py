@@ -137,6 +137,10 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:
         return 0
     except OSError as e:  # what no check could foresee (a disk that fills, a file that vanishes)
+        from ..paths import about_storage
+
+        if not about_storage(e):  # a fault of the program: its traceback
+            raise
         where = f": {e.filename}" if e.filename else ""
         print(f"fourbar {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2

@@ -21,7 +21,7 @@ from typing import Any
 
 from ..burmester import ExactSynthesis, exact_fourbars, most_spread
 from ..errors import InputError
-from ..paths import make_folder
+from ..paths import about_storage, make_folder
 from ..report import dumps, finite_or_null
 from ..task import Task, load_task
 from .run import task_path
@@ -83,7 +83,7 @@ def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
         if made:
             with contextlib.suppress(OSError):
                 os.rmdir(out)  # (only if empty: a file already moved in stays)
-        if isinstance(e, OSError):
+        if isinstance(e, OSError) and about_storage(e, inside=tmp):
             raise InputError("--out", f"cannot write in {out}: {e.strerror or e}") from None
         raise
     shutil.rmtree(tmp, ignore_errors=True)
