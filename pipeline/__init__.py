@@ -14,13 +14,40 @@ import os as _os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_var, "1")
 
-from .closest import ClosestPoses, closest_poses  # noqa: E402
-from .errors import InputError  # noqa: E402
-from .fourbar import FourBar, Grashof, grashof  # noqa: E402
-from .metric import Metric  # noqa: E402
-from .task import Task, load_fourbar, load_task  # noqa: E402
+from typing import TYPE_CHECKING, Any  # noqa: E402
 
 __version__ = "0.1.0"
+
+#: The public names and the module each comes from, imported on first use (PEP 562): ``import
+#: pipeline`` costs nothing (numpy, the compiled kernels and the rest load when a name is first
+#: used), so that the ``fourbar`` command is handling Ctrl-C within milliseconds of its start
+#: instead of after a quarter of a second of imports that would end in a traceback.
+_EXPORTS = {
+    "ClosestPoses": "closest", "closest_poses": "closest", "InputError": "errors", "FourBar": "fourbar",
+    "Grashof": "fourbar", "grashof": "fourbar", "Metric": "metric", "Task": "task",
+    "load_fourbar": "task", "load_task": "task",
+}
+
+if TYPE_CHECKING:
+    from .closest import ClosestPoses, closest_poses
+    from .errors import InputError
+    from .fourbar import FourBar, Grashof, grashof
+    from .metric import Metric
+    from .task import Task, load_fourbar, load_task
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'pipeline' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
 
 
 def synthesize(task, **kwargs):  # type: ignore[no-untyped-def]

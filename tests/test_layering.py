@@ -154,3 +154,28 @@ def test_the_checker_sees_relative_and_absolute_imports(tmp_path, monkeypatch):
     assert {"fourbar", "metric", "se2"} <= set(keys)
     cli_keys = {k for _, k in _imported_keys(PACKAGE / "cli" / "__init__.py")}
     assert "errors" in cli_keys and "__init__" in cli_keys
+
+
+def test_import_pipeline_loads_nothing_heavy_and_its_names_load_on_use():
+    """``import pipeline`` (and so the start of the ``fourbar`` command, before it handles Ctrl-C)
+    imports neither numpy nor anything of the package's; each public name loads on first use."""
+    import subprocess
+    import sys
+
+    code = ("import sys, pipeline, pipeline.cli; heavy = [m for m in ('numpy', 'pipeline.closest', "
+            "'pipeline.fourbar', 'mujoco', 'scipy') if m in sys.modules]; print(heavy); "
+            "print(pipeline.FourBar.__module__, pipeline.load_task.__module__, 'numpy' in sys.modules); "
+            "print(sorted(set(pipeline.__all__) - set(dir(pipeline))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.splitlines() == ["[]", "pipeline.fourbar pipeline.task True", "[]"]
+
+
+def test_ctrl_c_while_the_commands_load_is_one_line_and_130(monkeypatch, capsys):
+    from pipeline import cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main(["run"]) == 130
+    assert capsys.readouterr().err == "fourbar: interrupted\n"

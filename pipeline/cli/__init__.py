@@ -117,7 +117,11 @@ def _terminating_as_interrupts() -> Iterator[None]:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", MUJOCO_GL)
-    parser = build_parser()
+    try:
+        parser = build_parser()  # (the commands' modules: most of the imports)
+    except KeyboardInterrupt:
+        print("fourbar: interrupted", file=sys.stderr)
+        return 130
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
