@@ -74,6 +74,11 @@ def _check_shape(m: Array, w: Array, G: Array) -> None:
     evG = np.linalg.eigvalsh(G * unit[:, None] * unit[None, :])
     if not evG[0] > CONDITION_TOL * evG[-1]:
         far = float(np.linalg.norm(c))
+        heavy = w[w > 0]
+        if far < spread and heavy.max() > heavy.min():  # near the origin: the weights' doing
+            raise InputError("feature_weights", f"are too uneven for these points (largest over smallest "
+                             f"{heavy.max() / heavy.min():.3g}): the metric cannot measure the rotation; "
+                             "give weights nearer each other")
         raise InputError("feature_points", f"lie {far:.3g} from the coupler origin, {far / spread:.3g} "
                          f"times their spread {spread:.3g}: too far for their rotation to be measured; "
                          "give points nearer the coupler frame's origin")
