@@ -69,12 +69,14 @@ def sweep_waypoints(fourbar: FourBar, crank_angle: float, *, stop: float = DEAD_
     """Crank angles (unwrapped, radians) the sweep passes through in order, ``(k,)``.
 
     Full turn: ``[φ0, φ0 + 2π]``. Rocking: ``[φ0, φ_hi, φ_lo, φ0]`` with φ_hi, φ_lo the stops short of
-    the dead points of the interval that holds φ0 (module doc). Empty if the four-bar does not move.
+    the dead points of the interval that holds φ0 (module doc); so too for a full turn that passes a
+    fold (change point), between the stops short of it (:func:`crank_stops`). Empty if the four-bar
+    does not move.
     """
     lp = loops(fourbar)
     if not lp:
         return np.zeros(0)
-    if lp[0].kind == "full":
+    if lp[0].kind == "full" and crank_stops(fourbar, crank_angle, stop=stop) is None:
         return np.array([crank_angle, crank_angle + 2.0 * math.pi])
     lo_hi = crank_stops(fourbar, crank_angle, stop=stop)
     if lo_hi is None:
@@ -86,13 +88,17 @@ def sweep_waypoints(fourbar: FourBar, crank_angle: float, *, stop: float = DEAD_
 def crank_stops(fourbar: FourBar, crank_angle: float, *, stop: float = DEAD_POINT_STOP
                 ) -> tuple[float, float, float] | None:
     """``(φ_lo, φ_hi, φ0)`` for a rocking crank: the stop angles short of the dead points of the
-    crank interval holding φ0 (within ``INTERVAL_SLACK``), unwrapped around φ0. ``None`` if the crank
-    turns fully or φ0 is in no interval."""
+    crank interval holding φ0 (within ``INTERVAL_SLACK``), unwrapped around φ0; for a crank that turns
+    fully past a change point (or within the stop of one: a parallelogram, a kite), the stops short of
+    its folds (:func:`_fold_stops`). ``None`` if the crank turns fully and never comes that near a
+    fold, or φ0 is in no interval."""
     lp = loops(fourbar)
     gamma, c_lo, c_hi = crank_interval_cosines(fourbar)
     g, r1 = fourbar.ground_length, fourbar.crank
     h, r2 = fourbar.coupler_length, fourbar.follower
     dist = stop * fourbar.size
+    if lp and lp[0].kind == "full":
+        return _fold_stops(fourbar, crank_angle, gamma, dist)
     if not lp or lp[0].kind != "rock":
         return None
     # the interval holding φ0, or the nearest one (a closest pose may sit a rounding error past a
@@ -120,6 +126,37 @@ def crank_stops(fourbar: FourBar, crank_angle: float, *, stop: float = DEAD_POIN
         # never past the midpoint (a very short interval)
         ends.append(x if sgn * (x - mid) > 0 else mid)
     return ends[0], ends[1], crank_angle
+
+
+def _fold_stops(fourbar: FourBar, crank_angle: float, gamma: float, dist: float
+                ) -> tuple[float, float, float] | None:
+    """For a crank that turns fully: the stops short of the folds (change points) around φ0, as for a
+    rocking crank's dead points. The motion folds where ``e = |A − B0|`` reaches ``|h − ρ2|`` or
+    ``h + ρ2``; ``e`` grows with ``|φ − γ|`` (``γ`` the direction of B0 from A0) from ``|g − ρ1|`` to
+    ``g + ρ1``, so the crank keeps ``dist`` of folding distance where ``β_lo ≤ |φ − γ| ≤ β_hi``
+    (``cos β = (g² + ρ1² − e_stop²) / 2gρ1``). Through a fold MuJoCo's soft loop may take either
+    circuit (they touch there), so a sweep through it cannot tell them apart. ``None`` where the
+    motion never comes within ``dist`` of a fold."""
+    g, r1 = fourbar.ground_length, fourbar.crank
+    h, r2 = fourbar.coupler_length, fourbar.follower
+
+    def angle_at(e: float) -> float:
+        return math.acos(min(max((g * g + r1 * r1 - e * e) / (2.0 * g * r1), -1.0), 1.0))
+
+    b_lo = angle_at(abs(h - r2) + dist) if abs(g - r1) - abs(h - r2) < dist else 0.0
+    b_hi = angle_at(h + r2 - dist) if (h + r2) - (g + r1) < dist else math.pi
+    if b_lo <= 0.0 and b_hi >= math.pi or not b_lo < b_hi:
+        return None
+    off = math.remainder(crank_angle - gamma, 2.0 * math.pi)  # φ0 from γ, in (−π, π]
+    if b_hi >= math.pi:  # one fold, at γ: the interval is the rest of the circle
+        lo, hi = b_lo, 2.0 * math.pi - b_lo
+        off = off % (2.0 * math.pi)
+    elif b_lo <= 0.0:  # one fold, at γ + π
+        lo, hi = -b_hi, b_hi
+    else:  # two folds: the side of γ that holds φ0
+        lo, hi = (b_lo, b_hi) if off >= 0.0 else (-b_hi, -b_lo)
+    base = crank_angle - off  # γ on φ0's own turn
+    return base + lo, base + hi, crank_angle
 
 
 def command(waypoints: Array, steps: int, timestep: float, dwell: float = 0.0) -> tuple[Array, Array]:

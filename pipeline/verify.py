@@ -346,7 +346,7 @@ def verify(
     y = metric.embed(closest.pose)
     ys = metric.embed(traj.coupler_pose)
     dist, idx = nearest_on_polyline(ys, y)
-    stops = None if full else crank_stops(fourbar, phi0, stop=stop)
+    stops = crank_stops(fourbar, phi0, stop=stop)  # (None: a full turn clear of any fold)
     extensions: list[Trajectory] = []
     rows: list[dict[str, Any]] = []
     sim_u = np.full(n, np.nan)

@@ -150,3 +150,40 @@ def test_a_model_assembled_elsewhere_is_refused_rather_than_stepped():
 
     with pytest.raises(InputError, match="xml"):
         simulate(CRANK_ROCKER, 0.7, 1.0, steps=10, xml=build_mjcf(CRANK_ROCKER, 1.2, 1.0))
+
+
+def _fold(fb: FourBar, phi) -> np.ndarray:
+    """Folding distance min(e − |h − ρ2|, h + ρ2 − e), e = |A(φ) − B0|, computed here."""
+    A = complex(*fb.ground[0]) + fb.crank * np.exp(1j * np.asarray(phi, dtype=float))
+    e = np.abs(A - complex(*fb.ground[1]))
+    h, r2 = fb.coupler_length, fb.follower
+    return np.minimum(e - abs(h - r2), h + r2 - e)
+
+
+#: A parallelogram (folds on the ground line, twice a turn), a kite (once) and a crank-rocker (never).
+PARALLELOGRAM = FourBar(np.array([[0.0, 0.0], [3.0, 0.0]]), np.array([[0.0, 0.0], [3.0, 0.0]]), 1.0, 1.0)
+KITE = FourBar(np.array([[0.0, 0.0], [1.0, 0.0]]), np.array([[0.0, 0.0], [3.0, 0.0]]), 1.0, 3.0)
+
+
+@pytest.mark.parametrize("fb, phi0", [(PARALLELOGRAM, 1.0), (PARALLELOGRAM, -2.0), (PARALLELOGRAM, 7.5),
+                                      (KITE, 2.0), (KITE, -3.0)])
+def test_a_full_turn_past_a_fold_stops_short_of_it(fb, phi0):
+    """A crank that turns fully through a change point is swept between the stops short of its folds
+    (MuJoCo's soft loop may take either circuit through one): the stops hold φ0, sit at the named
+    folding distance, and every angle between them keeps at least that much."""
+    assert loops(fb)[0].kind == "full"
+    lo, hi, start = crank_stops(fb, phi0)
+    assert start == phi0 and lo < phi0 < hi
+    dist = DEAD_POINT_STOP * fb.size
+    np.testing.assert_allclose(_fold(fb, [lo, hi]), dist, rtol=1e-9)
+    inside = np.linspace(lo, hi, 20001)
+    assert np.min(_fold(fb, inside)) >= dist * (1 - 1e-9)
+    # just outside, the fold is nearer: the interval is the largest such
+    assert np.all(_fold(fb, [lo - 1e-3, hi + 1e-3]) < dist)
+    w = sweep_waypoints(fb, phi0)
+    np.testing.assert_allclose(w, [phi0, hi, lo, phi0])
+
+
+def test_a_full_turn_clear_of_any_fold_has_no_stops():
+    assert crank_stops(CRANK_ROCKER, 0.7) is None
+    assert np.min(_fold(CRANK_ROCKER, np.linspace(0, 2 * np.pi, 10001))) > DEAD_POINT_STOP * CRANK_ROCKER.size

@@ -10,6 +10,7 @@ from types import SimpleNamespace
 
 import mujoco
 import numpy as np
+import pytest
 
 from pipeline.closest import closest_poses
 from pipeline.fourbar import FourBar, configuration
@@ -109,14 +110,21 @@ def test_a_dead_point_pose_is_reached_by_driving_into_the_dead_point_zone():
     assert v.per_target[2]["dead_point_zone"] and v.start["extensions"] == 1
 
 
-def test_a_near_change_point_is_inconclusive():
+def test_a_near_change_point_is_swept_short_of_its_fold():
     """Notes §5: the family a=.1, b=.35, d=.3, c=.15+ε folds at θ=0; at ε=1e-6 the soft loop cannot
-    tell the circuits apart."""
+    tell the circuits apart there, so a sweep through θ=0 was inconclusive. The sweep now stops short
+    of the fold (its folding margin the stop's): the targets away from it are verified, and one at the
+    fold itself is reached in the fold zone, where the two circuits meet."""
     fb = FourBar(ground=[[0, 0], [0.3, 0]], coupler=[[0, 0], [0.35, 0]], crank=0.1, follower=0.15 + 1e-6)
     poses = configuration(fb, np.array([0.5, 1.5, 2.5, 4.0]), 1.0).pose
     v = verify(fb, _task(poses))
-    assert v.verdict == "inconclusive" and not v.verified
-    assert "change point" in v.reason
+    j = v.to_json()
+    assert v.verdict == "verified", v.reason
+    assert j["health"]["sign_changes"] == 0 and j["health"]["folding_margin"] >= 0.9 * 2e-3 * fb.size
+    at_fold = configuration(fb, np.array([0.5, 1.5, 0.0]), 1.0).pose
+    v = verify(fb, _task(at_fold))
+    assert v.verdict == "verified", v.reason
+    assert v.per_target[2]["dead_point_zone"] and v.start["extensions"] == 1
 
 
 def test_a_four_bar_that_does_not_assemble_is_inconclusive_not_an_exception():
@@ -152,3 +160,23 @@ def test_the_simulated_verdict_agrees_with_the_corpus_labels():
             wrong.append((c["name"], v.verdict, expected, v.reason))
     assert wrong == []
     assert len(inconclusive) <= MAX_INCONCLUSIVE * len(cases), inconclusive
+
+
+PARALLELOGRAM = FourBar(ground=[[0, 0], [0.3, 0]], coupler=[[0, 0], [0.3, 0]], crank=0.1, follower=0.1)
+KITE = FourBar(ground=[[0, 0], [0.1, 0]], coupler=[[0.0, 0.0], [0.3, 0.0]], crank=0.1, follower=0.3)
+
+
+@pytest.mark.parametrize("fb, phis", [(PARALLELOGRAM, [0.3, 0.9, 1.6, 2.3, 2.8]),
+                                      (PARALLELOGRAM, [-0.4, -1.2, -2.0, -2.7]),
+                                      (KITE, [0.5, 1.5, 2.6, 3.6, 4.8, 5.7])])
+def test_a_change_point_linkage_is_verified_on_its_side_of_the_folds(fb, phis):
+    """A parallelogram (a curvilinear translation: every coupler angle the same) and a kite turn
+    fully through change points, where their two circuits touch. Swept through a fold, MuJoCo's soft
+    loop may take either circuit: those runs were inconclusive whatever the targets. The sweep now
+    stops short of the folds, like a rocking crank short of its dead points, and targets between two
+    folds are verified."""
+    poses = configuration(fb, np.array(phis), 1.0).pose
+    v = verify(fb, _task(poses, ordered=True))
+    assert v.verdict == "verified", v.reason
+    j = v.to_json()
+    assert j["health"]["sign_changes"] == 0
