@@ -21,6 +21,7 @@ the metadata of the whole run but not the whole motion.
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import io
 import json
@@ -226,6 +227,8 @@ def scan(path: str | Path) -> Contents:
                 pos = resync(pos, "a chunk whose length fields disagree (corrupt framing)")
                 continue
         if end > n:
+            if opcode == Opcode.CHUNK:  # a chunk cut off: lost, and counted so
+                c.chunks.append(_cut_chunk(data, pos))
             pos = resync(pos, f"a {Opcode(opcode).name} record runs past the end of the file (truncated, "
                          "or its length is corrupt)")
             continue
@@ -276,6 +279,21 @@ def scan(path: str | Path) -> Contents:
     if orphans:
         c.problems.append(f"{orphans} message(s) belong to channels whose definition was lost")
     return c
+
+
+def _cut_chunk(data: bytes, pos: int) -> ChunkInfo:
+    """A chunk record at ``pos`` that runs past the end of the file: lost; its message times and
+    compression from its opening fields where they survived (``0`` and ``"unknown"`` where not)."""
+    head = pos + RECORD_HEADER
+    start = end = 0
+    compression = "unknown"
+    with contextlib.suppress(struct.error, UnicodeDecodeError):
+        start, end = struct.unpack_from("<QQ", data, head)
+        size = struct.unpack_from("<I", data, head + 28)[0]
+        if head + 32 + size <= len(data):
+            compression = data[head + 32:head + 32 + size].decode("utf-8")
+    return ChunkInfo(offset=pos, compression=compression, compressed=max(len(data) - head, 0), uncompressed=0,
+                     start_ns=start, end_ns=end, ok=False, error="cut off by the end of the file")
 
 
 def _inner_chunk(data: bytes, pos: int) -> tuple[Chunk, int] | None:

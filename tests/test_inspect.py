@@ -582,3 +582,22 @@ def test_plot_that_fails_leaves_no_file(written, capsys, tmp_path, monkeypatch):
     rc, _out, err = run_cli(capsys, path, "--plot", tmp_path / "motion.png")
     assert rc == 2 and "--plot" in err and "No space left on device" in err
     assert folder_listing(tmp_path) == []
+
+
+def test_a_chunk_cut_off_by_the_end_of_the_file_is_counted_lost(written, capsys, tmp_path):
+    """A cut inside a chunk: that chunk is one of ``chunks.lost`` (with its compression and message
+    times from the fields that survived, checked against the intact file's index), and the file
+    recovered from it says one chunk was lost (it said 0 above the line naming the cut chunk)."""
+    path, _traj, _t = written
+    data = path.read_bytes()
+    start, end, end_t = chunk_spans(path)[1]
+    damaged = tmp_path / "cut.mcap"
+    damaged.write_bytes(data[:(start + end) // 2])
+    rep, _got = check_damaged(capsys, damaged, tmp_path, path)
+    assert rep["chunks"]["lost"] == 1 and rep["chunks"]["count"] == 2
+    with open(path, "rb") as f:
+        ci = make_reader(f).get_summary().chunk_indexes[1]
+    assert rep["chunks"]["compression"] == {ci.compression or "none": 2}
+    _rep, contents = inspect_mcap(tmp_path / "recovered.mcap")
+    salvage = next(md for md in contents.metadata if md.name == "fourbar.salvage")
+    assert salvage.metadata["lost_chunks"] == "1"
