@@ -92,6 +92,8 @@ class BatchRow:
         return self.exit_code == 0
 
 
+#: Columns of the summary CSV that hold numbers (read back as numbers for the index).
+NUMBER_COLUMNS = ("metric_rms", "position_rms", "position_max", "angle_max_deg", "seconds")
 #: Columns of the summary CSV, in order.
 COLUMNS = tuple(f.name for f in fields(BatchRow))
 
@@ -278,7 +280,7 @@ def run_batch(tasks: Sequence[str], *, out: str = "runs", starts: int | None = N
     csv_path = _unique(os.path.join(out, f"batch-{stamp}.csv"))
     write_csv(csv_path, rows)
     index_path = write_index(os.path.join(out, INDEX_FILE), [asdict(r) for r in rows],
-                             title=f"fourbar batch {stamp}")
+                             title=f"fourbar batch {stamp}", earlier=_earlier_batches(out, csv_path))
     return BatchResult(rows=rows, csv_path=csv_path, seconds=round(time.perf_counter() - t0, 3),
                        index_path=index_path)
 
@@ -375,6 +377,30 @@ def write_csv(path: str, rows: Sequence[BatchRow]) -> None:
         for r in rows:
             w.writerow(["" if v is None else (f"{v:.6g}" if isinstance(v, float) else v)
                         for v in (getattr(r, c) for c in COLUMNS)])
+
+
+def _earlier_batches(out: str, current: str) -> list[tuple[str, list[dict[str, Any]]]]:
+    """The other batches' summaries in ``out`` (their ``batch-*.csv``), newest first, as ``(title,
+    rows)`` for the index: numbers read back as numbers; a summary that cannot be read is left out."""
+    found = []
+    for name in sorted(os.listdir(out), reverse=True):
+        p = os.path.join(out, name)
+        if not (name.startswith("batch-") and name.endswith(".csv")) or os.path.samefile(p, current):
+            continue
+        try:
+            rows = read_csv(p)
+        except (OSError, UnicodeDecodeError, csv.Error):
+            continue
+        found.append((f"batch {name.removeprefix('batch-').removesuffix('.csv')} ({name})",
+                      [{k: _number(v) if k in NUMBER_COLUMNS else v for k, v in r.items()} for r in rows]))
+    return found
+
+
+def _number(text: str | None) -> Any:
+    try:
+        return float(text) if text not in (None, "") else None
+    except ValueError:
+        return text
 
 
 def read_csv(path: str) -> list[dict[str, str]]:

@@ -790,11 +790,28 @@ def write_page(path: str | os.PathLike[str], report: Mapping[str, Any], task: Ta
 
 # --- a batch's index ---------------------------------------------------------------------------------
 def write_index(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]], *,
-                title: str = "fourbar batch") -> str:
+                title: str = "fourbar batch",
+                earlier: Sequence[tuple[str, Sequence[Mapping[str, Any]]]] = ()) -> str:
     """The ``index.html`` of a batch: one row per task (``rows``: the fields of
     :class:`pipeline.batch.BatchRow`), its name linked to ``run_dir/report.html`` (relative to the
-    index's folder) when the run directory has one. Returns ``path``."""
+    index's folder) when the run directory has one; then ``earlier`` batches into the same folder,
+    each ``(title, rows)``, newest first (a second batch no longer hides the first's runs). Written
+    whole or not at all. Returns ``path``."""
     base = os.path.dirname(os.path.abspath(path))
+    sections = [f'<section id="batch">{_batch_table(rows, base, "runs")}</section>']
+    for k, (heading, old) in enumerate(earlier):
+        sections.append(f'<section class="earlier"><h2>{escape(heading)}</h2>'
+                        f"{_batch_table(old, base, f'runs-{k + 1}')}</section>")
+    more = f"; {len(earlier)} earlier batch(es) in this folder below" if earlier else ""
+    text = _page(title, f"<header><h1>{escape(title)}</h1><p>{len(rows)} runs; click a task for its "
+                        f"report{more}.</p></header>\n<main>{''.join(sections)}</main>")
+    from .paths import write_atomically
+
+    write_atomically(path, text)
+    return os.fspath(path)
+
+
+def _batch_table(rows: Sequence[Mapping[str, Any]], base: str, table_id: str) -> str:
     head = ["task", "status", "position RMS (task units)", "position max (task units)", "angle max",
             "Grashof", "defects", "MuJoCo verdict", "seconds", "reason"]
     body = []
@@ -812,9 +829,4 @@ def write_index(path: str | os.PathLike[str], rows: Sequence[Mapping[str, Any]],
                      _fmt(r.get("angle_max_deg"), ".3g", "°"), _fmt(r.get("grashof") or None),
                      _fmt(r.get("defects") or None), _fmt(r.get("verdict") or None),
                      _fmt(r.get("seconds"), ".1f"), _fmt(r.get("reason") or None)])
-    table = _table(head, body, table_id="runs")
-    text = _page(title, f"<header><h1>{escape(title)}</h1><p>{len(rows)} runs; click a task for its "
-                        f'report.</p></header>\n<main><section id="batch">{table}</section></main>')
-    with open(path, "w", encoding="utf-8") as fh:
-        fh.write(text)
-    return os.fspath(path)
+    return _table(head, body, table_id=table_id)

@@ -594,6 +594,30 @@ def test_batch_writes_an_index_linking_every_run(tmp_path):
     assert "bad input" in text and "branch defect" in text
 
 
+def test_a_second_batch_into_the_folder_keeps_the_first_one_s_runs_in_the_index(tmp_path):
+    """The index lists the latest batch first, then every earlier batch of the folder (from its CSV),
+    each task still linked to its run's page (a second batch used to replace the index and hide the
+    first's runs)."""
+    import time
+
+    out = tmp_path / "out"
+    names = (("one", "two"), ("three",))
+    for batch in names:
+        tasks = []
+        for k, name in enumerate(batch):
+            p = tmp_path / f"{name}.json"
+            p.write_text(json.dumps({"name": name, "poses": [[0, 0, 0], [1, k, 0.2], [2, 1, 0.4]]}))
+            tasks.append(str(p))
+        result = run_batch(tasks, out=str(out), executor=SerialExecutor(), execute=_fake_execute)
+        time.sleep(1.1)  # (the CSV's name holds the second)
+    text = Path(result.index_path).read_text(encoding="utf-8")
+    links = re.findall(r'<a href="([^"]+)">([^<]+)</a>', text)
+    assert [name for _, name in links] == ["three", "one", "two"]
+    assert all((out / href).is_file() for href, _ in links)
+    assert text.count("<h2>batch ") == 1 and "1 earlier batch(es)" in text
+    assert 'id="runs"' in text and 'id="runs-1"' in text
+
+
 def test_write_index_escapes_and_skips_missing_pages(tmp_path):
     path = write_index(tmp_path / "index.html", [{"name": "<b>x</b>", "status": "error", "run_dir": "",
                                                   "reason": "a & b"}])
