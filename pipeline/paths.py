@@ -13,8 +13,10 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import signal
 import stat
 import tempfile
+import threading
 from collections.abc import Iterator
 from typing import BinaryIO
 
@@ -108,6 +110,36 @@ def current_umask() -> int:
     return mask
 
 
+#: The signals :func:`signals_deferred` holds back.
+DEFERRED_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+@contextlib.contextmanager
+def signals_deferred() -> Iterator[None]:
+    """Ctrl-C, SIGTERM and SIGHUP held back while a temporary file or folder is made and its name
+    taken in charge: a signal then is recorded and raised again (to the handler in place) when the
+    block ends, where the caller's clean-up already knows the name. Without it, an interrupt between
+    the making and the ``try`` that removes it left the temporary behind (hit by a batch stopped
+    just as a task began). In another thread than the main one (where Python runs its handlers and
+    only where they can be set) nothing is held. A signal that is ignored stays ignored."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+    previous = {}
+    for s in DEFERRED_SIGNALS:
+        handler = signal.getsignal(s)
+        if handler not in (signal.SIG_IGN, None):
+            previous[s] = signal.signal(s, lambda signum, _frame: got.append(signum))
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for s in got:
+            signal.raise_signal(s)
+
+
 #: Tries at a free temporary name beside the file :func:`written_whole` writes (a name is random, so a
 #: clash is only another writer's temporary of the same file).
 TEMPORARY_TRIES = 100
@@ -139,16 +171,10 @@ def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
         return
     folder, name = os.path.split(target)
     short = name.encode("utf-8")[:TEMPORARY_NAME_BYTES].decode("utf-8", errors="ignore")
-    for _ in range(TEMPORARY_TRIES):
-        tmp = os.path.join(folder, f".{short}.{os.urandom(4).hex()}.tmp")
-        try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-            break
-        except FileExistsError:
-            continue
-    else:
-        raise FileExistsError(f"no free temporary name for {name} in {folder}")
+    tmp = ""
     try:
+        with signals_deferred():  # (made and named before any interrupt can strike)
+            fd, tmp = _temporary(folder, name, short)
         with os.fdopen(fd, "wb") as fh:
             yield fh
             fh.flush()
@@ -159,9 +185,21 @@ def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
                 os.chown(tmp, st.st_uid, st.st_gid)
         os.replace(tmp, target)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        if tmp:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
         raise
+
+
+def _temporary(folder: str, name: str, short: str) -> tuple[int, str]:
+    """A new temporary ``.SHORT.*.tmp`` in ``folder``, opened for writing: ``(fd, path)``."""
+    for _ in range(TEMPORARY_TRIES):
+        tmp = os.path.join(folder, f".{short}.{os.urandom(4).hex()}.tmp")
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no free temporary name for {name} in {folder}")
 
 
 #: ``OSError`` numbers that are about the disk, never the program: full, over quota, read-only, broken.

@@ -338,3 +338,25 @@ def test_an_os_error_of_the_program_stays_a_traceback(monkeypatch):
     monkeypatch.setattr(cli, "build_parser", lambda: _Fixed(parser, missing))
     with pytest.raises(FileNotFoundError):
         main(["exact", "hsieh2017-59"])
+
+
+def test_signals_are_deferred_while_a_temporary_is_made_and_raised_after():
+    """An interrupt while a temporary is being made is raised when the block ends (where the caller's
+    clean-up knows the name), not inside it; an ignored signal stays ignored."""
+    import signal
+
+    from pipeline.paths import signals_deferred
+
+    seen = []
+    with pytest.raises(KeyboardInterrupt):
+        with signals_deferred():
+            signal.raise_signal(signal.SIGINT)
+            seen.append("still inside")
+    assert seen == ["still inside"]
+    before = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        with signals_deferred():
+            signal.raise_signal(signal.SIGHUP)
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGHUP, before)

@@ -21,7 +21,7 @@ from typing import Any
 
 from ..burmester import ExactSynthesis, exact_fourbars, most_spread
 from ..errors import InputError
-from ..paths import about_storage, make_folder
+from ..paths import about_storage, make_folder, signals_deferred
 from ..report import dumps, finite_or_null
 from ..task import Task, load_task
 from .run import task_path
@@ -71,19 +71,22 @@ def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
     from ..burmester_plot import plot_burmester
 
     made = not os.path.exists(out)
-    tmp = make_folder(out, "--out", temporary=".tmp-exact-")
+    tmp = ""
     try:
+        with signals_deferred():
+            tmp = make_folder(out, "--out", temporary=".tmp-exact-")
         with open(os.path.join(tmp, JSON_NAME), "w", encoding="utf-8") as fh:
             fh.write(text + "\n")
         plot_burmester(os.path.join(tmp, FIGURE_NAME), task, ex)
         for name in (JSON_NAME, FIGURE_NAME):
             os.replace(os.path.join(tmp, name), os.path.join(out, name))
     except BaseException as e:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp:
+            shutil.rmtree(tmp, ignore_errors=True)
         if made:
             with contextlib.suppress(OSError):
                 os.rmdir(out)  # (only if empty: a file already moved in stays)
-        if isinstance(e, OSError) and about_storage(e, inside=tmp):
+        if isinstance(e, OSError) and tmp and about_storage(e, inside=tmp):
             raise InputError("--out", f"cannot write in {out}: {e.strerror or e}") from None
         raise
     shutil.rmtree(tmp, ignore_errors=True)
