@@ -209,6 +209,23 @@ def folding_distance(fourbar: FourBar, crank: Array) -> Array:
     return np.minimum(e - abs(h - r2), h + r2 - e)
 
 
+#: A target this far (rad) past the fold point itself still counts as at the fold.
+FOLD_SLACK = 1e-9
+
+
+def _beyond_fold(fourbar: FourBar, lo: float, hi: float, phi: float) -> bool:
+    """For a crank that turns fully and is swept between the stops ``[lo, hi]`` short of its folds
+    (:func:`pipeline.simulate.crank_stops`): whether crank angle ``phi`` (outside them, unwrapped about
+    them) lies past the fold beyond the nearer stop. The folds are at ``γ + kπ`` (``γ`` the direction
+    of B0 from A0), where ``|A − B0|`` is extreme; a target between a stop and its fold is in the fold
+    zone, reached by driving on into it as into a dead-point zone."""
+    (x0, y0), (x1, y1) = fourbar.ground.tolist()
+    gamma = math.atan2(y1 - y0, x1 - x0)
+    if phi > hi:
+        return phi > gamma + math.ceil((hi - gamma) / math.pi) * math.pi + FOLD_SLACK
+    return phi < gamma + math.floor((lo - gamma) / math.pi) * math.pi - FOLD_SLACK
+
+
 # --- the verification --------------------------------------------------------------------------
 def _start(fourbar: FourBar, closest: ClosestPoses, at_dead: list[bool], stop: float
            ) -> tuple[float, float, int]:
@@ -358,6 +375,7 @@ def verify(
     junction = np.zeros(n, dtype=bool)
     source: list[tuple[str, int, float, float]] = [  # (trajectory, step, time, crank angle)
         ("main", int(k), float(traj.time[k]), float(traj.crank_angle[k])) for k in idx]
+    across: list[int] = []  # targets beyond a fold of a crank that turns fully (a change point)
     for j in range(n):
         if stops is None or int(closest.circuit[j]) != circ0:
             continue
@@ -366,7 +384,10 @@ def verify(
         pj = mid + math.remainder(float(closest.crank_angle[j]) - mid, 2.0 * math.pi)
         if lo <= pj <= hi:
             continue
-        zone[j] = True  # in a dead-point zone of the simulated circuit: drive on into it
+        if full and _beyond_fold(fourbar, lo, hi, pj):
+            across.append(j)  # past the point where the circuits touch: either may follow
+            continue
+        zone[j] = True  # in a dead-point (or fold) zone of the simulated circuit: drive on into it
         s0 = hi if pj > hi else lo
         ext = simulate(fourbar, s0, sig0, steps=EXTENSION_STEPS, stop=stop, waypoints=[s0, pj],
                        dwell=EXTENSION_DWELL)
@@ -413,6 +434,10 @@ def verify(
             tol_j[j] = max(etol, tol)
             source[j] = (f"extension {len(extensions) - 1}", k, float(ext.time[k]), float(ext.crank_angle[k]))
             sim_u[j] = _loop_u(fourbar, float(ext.crank_angle[k]), float(eref[k]))
+    if across:
+        problems.append(f"targets {across} lie beyond a fold (change point) of the crank's turn, where "
+                        "the two circuits touch and the motion may go on along either: the simulation "
+                        "cannot say which the linkage would take")
     reached = dist <= tol_j
     for j in range(n):
         k = int(idx[j])

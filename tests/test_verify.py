@@ -180,3 +180,15 @@ def test_a_change_point_linkage_is_verified_on_its_side_of_the_folds(fb, phis):
     assert v.verdict == "verified", v.reason
     j = v.to_json()
     assert j["health"]["sign_changes"] == 0
+
+
+@pytest.mark.parametrize("phis, beyond", [([0.5, 1.5, 2.5, 3.5, 4.5], [3, 4]), ([0.5, 1.5, -0.5], [2]),
+                                          ([2.0, 2.8, 3.3, 4.0], [2, 3])])
+def test_targets_beyond_a_fold_are_inconclusive_not_verified_or_defect(phis, beyond):
+    """A parallelogram folds at crank angles 0 and π (on the ground line). Targets past a fold from
+    the first one are on the analytic circuit, but there the two circuits touch and the motion may go
+    on along either: the simulation cannot say, so it is inconclusive, naming them (driving into the
+    fold zone gave a false "verified" with a tolerance of 13 % of the size, or a defect)."""
+    poses = configuration(PARALLELOGRAM, np.array(phis), 1.0).pose
+    v = verify(PARALLELOGRAM, _task(poses, ordered=True))
+    assert v.verdict == "inconclusive" and f"targets {beyond} lie beyond a fold" in v.reason
