@@ -244,13 +244,16 @@ def ended_cleanly() -> Iterator[None]:
     if multiprocessing.parent_process() is None or threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.signal(signal.SIGTERM, _raise_stopped)
+    previous = signal.getsignal(signal.SIGTERM)  # (until the handler is set, SIGTERM ends it at once)
     try:
-        yield
-    except Stopped:
+        try:
+            signal.signal(signal.SIGTERM, _raise_stopped)
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+    except Stopped:  # wherever it struck, the handler's setting and resetting included: else the
+        # pool's worker would take it for the task's failure and go on to the next task
         os._exit(128 + signal.SIGTERM)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 #: Signals held back while this process forks (:func:`_signals_held`).

@@ -614,3 +614,45 @@ def _state(pid: int) -> str:
             return fh.read().rsplit(")", 1)[1].split()[0]
     except (FileNotFoundError, ProcessLookupError):
         return "gone"
+
+
+def _stopped_child(marker: str, fail_reset: bool) -> None:
+    """In a child process: a task under ended_cleanly that SIGTERM strikes (its clean-up writes
+    ``marker``); with ``fail_reset`` the signal strikes as the handler is being reset instead."""
+    import signal as sig
+
+    from pipeline import executors
+
+    if fail_reset:
+        real = sig.signal
+
+        def striking(s, h):  # the handler's reset is where the signal lands
+            if h is not executors._raise_stopped:
+                raise executors.Stopped
+            return real(s, h)
+
+        sig.signal = striking
+    with executors.ended_cleanly():
+        try:
+            if not fail_reset:
+                os.kill(os.getpid(), sig.SIGTERM)
+                time.sleep(5)
+        finally:
+            with open(marker, "w") as fh:
+                fh.write("cleaned")
+    os._exit(0)  # (reached only if the stop was swallowed)
+
+
+@pytest.mark.parametrize("fail_reset", [False, True])
+def test_a_stopped_task_cleans_up_and_ends_its_worker(tmp_path, fail_reset):
+    """SIGTERM during a task under ended_cleanly runs the task's clean-up and ends the process with
+    128 + SIGTERM, also when it strikes as the handler is being reset (where the pool's worker would
+    otherwise take it for a failed task and go on to the next one)."""
+    import multiprocessing
+
+    marker = tmp_path / "marker"
+    p = multiprocessing.get_context("fork").Process(target=_stopped_child, args=(str(marker), fail_reset))
+    p.start()
+    p.join(timeout=30)
+    assert p.exitcode == 128 + signal.SIGTERM
+    assert marker.read_text() == "cleaned"
