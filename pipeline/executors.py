@@ -225,35 +225,31 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
     _end_workers(procs)
 
 
-class Stopped(BaseException):
-    """Raised in a worker's task by SIGTERM under :func:`ended_cleanly` (not an :class:`Exception`:
-    a task's own error handling must not take it for a failure of its own)."""
+def _stop_now(_signum: int, _frame: Any) -> None:
+    """SIGTERM in a task under :func:`ended_cleanly`: what the task left half-made is removed and the
+    worker ends, here in the handler. (An exception raised from a handler is not sure to reach the
+    task's own clean-up: C code on the way can swallow it, an ``abc`` subclass check during an import
+    did, and the worker then ran on with the signal spent.)"""
+    from .paths import remove_temporaries
 
-
-def _raise_stopped(_signum: int, _frame: Any) -> None:
-    raise Stopped
+    remove_temporaries()
+    os._exit(128 + signal.SIGTERM)
 
 
 @contextlib.contextmanager
 def ended_cleanly() -> Iterator[None]:
     """In a worker process's main thread, while a task runs: SIGTERM (an executor's :meth:`stop`, a
-    kill) raises :class:`Stopped` where the task is, so that its clean-up runs (a run removes its
-    temporary folder), and then ends the worker with status ``128 + SIGTERM``. The worker of a pool
-    catches every exception of a task and goes on to the next one, so the exception alone would not
-    end it. Elsewhere (this process's own main thread, a thread of a Dask worker) nothing changes."""
+    kill) removes the task's unfinished temporaries (:data:`pipeline.paths.TEMPORARIES`: a run's
+    temporary folder, a file being written whole) and ends the worker with status ``128 + SIGTERM``.
+    Elsewhere (this process's own main thread, a thread of a Dask worker) nothing changes."""
     if multiprocessing.parent_process() is None or threading.current_thread() is not threading.main_thread():
         yield
         return
-    previous = signal.getsignal(signal.SIGTERM)  # (until the handler is set, SIGTERM ends it at once)
+    previous = signal.signal(signal.SIGTERM, _stop_now)
     try:
-        try:
-            signal.signal(signal.SIGTERM, _raise_stopped)
-            yield
-        finally:
-            signal.signal(signal.SIGTERM, previous)
-    except Stopped:  # wherever it struck, the handler's setting and resetting included: else the
-        # pool's worker would take it for the task's failure and go on to the next task
-        os._exit(128 + signal.SIGTERM)
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 #: Signals held back while this process forks (:func:`_signals_held`).

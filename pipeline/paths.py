@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shutil
 import signal
 import stat
 import tempfile
@@ -110,6 +111,23 @@ def current_umask() -> int:
     return mask
 
 
+#: This process's temporary files and folders that are not complete yet: their writers add them as
+#: they make them and drop them when they finish or clean up; :func:`remove_temporaries` removes what
+#: is left when the process is stopped from outside (a batch's worker, by SIGTERM).
+TEMPORARIES: set[str] = set()
+
+
+def remove_temporaries() -> None:
+    """Remove every path of :data:`TEMPORARIES` (folders with what they hold)."""
+    for p in list(TEMPORARIES):
+        if os.path.isdir(p) and not os.path.islink(p):
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                os.unlink(p)
+    TEMPORARIES.clear()
+
+
 #: The signals :func:`signals_deferred` holds back.
 DEFERRED_SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
 
@@ -175,6 +193,7 @@ def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
     try:
         with signals_deferred():  # (made and named before any interrupt can strike)
             fd, tmp = _temporary(folder, name, short)
+            TEMPORARIES.add(tmp)
         with os.fdopen(fd, "wb") as fh:
             yield fh
             fh.flush()
@@ -189,6 +208,8 @@ def written_whole(path: str | os.PathLike[str]) -> Iterator[BinaryIO]:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
         raise
+    finally:
+        TEMPORARIES.discard(tmp)
 
 
 def _temporary(folder: str, name: str, short: str) -> tuple[int, str]:

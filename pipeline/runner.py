@@ -45,7 +45,14 @@ from .drivable import arc_closest, pivot_fits
 from .errors import InputError
 from .executors import Executor, InlineCalls, SerialExecutor, SideProcess, side_calls
 from .fourbar import FourBar, grashof
-from .paths import about_storage, current_umask, make_folder, output_folder, signals_deferred
+from .paths import (
+    TEMPORARIES,
+    about_storage,
+    current_umask,
+    make_folder,
+    output_folder,
+    signals_deferred,
+)
 from .penalties import PenaltySettings, default_settings, requirements
 from .report import assemble, finite_or_null, write_json
 from .synthesis import MAX_STARTS, StartLine, check_callers
@@ -189,6 +196,7 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     try:
         with signals_deferred():  # (an interrupt lands after tmp is known to the clean-up below)
             tmp = make_folder(out, "out", temporary=f"{TMP_PREFIX}{final_base}-")
+            TEMPORARIES.add(tmp)
         log = _Log(os.path.join(tmp, FILES["log"]), progress, t0)
         log(f"fourbar {__version__}: task {task.name!r}, {len(task.poses)} poses"
             f"{' (ordered)' if task.ordered else ''}, {n_starts} starts, seed {seed}, penalties "
@@ -200,11 +208,14 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
         log.close()
         log = None
         run_dir = _publish(tmp, out, final_base)
+        TEMPORARIES.discard(tmp)
     except BaseException as e:
-        if log is not None:
-            log.close()
-        if tmp:
-            shutil.rmtree(tmp, ignore_errors=True)
+        with signals_deferred():  # (a second Ctrl-C must not cut the clean-up short)
+            if log is not None:
+                log.close()
+            if tmp:
+                shutil.rmtree(tmp, ignore_errors=True)
+                TEMPORARIES.discard(tmp)
         if isinstance(e, OSError) and about_storage(e, inside=tmp):  # the disk, not the program
             raise InputError("out", f"cannot write the run directory in {out}: {e.strerror}") from None
         raise

@@ -290,10 +290,14 @@ def _marked(mark: str) -> list[int]:
 def test_marked_processes_are_found_by_their_environment():
     """The check of the test above can fail: a process left with the mark is found."""
     import subprocess
+    import time
 
     mark = f"fourbar-test-{os.getpid()}-probe"
     p = subprocess.Popen(["sleep", "30"], env={**os.environ, "FOURBAR_TEST_MARK": mark})
     try:
+        deadline = time.monotonic() + 10  # (until its exec is done, /proc shows the parent's environment)
+        while _marked(mark) != [p.pid] and time.monotonic() < deadline:
+            time.sleep(0.01)
         assert _marked(mark) == [p.pid]
     finally:
         p.kill()

@@ -616,43 +616,39 @@ def _state(pid: int) -> str:
         return "gone"
 
 
-def _stopped_child(marker: str, fail_reset: bool) -> None:
-    """In a child process: a task under ended_cleanly that SIGTERM strikes (its clean-up writes
-    ``marker``); with ``fail_reset`` the signal strikes as the handler is being reset instead."""
+def _stopped_child(folder: str, swallowed: bool) -> None:
+    """In a child process: a task under ended_cleanly with a temporary folder of its own, struck by
+    SIGTERM; with ``swallowed`` the task's code swallows whatever the signal raises (as C code on the
+    way can)."""
     import signal as sig
 
     from pipeline import executors
+    from pipeline.paths import TEMPORARIES
 
-    if fail_reset:
-        real = sig.signal
-
-        def striking(s, h):  # the handler's reset is where the signal lands
-            if h is not executors._raise_stopped:
-                raise executors.Stopped
-            return real(s, h)
-
-        sig.signal = striking
     with executors.ended_cleanly():
+        os.makedirs(os.path.join(folder, "half-made"))
+        TEMPORARIES.add(folder)
         try:
-            if not fail_reset:
-                os.kill(os.getpid(), sig.SIGTERM)
-                time.sleep(5)
-        finally:
-            with open(marker, "w") as fh:
-                fh.write("cleaned")
-    os._exit(0)  # (reached only if the stop was swallowed)
+            os.kill(os.getpid(), sig.SIGTERM)
+            time.sleep(5)
+        except BaseException:  # noqa: BLE001, S110 - the point of the test
+            if not swallowed:
+                raise
+        time.sleep(5)
+    os._exit(0)  # (reached only if the stop was lost)
 
 
-@pytest.mark.parametrize("fail_reset", [False, True])
-def test_a_stopped_task_cleans_up_and_ends_its_worker(tmp_path, fail_reset):
-    """SIGTERM during a task under ended_cleanly runs the task's clean-up and ends the process with
-    128 + SIGTERM, also when it strikes as the handler is being reset (where the pool's worker would
-    otherwise take it for a failed task and go on to the next one)."""
+@pytest.mark.parametrize("swallowed", [False, True])
+def test_a_stopped_task_cleans_up_and_ends_its_worker(tmp_path, swallowed):
+    """SIGTERM during a task under ended_cleanly removes the task's temporaries and ends the process
+    with 128 + SIGTERM, in the handler itself: also when the task's code would swallow an exception
+    raised there (an exception from a handler was once lost inside an import, and the worker ran on
+    with its temporary folder)."""
     import multiprocessing
 
-    marker = tmp_path / "marker"
-    p = multiprocessing.get_context("fork").Process(target=_stopped_child, args=(str(marker), fail_reset))
+    folder = tmp_path / ".tmp-run"
+    p = multiprocessing.get_context("fork").Process(target=_stopped_child, args=(str(folder), swallowed))
     p.start()
     p.join(timeout=30)
     assert p.exitcode == 128 + signal.SIGTERM
-    assert marker.read_text() == "cleaned"
+    assert not folder.exists()
