@@ -50,6 +50,7 @@ from .fourbar import (
     FourBar,
     circuit_of,
     configuration,
+    crank_interval_cosines,
     crank_turns_fully,
     grashof,
     loops,
@@ -219,8 +220,7 @@ def _beyond_fold(fourbar: FourBar, lo: float, hi: float, phi: float) -> bool:
     them) lies past the fold beyond the nearer stop. The folds are at ``γ + kπ`` (``γ`` the direction
     of B0 from A0), where ``|A − B0|`` is extreme; a target between a stop and its fold is in the fold
     zone, reached by driving on into it as into a dead-point zone."""
-    (x0, y0), (x1, y1) = fourbar.ground.tolist()
-    gamma = math.atan2(y1 - y0, x1 - x0)
+    gamma = crank_interval_cosines(fourbar)[0]
     if phi > hi:
         return phi > gamma + math.ceil((hi - gamma) / math.pi) * math.pi + FOLD_SLACK
     return phi < gamma + math.floor((lo - gamma) / math.pi) * math.pi - FOLD_SLACK

@@ -20,7 +20,7 @@ from pipeline.cli import main
 from pipeline.errors import InputError
 from pipeline.executors import SerialExecutor
 from pipeline.fourbar import FourBar
-from pipeline.paths import output_file, output_folder
+from pipeline.paths import current_umask, output_file, output_folder
 from pipeline.recording import analytic_trajectory, write_motion
 
 
@@ -221,13 +221,7 @@ def test_a_write_that_fails_half_way_leaves_the_old_file_and_no_temporary(tmp_pa
     monkeypatch.undo()
     write_json(tmp_path / "report.json", {"a": 1})
     assert json.loads((tmp_path / "report.json").read_text()) == {"a": 1}
-    assert oct((tmp_path / "report.json").stat().st_mode & 0o777) == oct(0o666 & ~_umask())
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
+    assert oct((tmp_path / "report.json").stat().st_mode & 0o777) == oct(0o666 & ~current_umask())
 
 
 def test_exact_on_a_full_disk_is_exit_2_and_leaves_no_folder(tmp_path, monkeypatch, capsys):
