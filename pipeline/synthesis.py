@@ -224,12 +224,24 @@ def _drive_better_pivot(res: EvolutionResult, job: _Job) -> EvolutionResult:
     other = swapped(fb)
     if job.settings.drivable:
         ac = arc_closest(other, job.targets, job.metric, mu_min, job.ordered, driver="A0")
-        if ac is None or ac.cost > float(np.sum(cl.distance**2)) * (1.0 + 1e-9) + 1e-300:
+        if ac is None or ac.cost > float(np.sum(cl.distance**2)) * (1.0 + 1e-9) + _rounding_cost(job):
             return res  # the swap would cost accuracy: keep the evolution's own choice
         new_cl = ac.closest
     else:
         new_cl = closest_poses(other, job.targets, job.metric)
     return replace(res, fourbar=other, closest=new_cl, residual=float(np.sqrt(np.mean(new_cl.distance**2))))
+
+
+def _rounding_cost(job: _Job) -> float:
+    """The cost ``Σ dist²`` that rounding alone gives an exact fit of ``job``'s targets: RMS distance
+    :data:`~pipeline.evolution.RESIDUAL_TOL` (the evolution's exact fit) times ``√M`` times the size of
+    the coordinates, the task's scale plus its distance from the origin (a task far from it rounds its
+    poses there). Below it two fits are equally exact, and the better pivot decides between them:
+    without it the pivot of an exact answer depended on which orientation rounded lower, and a task
+    moved or turned could come back with the other pivot driven."""
+    q = np.asarray(job.targets, dtype=float).reshape(-1, 3)
+    size = job.scale + (float(np.max(np.abs(q[:, :2]))) if len(q) else 0.0)
+    return len(q) * (RESIDUAL_TOL * float(np.sqrt(job.metric.mass)) * size) ** 2
 
 
 def _same(a: FourBar, b: FourBar, tol: float) -> bool:

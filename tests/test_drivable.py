@@ -293,6 +293,43 @@ def test_the_synthesis_drives_the_other_pivot_when_the_task_was_made_that_way():
     assert np.allclose(res.fourbar.ground[0], true.ground[1], atol=1e-6 * true.size)
 
 
+#: Seven poses on a drivable arc of a rocker-crank that either pivot can drive (transmission margin
+#: 47.63° driving its A0, 47.36° its B0): an exact task whose answer is one four-bar in two orientations.
+EITHER_PIVOT_POSES = [
+    [1.4519517729779448, 2.167231660159214, -3.0092060742775226],
+    [1.3439186244349566, 2.302670911724965, -3.0236050804998866],
+    [1.1470047290543823, 2.394107700890782, -2.999550344736278],
+    [0.9361080783934508, 2.416102401056825, -2.951481875767799],
+    [0.6689642458468485, 2.379586212936148, -2.872711826270237],
+    [0.5172288542921843, 2.3316172557260173, -2.8200532699817016],
+    [0.35083396111310994, 2.2550474594019967, -2.7544977642990287],
+]
+
+
+@pytest.mark.parametrize(("turn_deg", "shift"), [(0.0, 0.0), (137.0, 0.0), (0.0, 1e4), (137.0, 1e4)])
+def test_an_exact_answer_drives_the_better_pivot_wherever_the_task_lies(turn_deg, shift):
+    """The same exact task turned and moved far from the origin: each answer is exact, drives the
+    pivot that :func:`pipeline.drivable.best_pivot` rates better at its closest poses, and is the same
+    linkage (crank and follower lengths) as the others. Both orientations of an exact answer fit to
+    rounding, and which one rounded lower used to decide: the turned and the moved copies came back
+    driven at the worse pivot (a crank-rocker instead of the rocker-crank)."""
+    from pipeline.drivable import best_pivot, drivability_by_pivot
+
+    q = np.array(EITHER_PIVOT_POSES)
+    c, s = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
+    moved = np.column_stack([c * q[:, 0] - s * q[:, 1] + shift, s * q[:, 0] + c * q[:, 1],
+                             q[:, 2] + math.radians(turn_deg)])
+    task = task_from_json({"name": "either", "poses": moved.tolist(), "ordered": True})
+    res = synthesize(task, starts=8, seed=0)
+    mu = math.radians(30.0)
+    by_pivot = drivability_by_pivot(res.fourbar, res.closest.pose, mu, True)
+    assert res.feasible and all(d.drivable for d in by_pivot.values())
+    assert pose_errors(task.poses, res.closest).position_rms <= 1e-9 * (task.scale + shift)
+    assert best_pivot(by_pivot) == "A0"
+    assert res.fourbar.crank == pytest.approx(1.8412001822079525, rel=1e-6)
+    assert res.fourbar.follower == pytest.approx(0.8298504506241373, rel=1e-6)
+
+
 def test_a_pinned_driver_is_validated_and_kept():
     base = {"name": "t", "poses": [[0, 0, 0], [1, 0, 0.1], [2, 0.5, 0.2]]}
     with pytest.raises(InputError) as e:
