@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .fourbar import FourBar
-from .plots import pyplot
+from .plots import literal, pyplot
 from .se2 import apply
 
 #: Frames in a GIF (a longer trajectory is subsampled evenly).
@@ -87,7 +87,7 @@ def write_gif(path: str | os.PathLike[str], fourbar: FourBar, coupler_poses: Arr
         ax.set_xticks([])
         ax.set_yticks([])
         if title:
-            ax.set_title(title, fontsize=9)
+            ax.set_title(literal(title), fontsize=9)
         ax.plot(origin[:, 0], origin[:, 1], color="0.8", lw=0.8, zorder=1)
         if len(tq):
             d = ARROW_FRACTION * extent

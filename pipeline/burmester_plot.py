@@ -13,7 +13,7 @@ import numpy as np
 
 from . import se2
 from .burmester import ExactSynthesis, curves
-from .plots import DPI, _save, pyplot
+from .plots import DPI, _save, literal, pyplot
 from .task import Task
 
 #: The curves are sampled over a window about the Burmester points (centre points) whose half-width
@@ -54,7 +54,7 @@ def plot_burmester(path: str | os.PathLike[str], task: Task, exact: ExactSynthes
     for s in res.sliders:
         ax_m.plot(*s.circle_point, "s", ms=8, mfc="white", mec="tab:red", label="slider circle point")
     ax_c.plot(q[:, 0], q[:, 1], "ks", ms=4, mfc="none", label="pose positions")
-    unit = f" ({task.units})" if task.units else ""
+    unit = f" ({literal(task.units)})" if task.units else ""
     for ax, title in ((ax_m, f"circle points (coupler frame): {len(res.dyads)} real Burmester points"),
                       (ax_c, "centre points (world)")):
         ax.set_xlabel(f"x{unit}")
@@ -63,6 +63,6 @@ def plot_burmester(path: str | os.PathLike[str], task: Task, exact: ExactSynthes
         ax.grid(True, lw=0.3, alpha=0.5)
         ax.set_title(title, fontsize=9)
         ax.legend(fontsize=7, loc="best")
-    fig.suptitle(f"{task.name}: Burmester points of poses {list(exact.indices)}", fontsize=10)
+    fig.suptitle(f"{literal(task.name)}: Burmester points of poses {list(exact.indices)}", fontsize=10)
     fig.set_dpi(DPI)
     return _save(fig, path)

@@ -67,6 +67,13 @@ def pyplot() -> Any:
     return plt
 
 
+def literal(text: str) -> str:
+    """``text`` as matplotlib draws it literally: its dollar signs escaped, so that a task's name or
+    units with ``$`` in them are not parsed as mathtext (an unbalanced formula raised, and a
+    balanced one was typeset)."""
+    return text.replace("$", r"\$")
+
+
 def warm_up() -> None:
     """Import matplotlib and draw a small figure into memory (fonts, text layout and the PNG writer
     loaded), so that a process's first real figure costs what the later ones do (a process that draws
@@ -91,7 +98,7 @@ def outline(task: Task) -> Array:
 
 
 def _labels(ax: Axes, task: Task) -> None:
-    unit = f" ({task.units})" if task.units else ""
+    unit = f" ({literal(task.units)})" if task.units else ""
     ax.set_xlabel(f"x{unit}")
     ax.set_ylabel(f"y{unit}")
     ax.set_aspect("equal", adjustable="datalim")
@@ -146,7 +153,7 @@ def _panel(ax: Axes, fb: FourBar, task: Task, closest: ClosestPoses, at: int, ti
                     fontsize=7, xytext=(4, 4), textcoords="offset points")
     ax.autoscale_view()
     _labels(ax, task)
-    ax.set_title(title, fontsize=9)
+    ax.set_title(literal(title), fontsize=9)
 
 
 def plot_poses(path: str | os.PathLike[str], fourbar: FourBar, task: Task, closest: ClosestPoses, *,
@@ -188,7 +195,7 @@ def plot_coupler_curve(path: str | os.PathLike[str], fourbar: FourBar, task: Tas
     ax.plot(*fourbar.ground.T, "k^", ms=9, label="ground pivots")
     _driven_pivot(ax, fourbar)
     _labels(ax, task)
-    ax.set_title(title or f"{task.name}: coupler curve (path of the coupler origin)", fontsize=9)
+    ax.set_title(literal(title or f"{task.name}: coupler curve (path of the coupler origin)"), fontsize=9)
     ax.legend(fontsize=7, loc="best")
     return _save(fig, path)
 
@@ -229,7 +236,7 @@ def plot_residuals(path: str | os.PathLike[str], curves: Sequence[tuple[str, Any
     ax.set_ylabel(ylabel)
     ax.grid(True, which="both", lw=0.3, alpha=0.5)
     if title:
-        ax.set_title(title, fontsize=9)
+        ax.set_title(literal(title), fontsize=9)
     if any(label for label, _ in curves):
         ax.legend(fontsize=8)
     return _save(fig, path)
@@ -257,7 +264,7 @@ def plot_torque(path: str | os.PathLike[str], dyn: Any, *, title: str | None = N
     for a in (ax, ax2):
         a.axhline(0.0, color="0.7", lw=0.6)
         a.grid(alpha=0.3)
-    ax.set_title(title or "crank torque and power at constant speed")
+    ax.set_title(literal(title or "crank torque and power at constant speed"))
     return _save(fig, path)
 
 

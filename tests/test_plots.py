@@ -146,3 +146,23 @@ def test_a_name_in_characters_the_fonts_lack_draws_without_a_warning(tmp_path) -
                        text=True, timeout=120)
     assert p.returncode == 0 and p.stderr == "", p.stderr
     _png(tmp_path / "r.png")
+
+
+@pytest.mark.parametrize("text", ["$x^$ \\frac{", "$\\notacommand{$", "costs $5 or $6", "$x^2$"])
+def test_dollar_signs_in_a_name_or_units_are_drawn_as_they_are(tmp_path, run, text) -> None:
+    """A task's name and units reach the titles and axis labels: with ``$`` in them matplotlib parsed
+    mathtext, and an unbalanced formula raised from the layout (a traceback from ``fourbar run``);
+    now every figure draws (the dollar signs escaped, :func:`pipeline.plots.literal`)."""
+    from pipeline.animation import write_gif
+    from pipeline.burmester import exact_fourbars
+    from pipeline.burmester_plot import plot_burmester
+
+    task, fb, res = run
+    odd = task_from_json({**task.to_json(), "name": text, "units": text})
+    cl = closest_poses(fb, odd.poses, odd.metric)
+    _png(plot_poses(str(tmp_path / "p.png"), fb, odd, cl))
+    _png(plot_coupler_curve(str(tmp_path / "c.png"), fb, odd, cl))
+    _png(plot_residual(str(tmp_path / "r.png"), residual_curve(res), title=f"{text}: residual"))
+    assert write_gif(str(tmp_path / "m.gif"), fb, cl.pose, odd.poses, title=text) > 0
+    five = task_from_json({**odd.to_json(), "poses": odd.poses[:5].tolist()})
+    _png(plot_burmester(str(tmp_path / "b.png"), five, exact_fourbars(five)))
