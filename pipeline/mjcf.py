@@ -203,7 +203,11 @@ def build_mjcf(
     # design-dependent defaults: sizes, density and the solimp width scale with the linkage
     default = root.find("default")
     assert default is not None, "template has no <default>"
-    density = DENSITY * (TEMPLATE_SIZE / size) ** 3 * max(1.0, MIN_INERTIA_SIZE / size) ** 2
+    try:
+        density = DENSITY * (TEMPLATE_SIZE / size) ** 3 * max(1.0, MIN_INERTIA_SIZE / size) ** 2
+    except OverflowError:  # (a linkage below about 1e-100 of the template's size)
+        raise ModelError(f"the four-bar is {size:.3g} long: the density that gives its links their masses "
+                         "is beyond floating point") from None
     default.find("geom").set("density", _num(density))  # type: ignore[union-attr]
     default.find("site").set("size", _num(SITE_RADIUS * size))  # type: ignore[union-attr]
     eqd = default.find("equality")

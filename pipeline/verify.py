@@ -300,10 +300,10 @@ def verify(
     phi0, sig0, circ0 = _start(fourbar, closest, [len(b) == 2 for b in analytic.branches], stop)
     if progress is not None:
         progress(f"verify: building the model at crank angle {math.degrees(phi0):.3f}°, σ = {sig0:+.0f}")
-    xml = build_mjcf(fourbar, phi0, sig0, feature_points=metric.points)
-    if mjcf_path is not None:
-        write_mjcf(mjcf_path, xml)
     try:
+        xml = build_mjcf(fourbar, phi0, sig0, feature_points=metric.points)
+        if mjcf_path is not None:
+            write_mjcf(mjcf_path, xml)
         traj = simulate(fourbar, phi0, sig0, steps=steps, xml=xml, stop=stop, dwell=END_DWELL,
                         progress=progress)
     except ModelError as e:  # a degenerate four-bar MuJoCo cannot model: nothing was simulated

@@ -53,6 +53,20 @@ def test_poses_on_one_circuit_are_verified_and_the_json_has_the_interface_keys(t
     assert v.trajectory is not None and v.trajectory.steps == js["steps"]
 
 
+@pytest.mark.parametrize("factor", [1e-100, 1e-120, 1e-150])
+def test_a_linkage_too_small_for_a_model_is_inconclusive(tmp_path, factor):
+    """Scaled down far enough, MuJoCo cannot model the linkage: the verdict says so (inconclusive),
+    no model file is left half made. Below about 1e-103 the links' density overflowed in the MJCF
+    builder and the run ended in a traceback (OverflowError)."""
+    p = CRANK_ROCKER.params * factor
+    tiny = FourBar.from_params(p)
+    poses = configuration(tiny, np.array([0.3, 1.4, 2.9]), 1.0).pose
+    path = tmp_path / "model.xml"
+    v = verify(tiny, _task(poses), mjcf_path=path)
+    assert v.verdict == "inconclusive" and "cannot build a model" in v.reason
+    json.dumps(v.to_json(), allow_nan=False)
+
+
 def test_a_circuit_defect_is_confirmed():
     p1 = configuration(CRANK_ROCKER, np.array([0.3, 2.0, 4.0]), 1.0).pose
     p2 = configuration(CRANK_ROCKER, np.array([1.0, 3.0]), -1.0).pose
