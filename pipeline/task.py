@@ -157,6 +157,9 @@ class Task:
 
 
 #: What a document of each kind holds (the message for an empty file).
+#: How deep the lists and objects of a task or four-bar file may nest (the formats need 3; a ``source``
+#: or ``published`` note may add a few).
+MAX_NESTING = 64
 EXPECTED = {"task": "a JSON object with a 'poses' list",
             "fourbar": "a JSON object with ground, coupler, crank and follower (or a report.json)"}
 
@@ -191,7 +194,10 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
     if p.lower().endswith(".toml"):
         try:
             doc = tomllib.loads(text)
-        except (tomllib.TOMLDecodeError, ValueError, RecursionError) as e:  # ValueError: a huge integer
+        except RecursionError:
+            raise InputError(what, f"{p} is nested too deeply to read; at most {MAX_NESTING} levels are "
+                             "allowed") from None
+        except (tomllib.TOMLDecodeError, ValueError) as e:  # ValueError: a huge integer
             raise InputError(what, f"{p} is not valid TOML ({e})") from None
         return _check_text(doc, what)
     try:
@@ -201,18 +207,26 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
         raise
     except (ValueError, RecursionError) as e:  # (JSONDecodeError is a ValueError; so is an integer
         # of more digits than Python converts)
+        if isinstance(e, RecursionError):
+            raise InputError(what, f"{p} is nested too deeply to read; at most {MAX_NESTING} levels are "
+                             "allowed") from None
         msg = (f"line {e.lineno} column {e.colno}: {e.msg}" if isinstance(e, json.JSONDecodeError)
-               else str(e) if isinstance(e, RecursionError) else "an integer of more than 4300 digits")
+               else "an integer of more than 4300 digits")
         raise InputError(what, f"{p} is not valid JSON ({msg})") from None
     return _check_text(obj, what)
 
 
 def _check_text(obj: Any, what: str) -> Any:
-    """``obj`` if every string in it (keys too) is Unicode text that UTF-8 can write: JSON's ``\ud800``
-    escapes decode to lone surrogates, which no output file can hold."""
-    stack = [(obj, what)]
+    """``obj`` if every string in it (keys too) is Unicode text that UTF-8 can write (JSON's ``\ud800``
+    escapes decode to lone surrogates, which no output file can hold) and it is nested at most
+    :data:`MAX_NESTING` levels deep (the run copies the document into its own files)."""
+    stack = [(obj, what, 0)]
     while stack:
-        v, path = stack.pop()
+        v, path, depth = stack.pop()
+        if depth > MAX_NESTING:
+            top = path.removeprefix(f"{what}.").split("[", 1)[0].split(".", 1)[0]  # the key at the top
+            raise InputError(top if path != what else what, f"is nested more than {MAX_NESTING} levels "
+                             f"deep; at most {MAX_NESTING} are allowed")
         items: Any = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, list) else ()
         for k, x in items:
             where = f"{path}.{k}" if isinstance(k, str) else f"{path}[{k}]"
@@ -224,7 +238,7 @@ def _check_text(obj: Any, what: str) -> Any:
                         raise InputError(name.removeprefix(f"{what}."), "must be valid Unicode text (it "
                                          "holds a lone surrogate such as \\ud800)") from None
             if isinstance(x, (dict, list)):
-                stack.append((x, where))
+                stack.append((x, where, depth + 1))
     return obj
 
 

@@ -146,3 +146,32 @@ def test_command_line_process(name: str, tmp_path: Path) -> None:
     assert len(proc.stderr.splitlines()) == 1 and EXPECTED[name].lower() in proc.stderr.lower()
     assert "Traceback" not in proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize(("depth", "suffix", "words"), [
+    (600, ".json", "source: is nested more than"), (5000, ".json", "nested too deeply to read"),
+    (5000, ".toml", "nested too deeply to read"), (65, ".json", "source: is nested more than"),
+])
+def test_a_document_nested_too_deeply_is_refused(depth: int, suffix: str, words: str,
+                                                 capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """A ``source`` note nested 600 levels deep passed the checks and then ended the run in a
+    RecursionError as the run copied the task into ``task.json``; deeper ones were called invalid JSON."""
+    poses = [[0, 0, 0], [1, 0.2, 0.1], [2, 0.5, 0.3], [2.5, 1.0, 0.6], [2.6, 1.6, 0.9]]
+    path = tmp_path / f"deep{suffix}"
+    if suffix == ".json":
+        path.write_text(json.dumps({"name": "deep", "poses": poses})[:-1]
+                        + ', "source": ' + "[" * depth + "]" * depth + "}")
+    else:
+        nest = "[" * depth + "]" * depth
+        path.write_text(f'name = "deep"\nposes = {json.dumps(poses)}\nsource = {nest}\n')
+    assert words in _bad_run(capsys, tmp_path, str(path))
+
+
+def test_a_document_nested_as_deep_as_allowed_is_read(tmp_path: Path) -> None:
+    from pipeline.task import MAX_NESTING, load_task
+
+    poses = [[0, 0, 0], [1, 0.2, 0.1], [2, 0.5, 0.3]]
+    path = tmp_path / "deep.json"
+    nest = json.loads("[" * MAX_NESTING + "]" * MAX_NESTING)
+    path.write_text(json.dumps({"name": "deep", "poses": poses, "source": nest}))
+    assert load_task(path).name == "deep"
