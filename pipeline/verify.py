@@ -72,7 +72,8 @@ CHORD_FACTOR = 2.0
 TOL_FLOOR = 1e-9
 #: Health: the loop gap must stay below this fraction of the folding margin δ of the swept range.
 GAP_FOLD_RATIO = 0.1
-#: Health: the deviation from the analytic motion must stay below this fraction of the size.
+#: Health: the simulated coupler poses must stay this close to the analytic motion (nearest pose at
+#: any crank angle; metric distance over √M · size).
 DEVIATION_LIMIT = 1e-3
 #: Health: the crank must end within this angle (rad) of its commanded end (a full turn, or back at
 #: the start of a rocking sweep), else it stalled.
@@ -319,6 +320,13 @@ def verify(
     chord = chord_error(fourbar, metric, traj.crank_angle, sig0)
     finite = bool(np.all(np.isfinite(traj.coupler_pose)) and np.all(np.isfinite(traj.gap)))
     dev_max = float(np.nanmax(dev)) if np.any(np.isfinite(dev)) else math.inf
+    # the health check's measure: the distance from the analytic motion (its nearest pose, at any crank
+    # angle). Near a dead point the pose is a steep function of the crank angle, and the deviation at
+    # the simulated angle magnifies the loop's small crank lag into a pose error the motion does not
+    # have: a rocking crank swept to its dead-point stop deviated 1.1e-3 of the size there (over the
+    # limit, inconclusive) while on the motion to 1.7e-5. The reach tolerance keeps the deviation.
+    off = closest_poses(fourbar, traj.coupler_pose, metric).distance if finite else dev
+    off_max = float(np.nanmax(off)) if np.any(np.isfinite(off)) else math.inf
     sqrt_m = math.sqrt(metric.mass)
 
     def tolerance(dev_max: float, gap_max: float, chord: float) -> float:
@@ -339,8 +347,8 @@ def verify(
     if traj.max_gap > GAP_FOLD_RATIO * delta:
         problems.append(f"near change point: loop gap {traj.max_gap:.3g} > {GAP_FOLD_RATIO:g} × folding "
                         f"margin {delta:.3g}, the run cannot tell the circuits apart")
-    if not dev_max <= DEVIATION_LIMIT * size_m:
-        problems.append(f"the simulated motion deviates {dev_max:.3g} from the analytic one")
+    if not off_max <= DEVIATION_LIMIT * size_m:
+        problems.append(f"the simulated motion is {off_max:.3g} off the analytic one")
     if stalled:
         problems.append(f"crank stall: ended at {math.degrees(traj.crank_angle[-1]):.2f}°, commanded "
                         f"{math.degrees(target_end):.2f}°")
@@ -352,6 +360,7 @@ def verify(
         "folding_margin": delta,
         "gap_over_margin": traj.max_gap / delta if delta > 0 else math.inf,
         "max_deviation": dev_max,
+        "max_off_motion": off_max,
         "chord_error": chord,
         "max_lag": traj.info["max_lag"],
         "stalled": stalled,

@@ -67,6 +67,30 @@ def test_a_linkage_too_small_for_a_model_is_inconclusive(tmp_path, factor):
     json.dumps(v.to_json(), allow_nan=False)
 
 
+#: A non-Grashof linkage whose rocking crank, swept to its dead-point stops, lags there enough that its
+#: pose at the simulated crank angle is 1.1e-3 of the size away from the analytic one (found by an
+#: audit: verified driven at its other pivot, inconclusive at this one).
+ROCKING = FourBar(ground=[[2.426822049829164, -0.2908912576241994],
+                          [0.7019796852891779, -0.9658846115164399]],
+                  coupler=[[1.8410647440690977, 2.128657509756127], [0.7015323101856098, 0.5276032910127681]],
+                  crank=1.5520298607777596, follower=2.2749454239594367)
+
+
+def test_a_rocking_crank_lagging_at_its_dead_point_stop_is_still_healthy():
+    """Near a dead point a small crank lag moves the pose far along the motion: the health check
+    bounds the distance from the analytic motion (nearest pose, any crank angle), which stays at the
+    loop gap's level, not the deviation at the simulated crank angle, which passed the limit."""
+    from pipeline.verify import DEVIATION_LIMIT
+
+    poses = configuration(ROCKING, np.radians(np.linspace(119.0, 35.0, 9)), -1.0).pose
+    task = _task(poses, ordered=True)
+    v = verify(ROCKING, task)
+    assert v.verdict == "verified", v.reason
+    h = v.to_json()["health"]
+    limit = DEVIATION_LIMIT * math.sqrt(task.metric.mass) * ROCKING.size
+    assert h["max_deviation"] > limit > 10 * h["max_off_motion"]
+
+
 def test_a_circuit_defect_is_confirmed():
     p1 = configuration(CRANK_ROCKER, np.array([0.3, 2.0, 4.0]), 1.0).pose
     p2 = configuration(CRANK_ROCKER, np.array([1.0, 3.0]), -1.0).pose
