@@ -558,14 +558,15 @@ def _nearest_poses(pose: Array, targets: Array, G: Array | None
     for lo in range(0, n, rows):
         hi = min(lo + rows, n)
         tg, r = targets[lo:hi], np.arange(hi - lo)
-        p = np.hypot(pose[None, :, 0] - tg[:, None, 0], pose[None, :, 1] - tg[:, None, 1])
-        if G is None:
-            k = np.argmin(p, axis=1)
-        else:
-            D = affine[None] - target_affine[lo:hi, None]  # (rows, T, 2, 3)
-            d = np.sqrt(np.maximum(np.einsum("ntij,jk,ntik->nt", D, G, D), 0.0))
-            k = np.argmin(d, axis=1)
-            dist[lo:hi] = d[r, k]
+        with np.errstate(over="ignore", invalid="ignore"):  # (poses near ±1e308 differ by infinity)
+            p = np.hypot(pose[None, :, 0] - tg[:, None, 0], pose[None, :, 1] - tg[:, None, 1])
+            if G is None:
+                k = np.argmin(p, axis=1)
+            else:
+                D = affine[None] - target_affine[lo:hi, None]  # (rows, T, 2, 3)
+                d = np.sqrt(np.maximum(np.einsum("ntij,jk,ntik->nt", D, G, D), 0.0))
+                k = np.argmin(d, axis=1)
+                dist[lo:hi] = d[r, k]
         best[lo:hi], dpos[lo:hi] = k, p[r, k]
         dang[lo:hi] = np.abs(wrap(pose[k, 2] - tg[:, 2]))
     return best, dpos, dang, None if G is None else dist
@@ -996,6 +997,16 @@ def recover(c: Contents, out: str | Path) -> int:
     return written
 
 
+#: ``--plot`` draws coordinates up to this size (beyond it matplotlib's axis limits overflow to
+#: infinity, and it refuses to draw); what lies beyond is left out and named.
+PLOT_LIMIT = 1e150
+
+
+def _drawable(xy: Any) -> bool:
+    v = np.asarray(xy, dtype=float)
+    return bool(np.all(np.isfinite(v)) and np.all(np.abs(v) <= PLOT_LIMIT))
+
+
 def plot_motion(c: Contents, out: str | Path) -> None:
     """Crank angle against time, and the coupler path with the targets (and the recorded closest
     poses), from the file's contents only; written as a PNG to ``out``, whole or not at all."""
@@ -1006,36 +1017,46 @@ def plot_motion(c: Contents, out: str | Path) -> None:
 
     s = state_series(c)
     m = motion_summary(c)
+    targets = [tc for tc in m.targets if _drawable(tc.pose[:2])] if m is not None else []
+    off_chart = [tc.index for tc in m.targets if not _drawable(tc.pose[:2])] if m is not None else []
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
     try:
         t = s.log_ns * 1e-9
-        ax1.plot(t, np.degrees(s.crank), lw=1.2)
+        crank = np.degrees(s.crank)
+        ax1.plot(t, np.where(np.abs(crank) <= PLOT_LIMIT, crank, np.nan), lw=1.2)
         ax1.set_xlabel("simulation time [s]")
         ax1.set_ylabel("crank angle [°]")
         ax1.set_title("crank angle")
         ax1.grid(alpha=0.3)
-        ax2.plot(s.pose[:, 0], s.pose[:, 1], lw=1.2, label="coupler path (logged)")
-        if m is not None and m.targets:
-            tg = np.array([tc.pose for tc in m.targets])
-            scale = 0.08 * max(float(np.ptp(s.pose[:, :2], axis=0).max()) if len(s.pose) else 1.0, 1e-9)
+        path = np.where(np.all(np.abs(s.pose[:, :2]) <= PLOT_LIMIT, axis=1)[:, None], s.pose[:, :2], np.nan)
+        ax2.plot(path[:, 0], path[:, 1], lw=1.2, label="coupler path (logged)")
+        if targets:
+            tg = np.array([tc.pose for tc in targets])
+            span = np.nanmax(path, axis=0) - np.nanmin(path, axis=0) if np.any(np.isfinite(path)) else None
+            scale = 0.08 * max(float(np.max(span)) if span is not None else 1.0, 1e-9)
             ax2.quiver(tg[:, 0], tg[:, 1], np.cos(tg[:, 2]), np.sin(tg[:, 2]), color="k", angles="xy",
                        scale_units="xy", scale=1.0 / scale, width=0.004)
             colors = ["tab:green" if tc.reached else "tab:red" if tc.reached is False else "k"
-                      for tc in m.targets]
+                      for tc in targets]
             ax2.scatter(tg[:, 0], tg[:, 1], c=colors, marker="o", zorder=3,
                         label="targets (green: reached, red: not, black: no verdict)")
-            recorded = [tc.closest for tc in m.targets if tc.closest is not None]
+            recorded = [tc.closest for tc in targets if tc.closest is not None and _drawable(tc.closest[:2])]
             if recorded:
                 cl = np.array(recorded)
                 ax2.scatter(cl[:, 0], cl[:, 1], marker="x", color="tab:orange", zorder=4,
                             label="closest poses (recorded)")
-            for tc in m.targets:
+            for tc in targets:
                 ax2.annotate(str(tc.index), tc.pose[:2], textcoords="offset points", xytext=(4, 4),
                              fontsize=8)
         ax2.set_aspect("equal", adjustable="datalim")
         ax2.set_xlabel("x")
         ax2.set_ylabel("y")
-        ax2.set_title("coupler path and targets")
+        if off_chart:
+            listed = ", ".join(map(str, off_chart[:8])) + (", …" if len(off_chart) > 8 else "")
+            ax2.set_title(f"coupler path and targets\n(not drawn, beyond ±{PLOT_LIMIT:.0e}: "
+                          f"target{'s' if len(off_chart) > 1 else ''} {listed})", fontsize=10)
+        else:
+            ax2.set_title("coupler path and targets")
         ax2.grid(alpha=0.3)
         ax2.legend(fontsize=8, loc="best")
         fig.tight_layout()

@@ -16,7 +16,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 
 from pipeline.cli import main
 from pipeline.fourbar import FourBar
-from pipeline.inspection import inspect_mcap
+from pipeline.inspection import PLOT_LIMIT, inspect_mcap
 from pipeline.metric import Metric
 from pipeline.recording import analytic_trajectory, write_motion
 from pipeline.se2 import to_affine
@@ -601,3 +601,27 @@ def test_a_chunk_cut_off_by_the_end_of_the_file_is_counted_lost(written, capsys,
     _rep, contents = inspect_mcap(tmp_path / "recovered.mcap")
     salvage = next(md for md in contents.metadata if md.name == "fourbar.salvage")
     assert salvage.metadata["lost_chunks"] == "1"
+
+
+@pytest.mark.parametrize("far", [1e100, 1e308])
+def test_a_plot_leaves_out_and_names_what_lies_beyond_its_range(far, capsys, tmp_path, monkeypatch):
+    """Targets (and a path step) recorded at ±1e308 are finite, but matplotlib's axis limits overflow
+    there and it refused to draw (a traceback from ``--plot``); now the rest is drawn and the title
+    names the targets left out."""
+    path = write_log(tmp_path / "far.mcap", {"/fourbar/state": [
+        (k + 1, state_msg(step=k, time=0.001 * k, crank_angle=0.01 * k,
+                          coupler_pose={"x": far if k == 3 else 1.0 + k, "y": 2.0, "theta": 0.3}))
+        for k in range(20)]}, metadata={"fourbar.targets": {
+            "poses": json.dumps([[far, far, 0.0], [2.0, 2.0, 0.1], [-far, far, 0.0]]), "count": "3",
+            "reached": "[true, true, false]"}})
+    import matplotlib.axes
+
+    titles = []
+    real = matplotlib.axes.Axes.set_title
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_title",
+                        lambda ax, label, *a, **k: (titles.append(label), real(ax, label, *a, **k))[1])
+    png = tmp_path / "far.png"
+    rc, _out, err = run_cli(capsys, path, "--plot", png)
+    assert rc == 0, err
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert any("targets 0, 2)" in t for t in titles) == (far > PLOT_LIMIT), titles
