@@ -62,6 +62,30 @@ def make_folder(path: str, field: str, temporary: str | None = None) -> str:
         raise InputError(field, f"cannot make a folder in {path}: {e.strerror or e}") from None
 
 
+def missing_folders(path: str) -> list[str]:
+    """The folders of ``path`` (itself and its ancestors) that do not exist yet, deepest first: what
+    :func:`make_folder` will make, and :func:`remove_empty` removes again after a failure."""
+    missing = []
+    p = os.path.abspath(path)
+    while not os.path.lexists(p):
+        missing.append(p)
+        parent = os.path.dirname(p)
+        if parent == p:
+            break
+        p = parent
+    return missing
+
+
+def remove_empty(folders: list[str]) -> None:
+    """Remove each of ``folders`` (deepest first) that is still empty; leave the others and stop at
+    the first that is not (a folder something was written into since stays, with its ancestors)."""
+    for f in folders:
+        try:
+            os.rmdir(f)
+        except OSError:
+            return
+
+
 def output_file(path: str | os.PathLike[str], field: str) -> str:
     """A file to be written (made or replaced): its folder must exist and be writable, and ``path``
     must not be a folder. Returns ``path`` as a str; raises :class:`InputError` naming ``field``."""

@@ -50,7 +50,9 @@ from .paths import (
     about_storage,
     current_umask,
     make_folder,
+    missing_folders,
     output_folder,
+    remove_empty,
     signals_deferred,
 )
 from .penalties import PenaltySettings, default_settings, requirements
@@ -193,6 +195,7 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
     final_base = f"{stamp}-{safe_name(task.name)}"
     tmp = ""
     log = None
+    made = missing_folders(out)  # (removed again if the run fails: nothing is left of it)
     try:
         with signals_deferred():  # (an interrupt lands after tmp is known to the clean-up below)
             tmp = make_folder(out, "out", temporary=f"{TMP_PREFIX}{final_base}-")
@@ -216,6 +219,7 @@ def execute(task: Task | str | os.PathLike[str], *, out: str | os.PathLike[str] 
             if tmp:
                 shutil.rmtree(tmp, ignore_errors=True)
                 TEMPORARIES.discard(tmp)
+            remove_empty(made)
         if isinstance(e, OSError) and about_storage(e, inside=tmp):  # the disk, not the program
             raise InputError("out", f"cannot write the run directory in {out}: {e.strerror}") from None
         raise

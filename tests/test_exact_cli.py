@@ -77,6 +77,35 @@ def test_out_writes_the_json_and_the_figure(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["burmester.png", "exact.json"]
 
 
+def test_out_makes_missing_parents_and_removes_them_when_writing_fails(tmp_path, capsys, monkeypatch):
+    """``--out`` makes its parents as ``fourbar run --out`` does (it used to refuse a missing parent),
+    and a failed write removes every folder it made."""
+    out = tmp_path / "a" / "b" / "exact"
+    assert main(["exact", "figure3-5", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["burmester.png", "exact.json"]
+    capsys.readouterr()
+
+    import errno
+
+    import pipeline.burmester_plot
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(pipeline.burmester_plot, "plot_burmester", full)
+    out = tmp_path / "c" / "d" / "exact"
+    assert main(["exact", "figure3-5", "--out", str(out)]) == 2
+    assert "No space left" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+
+
+def test_bad_penalties_are_refused_before_the_warning_about_the_poses(tmp_path, capsys):
+    poses = np.column_stack([np.linspace(0, 1, 7), np.linspace(0, 0.5, 7) ** 2, np.linspace(0, 0.6, 7)])
+    assert main(["exact", _write(tmp_path, poses, penalties={"nonsense": 1})]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "penalties" in err[0], err
+
+
 @pytest.mark.parametrize("case", ["missing", "four", "coincident", "out-is-file"])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, case):
     rng = np.random.default_rng(0)

@@ -123,7 +123,7 @@ def test_a_full_disk_while_the_run_writes_is_exit_2_and_leaves_nothing(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and err == [f"fourbar run: error: out: cannot write the run directory in {out}: "
                                  "No space left on device"]
-    assert os.listdir(out) == []
+    assert not out.exists()  # (made by the run, removed with it)
 
 
 @pytest.mark.parametrize("command, folder", [(["exact", "figure3-5"], "burmester.png"),
@@ -165,7 +165,7 @@ def test_an_error_that_is_not_about_the_run_directory_stays_an_error(tmp_path, m
     out = tmp_path / "out"
     with pytest.raises(FileNotFoundError):
         execute(builtin_task_path("hsieh2017-9"), out=out, starts=1, executor=SerialExecutor())
-    assert os.listdir(out) == []
+    assert not out.exists()  # (made by the run, removed with it)
 
 
 # --- what the access test cannot tell, and writes that fail half way ----------------------------------

@@ -225,7 +225,21 @@ def test_interrupt_leaves_nothing(tmp_path: Path) -> None:
 
     with pytest.raises(KeyboardInterrupt):
         execute(task, out=tmp_path / "out", progress=interrupt)
-    assert os.listdir(tmp_path / "out") == []
+    assert not (tmp_path / "out").exists()  # (made by the run, removed with it)
+
+
+def test_a_failed_run_keeps_the_folders_it_did_not_make(tmp_path: Path) -> None:
+    """Only the folders the run made are removed with it: an ``--out`` that existed stays, with what
+    it holds."""
+    out = tmp_path / "out"
+    (out / "earlier").mkdir(parents=True)
+
+    def interrupt(line: str) -> None:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        execute(write_small_task(tmp_path / "t.json"), out=out / "new" / "deeper", progress=interrupt)
+    assert os.listdir(out) == ["earlier"]
 
 
 def test_failure_in_a_stage_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -237,7 +251,7 @@ def test_failure_in_a_stage_leaves_nothing(tmp_path: Path, monkeypatch: pytest.M
     monkeypatch.setattr(pipeline.synthesis, "synthesize", broken)
     with pytest.raises(RuntimeError, match="stage failed"):
         execute(write_small_task(tmp_path / "t.json"), out=tmp_path / "out")
-    assert os.listdir(tmp_path / "out") == []
+    assert not (tmp_path / "out").exists()  # (made by the run, removed with it)
 
 
 # --- the figures drawn beside the simulation (local worker processes) ---------------------------------
@@ -307,7 +321,7 @@ def test_a_figure_that_fails_beside_fails_the_run_and_leaves_nothing(run: dict[s
     out = tmp_path / "out"
     beside = _beside(run["task_path"], out, "broken_figures")
     assert beside == {"error": "RuntimeError: the coupler curve broke"}
-    assert os.listdir(out) == [], "no run directory, no temporary folder"
+    assert not out.exists(), "no run directory, no temporary folder, no folder made for them"
 
 
 def test_bad_options_raise_before_anything_exists(tmp_path: Path) -> None:

@@ -13,7 +13,6 @@ Exit status 0 when at least one four-bar exists, 1 when none, 2 for bad input.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 import shutil
 import sys
@@ -21,7 +20,8 @@ from typing import Any
 
 from ..burmester import ExactSynthesis, exact_fourbars, most_spread
 from ..errors import InputError
-from ..paths import about_storage, make_folder, signals_deferred
+from ..paths import about_storage, make_folder, missing_folders, output_folder, remove_empty, signals_deferred
+from ..penalties import default_settings
 from ..report import dumps, finite_or_null
 from ..task import Task, load_task
 from .run import task_path
@@ -50,15 +50,8 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
 
 
 def _check_out(out: str) -> None:
-    if not out:
-        raise InputError("--out", "must name a folder")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError("--out", f"{out} exists and is not a folder; give a folder (created if missing)")
-    parent = os.path.dirname(os.path.abspath(out))
-    if not os.path.isdir(parent) or not os.access(parent, os.W_OK):
-        raise InputError("--out", f"cannot create {out}: its parent folder is missing or not writable")
-    if os.path.isdir(out) and not os.access(out, os.W_OK):
-        raise InputError("--out", f"{out} is not writable")
+    """``out`` a folder that exists or can be made with its parents (as ``fourbar run --out``)."""
+    output_folder(out, "--out")
     for name in (JSON_NAME, FIGURE_NAME):  # (a folder of that name: one file written, then a traceback)
         if os.path.isdir(os.path.join(out, name)):
             raise InputError("--out", f"{os.path.join(out, name)} is a folder; the file {name} goes there")
@@ -70,7 +63,7 @@ def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
     removed again."""
     from ..burmester_plot import plot_burmester
 
-    made = not os.path.exists(out)
+    made = missing_folders(out)
     tmp = ""
     try:
         with signals_deferred():
@@ -83,9 +76,7 @@ def _write(out: str, task: Task, ex: ExactSynthesis, text: str) -> None:
     except BaseException as e:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
-        if made:
-            with contextlib.suppress(OSError):
-                os.rmdir(out)  # (only if empty: a file already moved in stays)
+        remove_empty(made)  # (only the empty ones: a file already moved in stays)
         if isinstance(e, OSError) and tmp and about_storage(e, inside=tmp):
             raise InputError("--out", f"cannot write in {out}: {e.strerror or e}") from None
         raise
@@ -99,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("poses", f"has {n}; exact synthesis (Burmester) needs at least five poses")
     if args.out is not None:
         _check_out(args.out)
+    default_settings(task.penalties)  # (bad penalties are bad input before anything is printed)
     idx = most_spread(task.poses, task.metric) if n > 5 else list(range(5))
     if n > 5:
         print(f"fourbar exact: warning: the task has {n} poses; using the five most spread: {idx}",
