@@ -106,6 +106,18 @@ def output_file(path: str | os.PathLike[str], field: str) -> str:
     return p
 
 
+def writable_folder(folder: str, field: str) -> None:
+    """:class:`InputError` naming ``field`` unless a new file can be made in the existing ``folder``
+    (a file of a name of its own made and removed again)."""
+    path = os.path.join(folder, f".fourbar-probe-{os.getpid()}-{threading.get_ident()}")
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except OSError as e:
+        raise InputError(field, f"cannot make files in {folder}: {e.strerror or e}") from None
+    with contextlib.suppress(OSError):
+        os.unlink(path)
+
+
 def _probe(path: str, field: str) -> None:
     """What the access test cannot tell (``/proc`` and ``/sys``, where root passes it; a read-only
     mount): the file opened for writing without a change (made and removed again when it did not

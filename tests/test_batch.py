@@ -206,6 +206,31 @@ def test_bad_batch_arguments_are_input_errors(tmp_path):
         run_batch([], out=str(tmp_path), execute=fake_execute)
 
 
+@pytest.mark.parametrize("where", ["proc", "index-linked-nowhere"])
+def test_an_output_folder_that_cannot_be_written_is_refused_before_any_task_runs(tmp_path, where):
+    """``/proc`` passes root's access test, and an index.html linked into a missing folder cannot be
+    written: both ran every task first and then failed without the index (a half-written batch)."""
+    ran = []
+
+    def counting(*args, **kwargs):
+        ran.append(args)
+        return fake_execute(*args, **kwargs)
+
+    if where == "proc":
+        out = "/proc"
+        if not os.path.isdir(out):
+            pytest.skip("no /proc here")
+    else:
+        out = str(tmp_path / "out")
+        os.makedirs(out)
+        os.symlink(str(tmp_path / "missing" / "index.html"), os.path.join(out, "index.html"))
+    with pytest.raises(InputError, match="out"):
+        run_batch(["x.json"], out=out, executor=SerialExecutor(), execute=counting)
+    assert ran == []
+    if where != "proc":
+        assert os.listdir(out) == ["index.html"]
+
+
 def test_cli_bad_arguments_exit_2_and_run_nothing(tmp_path, capsys):
     out = tmp_path / "runs"
     assert main(["batch", "a.json", "--out", str(out), "--starts", "0"]) == 2
