@@ -179,8 +179,8 @@ def _point_pair(value: Any, field: str) -> Array:
         raise InputError(field, f"coordinates must be at most {MAX_MAGNITUDE:g} in magnitude") from None
     except (TypeError, ValueError):
         raise InputError(field, "must be two [x, y] points of numbers") from None
-    if arr.shape != (2, 2) or _is_bool_like(value):
-        raise InputError(field, "must be two [x, y] points, e.g. [[0, 0], [1, 0]]")
+    if arr.shape != (2, 2) or not _numbers_only(value):
+        raise InputError(field, "must be two [x, y] points of numbers, e.g. [[0, 0], [1, 0]]")
     if not np.all(np.isfinite(arr)):
         raise InputError(field, "must be finite numbers (no NaN or infinity)")
     if np.any(np.abs(arr) > MAX_MAGNITUDE):
@@ -201,11 +201,15 @@ def _length(value: Any, field: str) -> float:
     return v
 
 
-def _is_bool_like(value: Any) -> bool:
-    return isinstance(value, (list, tuple)) and any(
-        isinstance(x, bool) or (isinstance(x, (list, tuple)) and any(isinstance(y, bool) for y in x))
-        for x in value
-    )
+def _numbers_only(value: Any) -> bool:
+    """Whether ``value`` (nested lists, tuples or a numeric array) holds only numbers: no booleans and
+    no strings, which ``np.asarray(…, dtype=float)`` would turn into numbers ("6.4" into 6.4)."""
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "iuf"
+    if isinstance(value, (list, tuple)):
+        return all(_numbers_only(x) for x in value)
+    number = isinstance(value, (int, float, np.integer, np.floating))
+    return number and not isinstance(value, (bool, np.bool_))
 
 
 # --- Grashof classification ---------------------------------------------------------------------

@@ -202,6 +202,8 @@ GOOD = {"ground": [[0, 0], [4, 0]], "coupler": [[0, 0], [3, 1]], "crank": 1.0, "
         ({"ground": [[0, 0]]}, "fourbar.ground"),
         ({"ground": [[0, 0], [1, "x"]]}, "fourbar.ground"),
         ({"ground": [[0, True], [1, 0]]}, "fourbar.ground"),
+        ({"ground": [["0", "0"], ["1.5", "0"]]}, "fourbar.ground"),  # (read as numbers before)
+        ({"coupler": [[0.2, "0.1"], [1, 1]]}, "fourbar.coupler"),
         ({"coupler": [[1, 1], [1, 1]]}, "fourbar.coupler"),
         ({"coupler": [[1, 1], [1, 1, 2]]}, "fourbar.coupler"),
         ({"coupler": None}, "fourbar.coupler"),
