@@ -350,6 +350,21 @@ def test_nearest_poses_of_many_targets_in_bounded_memory(tmp_path, monkeypatch):
     assert inspection.motion_summary(c) == blocked
 
 
+def test_a_plot_may_not_overwrite_the_input_or_the_recovered_file(written, capsys, tmp_path):
+    """``--plot`` and ``--recover`` naming one file wrote the recovered MCAP and then the PNG over it
+    (exit 0); ``--plot`` naming the input (an MCAP file called .png) replaced the log with its plot."""
+    import shutil
+
+    path, _traj, _t = written
+    same = tmp_path / "same.png"
+    rc, out, err = run_cli(capsys, path, "--recover", same, "--plot", same)
+    assert rc == 2 and out == "" and err.count("\n") == 1 and "--recover" in err and not same.exists()
+    log = tmp_path / "log.png"
+    shutil.copy(path, log)
+    rc, out, err = run_cli(capsys, log, "--plot", tmp_path / "." / "log.png")
+    assert rc == 2 and "input" in err and log.read_bytes() == open(path, "rb").read()
+
+
 def test_plot_of_another_format_is_refused_before_anything_is_written(written, capsys, tmp_path):
     path, _traj, _t = written
     rec, plot = tmp_path / "rec.mcap", tmp_path / "plot.txt"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Any
 
@@ -44,6 +45,16 @@ def plot_file(path: str) -> str:
     return path
 
 
+def _same_file(a: str, b: str) -> bool:
+    """Whether the paths ``a`` and ``b`` name one file (through links, or as hard links of it)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # (one of them does not exist yet)
+        return False
+
+
 def run(args: argparse.Namespace) -> int:
     from ..inspection import format_report, inspect_mcap, plot_motion, recover
 
@@ -51,6 +62,11 @@ def run(args: argparse.Namespace) -> int:
         output_file(args.recover, "--recover")
     if args.plot is not None:
         plot_file(args.plot)
+        if _same_file(args.plot, args.file):
+            raise InputError("--plot", "must name a new file, not the input")
+        if args.recover is not None and _same_file(args.plot, args.recover):
+            raise InputError("--plot", f"names the same file as --recover ({args.recover}); give each "
+                             "its own file")
     rep, contents = inspect_mcap(args.file)
     out: dict[str, Any] = rep.to_json()
     notes = []
