@@ -175,3 +175,16 @@ def test_a_document_nested_as_deep_as_allowed_is_read(tmp_path: Path) -> None:
     nest = json.loads("[" * MAX_NESTING + "]" * MAX_NESTING)
     path.write_text(json.dumps({"name": "deep", "poses": poses, "source": nest}))
     assert load_task(path).name == "deep"
+
+
+@pytest.mark.parametrize("argv", [["run", "--starts", "abc"], ["batch"], ["frob"], ["check", "t.json"],
+                                  ["run", "--no-such-option"]])
+def test_a_bad_command_line_is_one_line_and_exit_2(argv: list[str],
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """argparse's own errors printed the usage block above the error: one line now, as for every
+    other bad input, naming where the options are described."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and len(err.splitlines()) == 1, err
+    assert "error:" in err and "--help" in err and "Traceback" not in err

@@ -23,8 +23,16 @@ from ..errors import InputError
 COMMANDS = ("run", "check", "inspect", "batch", "view", "exact", "bench")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser (its subcommands' too), whose errors are one line, as every bad input is
+    here: the message and where to read more instead of the usage block above it."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="fourbar",
         description="Optimal four-bar motion synthesis by evolution, verified by a MuJoCo simulation.",
     )
