@@ -66,7 +66,8 @@ def folding_margins(fb: FourBar) -> Array:
     """``(C1, C2, C3)`` of eq. (4) of the seed paper (C3 typo fixed), shape ``(3,)``."""
     g, h, r1, r2 = fb.ground_length, fb.coupler_length, fb.crank, fb.follower
     S = (r1 + r2 + g + h) ** 2
-    return np.array([(r1 + r2 - g - h) ** 2, (r1 - r2 + g - h) ** 2, (r1 - r2 - g + h) ** 2]) / S
+    with np.errstate(invalid="ignore", divide="ignore"):  # (links too short to square: NaN margins)
+        return np.array([(r1 + r2 - g - h) ** 2, (r1 - r2 + g - h) ** 2, (r1 - r2 - g + h) ** 2]) / S
 
 
 # --- assembly ---------------------------------------------------------------------------------

@@ -291,7 +291,8 @@ def configuration(fb: FourBar, phi: ArrayLike, sigma: ArrayLike) -> Configuratio
     A0, B0 = _c(fb.ground[0]), _c(fb.ground[1])
     a, b = _c(fb.coupler[0]), _c(fb.coupler[1])
     A, B, valid = dyad_solve(A0, fb.crank, B0, fb.follower, fb.coupler_length, phi, sigma)
-    rot = (B - A) * np.conj(b - a) / fb.coupler_length**2  # e^{iθ}
+    with np.errstate(invalid="ignore", divide="ignore"):  # (a coupler too short to square: NaN poses)
+        rot = (B - A) * np.conj(b - a) / fb.coupler_length**2  # e^{iθ}
     t = A - rot * a
     pose = np.stack([t.real, t.imag, np.angle(rot)], axis=-1)
     return Configuration(phi=phi, sigma=sigma, A=A, B=B, pose=pose, valid=valid)

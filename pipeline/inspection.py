@@ -229,8 +229,9 @@ def scan(path: str | Path) -> Contents:
         if end > n:
             if opcode == Opcode.CHUNK:  # a chunk cut off: lost, and counted so
                 c.chunks.append(_cut_chunk(data, pos))
-            pos = resync(pos, f"a {Opcode(opcode).name} record runs past the end of the file (truncated, "
-                         "or its length is corrupt)")
+            name = Opcode(opcode).name
+            pos = resync(pos, f"{'an' if name[0] in 'AEIOU' else 'a'} {name} record runs past the end of the "
+                         "file (truncated, or its length is corrupt)")
             continue
         try:
             rec, used = _read_record(opcode, data[pos + RECORD_HEADER:end])

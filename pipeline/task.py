@@ -174,7 +174,7 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
             raise InputError(what, f"{p} is a directory, not a file")
         mode = os.stat(p).st_mode
         if not (stat.S_ISREG(mode) or stat.S_ISFIFO(mode)):  # (a pipe: `fourbar run <(make-task)`)
-            raise InputError(what, f"{p} is not a file (a device or a socket: /dev/zero would never end)")
+            raise InputError(what, f"{p} is a device or a socket; give a file (or a pipe)")
         if stat.S_ISREG(mode) and os.path.getsize(p) > MAX_FILE_BYTES:
             raise too_big
         with open(p, "rb") as fh:
@@ -188,9 +188,11 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
     if not raw.strip():
         raise InputError(what, f"{p} is empty; expected {EXPECTED.get(what, 'a JSON or TOML document')}")
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # (a byte-order mark first, as some editors write, is dropped)
     except UnicodeDecodeError:
         raise InputError(what, f"{p} is not UTF-8 text") from None
+    if not text.strip():
+        raise InputError(what, f"{p} is empty; expected {EXPECTED.get(what, 'a JSON or TOML document')}")
     if p.lower().endswith(".toml"):
         try:
             doc = tomllib.loads(text)

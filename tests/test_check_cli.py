@@ -153,3 +153,19 @@ def test_an_empty_four_bar_file_says_what_a_four_bar_file_holds(tmp_path, capsys
     assert main(["check", "hsieh2017-9", "--fourbar", str(empty)]) == 2
     err = capsys.readouterr().err
     assert "fourbar:" in err and "ground, coupler, crank and follower" in err and "'poses'" not in err
+
+
+def test_a_four_bar_too_small_to_square_is_reported_without_numpy_warnings(tmp_path, capsys):
+    """Links of 1e-300 square to zero: the four-bar does not assemble (said so) and its margins are
+    dashes; numpy's divide warnings went to stderr beside the report, and 'nan' into the table."""
+    import warnings
+
+    fb = tmp_path / "tiny.json"
+    fb.write_text(json.dumps({"ground": [[0, 0], [1e-300, 0]], "coupler": [[0, 0], [1e-300, 1e-300]],
+                              "crank": 1e-300, "follower": 1e-300}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        code = main(["check", builtin_task_path("hsieh2017-9"), "--fourbar", str(fb)])
+    cap = capsys.readouterr()
+    assert code == 1 and cap.err == ""
+    assert "does not assemble" in cap.out and "C1 —" in cap.out and "nan" not in cap.out

@@ -79,7 +79,7 @@ def test_a_device_as_task_is_refused_without_reading_and_a_pipe_is_read_to_the_l
 
     from pipeline.task import MAX_FILE_BYTES, read_document
 
-    assert "not a file (a device" in _bad_run(capsys, tmp_path, "/dev/zero")
+    assert "is a device or a socket" in _bad_run(capsys, tmp_path, "/dev/zero")
     fifo = tmp_path / "task.json"
     os.mkfifo(fifo)
 
@@ -188,3 +188,19 @@ def test_a_bad_command_line_is_one_line_and_exit_2(argv: list[str],
     err = capsys.readouterr().err
     assert e.value.code == 2 and len(err.splitlines()) == 1, err
     assert "error:" in err and "--help" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("suffix", [".json", ".toml"])
+def test_a_byte_order_mark_before_the_document_is_read_past(suffix: str, tmp_path: Path) -> None:
+    """Some editors start UTF-8 files with a byte-order mark: it was refused, JSON's message even
+    telling the user to decode with utf-8-sig. A mark alone is an empty file."""
+    from pipeline.task import load_task
+
+    path = tmp_path / f"bom{suffix}"
+    body = ('{"name": "bom", "poses": [[0, 0, 0], [1, 0.2, 0.1], [2, 0.5, 0.3]]}' if suffix == ".json"
+            else 'name = "bom"\nposes = [[0, 0, 0], [1, 0.2, 0.1], [2, 0.5, 0.3]]\n')
+    path.write_bytes(b"\xef\xbb\xbf" + body.encode())
+    assert load_task(path).name == "bom"
+    path.write_bytes(b"\xef\xbb\xbf\n")
+    with pytest.raises(InputError, match="is empty"):
+        load_task(path)

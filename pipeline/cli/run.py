@@ -7,6 +7,7 @@ not (the report says why), 2 for bad input (nothing is written then).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import re
 import sys
@@ -147,8 +148,11 @@ class ProgressDisplay:
 
 
 def number(x: Any, fmt: str = ".4g") -> str:
-    """``x`` formatted, or a dash for a missing value (the summaries of ``run`` and ``check``)."""
-    return "—" if x is None else format(x, fmt)
+    """``x`` formatted, or a dash for a missing or non-finite value (the summaries of ``run`` and
+    ``check``)."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "—"
+    return format(x, fmt)
 
 
 def range_text(drv: dict[str, Any]) -> str:
