@@ -39,6 +39,10 @@ CONDITION_TOL = 1e-14
 
 #: Largest feature weight (a weight's square root scales distances: 1e308 overflows their squares).
 MAX_WEIGHT = 1e9
+#: The largest weight must be at least this: only the weights' ratios shape the metric, and weights
+#: near the floating-point floor (5e-324) lose their digits in the moments, which then read as a
+#: shape whose rotation cannot be measured.
+MIN_WEIGHT = 1e-100
 
 #: The default feature points form a square centred at the coupler origin whose side is this
 #: fraction of the spread of the target positions.
@@ -127,6 +131,9 @@ class Metric:
                 raise InputError("feature_weights", f"needs one weight per feature point ({len(m)})")
             if not np.all(np.isfinite(w)) or np.any(w < 0) or np.any(w > MAX_WEIGHT):
                 raise InputError("feature_weights", f"must be finite, ≥ 0 and at most {MAX_WEIGHT:g}")
+            if len(w) and not np.max(w) >= MIN_WEIGHT:
+                raise InputError("feature_weights", f"are all below {MIN_WEIGHT:g}; only their ratios "
+                                 "matter: give weights of a usual size (1 for an even weighting)")
         h = np.concatenate([m, np.ones((len(m), 1))], axis=1)
         with np.errstate(over="ignore", invalid="ignore"):  # (overflow is refused by the check)
             G = (h * w[:, None]).T @ h

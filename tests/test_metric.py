@@ -109,6 +109,8 @@ def test_mass_barycenter_polar_moment_of_a_known_set():
         ([[0, 0], [1, 0], [0, 1]], [1, -1, 1], "feature_weights"),
         ([[0, 0], [1, 0], [0, 1]], [1, np.nan, 1], "feature_weights"),
         ([[0, 0], [1, 0], [0, 1]], [0, 0, 1], "feature_points"),  # weight only on one point
+        ([[0, 0], [1, 0], [0, 1]], [5e-324] * 3, "feature_weights"),  # (blamed the points before)
+        ([[0, 0], [1, 0], [0, 1]], [0, 0, 0], "feature_weights"),
     ],
 )
 def test_degenerate_feature_points_are_rejected(points, weights, field):
