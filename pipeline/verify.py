@@ -70,6 +70,11 @@ TOL_FACTOR = 10.0
 CHORD_FACTOR = 2.0
 #: ... and never below this fraction of the linkage size (in metric units, ``√M · size``).
 TOL_FLOOR = 1e-9
+#: Linkage sizes (its longest link, task length units) over which the MuJoCo model behaves alike
+#: (measured: the Hsieh thesis linkage scaled to sizes 3e-6 … 3e7 gives the same verdict and its
+#: numbers scaled; at 1e-6 or 1e8 its sweep jumps branches: some of MuJoCo's tolerances are absolute).
+#: An inconclusive verdict outside says so.
+MODEL_SIZES = (3e-6, 3e7)
 #: Health: the loop gap must stay below this fraction of the folding margin δ of the swept range.
 GAP_FOLD_RATIO = 0.1
 #: Health: the simulated coupler poses must stay this close to the analytic motion (nearest pose at
@@ -164,6 +169,15 @@ def simulated_labels(fourbar: FourBar, traj: Trajectory) -> tuple[Array, Array, 
     circ = circuit_of(fourbar, traj.crank_angle, np.where(sig == 0, 1.0, sig))
     branch = np.zeros(len(sig), dtype=int) if crank_turns_fully(fourbar) else np.where(sig < 0, 1, 0)
     return sig, circ, branch
+
+
+def _size_hint(size: float) -> str:
+    """For an inconclusive verdict: a note when the linkage's size is outside :data:`MODEL_SIZES`."""
+    lo, hi = MODEL_SIZES
+    if lo <= size <= hi:
+        return ""
+    return (f" (the linkage is {size:.3g} long; MuJoCo models it alike from {lo:g} to {hi:g}: give the "
+            "task in length units that bring it into that range)")
 
 
 def deviation(fourbar: FourBar, metric: Metric, traj: Trajectory, sigma: Array) -> Array:
@@ -309,7 +323,8 @@ def verify(
                         progress=progress)
     except ModelError as e:  # a degenerate four-bar MuJoCo cannot model: nothing was simulated
         why = " ".join(str(e).split())[:300]
-        return Verification("inconclusive", f"MuJoCo cannot build a model of this four-bar ({why})",
+        return Verification("inconclusive", f"MuJoCo cannot build a model of this four-bar ({why})"
+                            + _size_hint(fourbar.size),
                             [], 0.0, 0, False, {"model": False, "problems": [why]}, 0.0, {}, analytic_json,
                             [])
     full = crank_turns_fully(fourbar)
@@ -488,7 +503,7 @@ def verify(
 
     missed = [j for j in range(n) if not reached[j]]
     if problems:
-        verdict, reason = "inconclusive", "; ".join(problems)
+        verdict, reason = "inconclusive", "; ".join(problems) + _size_hint(fourbar.size)
     elif missed:
         worst = ", ".join(f"{j} ({dist[j]:.3g} > {tol_j[j]:.3g})" for j in missed[:6])
         verdict = "defect"

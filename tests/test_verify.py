@@ -230,3 +230,17 @@ def test_targets_beyond_a_fold_are_inconclusive_not_verified_or_defect(phis, bey
     poses = configuration(PARALLELOGRAM, np.array(phis), 1.0).pose
     v = verify(PARALLELOGRAM, _task(poses, ordered=True))
     assert v.verdict == "inconclusive" and f"targets {beyond} lie beyond a fold" in v.reason
+
+
+def test_an_inconclusive_verdict_outside_the_models_sizes_says_to_change_the_units():
+    """A linkage 1e-7 long is below what MuJoCo models (its geoms' ends too close): the reason says
+    how to fix it (other length units), not only what went wrong."""
+    from pipeline.verify import MODEL_SIZES
+
+    tiny = FourBar.from_params(CRANK_ROCKER.params * 1e-7 / CRANK_ROCKER.size)
+    assert not MODEL_SIZES[0] <= tiny.size <= MODEL_SIZES[1]
+    v = verify(tiny, _task(configuration(tiny, np.array([0.3, 1.4, 2.9, 4.4]), 1.0).pose))
+    assert v.verdict == "inconclusive" and "length units" in v.reason, v.reason
+    bad = verify(CRANK_ROCKER, _task(configuration(CRANK_ROCKER, np.array([0.3, 1.4, 2.9]), 1.0).pose),
+                 steps=3)  # (inconclusive within the sizes: no such note)
+    assert "length units" not in bad.reason
