@@ -204,3 +204,9 @@ def test_a_byte_order_mark_before_the_document_is_read_past(suffix: str, tmp_pat
     path.write_bytes(b"\xef\xbb\xbf\n")
     with pytest.raises(InputError, match="is empty"):
         load_task(path)
+
+
+def test_a_file_name_with_a_line_break_keeps_the_error_on_one_line(capsys: pytest.CaptureFixture[str],
+                                                                    tmp_path: Path) -> None:
+    line = _bad_run(capsys, tmp_path, str(tmp_path / "two\nlines.json"))
+    assert "two\\nlines.json" in line

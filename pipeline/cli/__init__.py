@@ -123,6 +123,11 @@ def _terminating_as_interrupts() -> Iterator[None]:
             signal.signal(s, handler)
 
 
+def _one_line(text: str) -> str:
+    """An error message on one line: line breaks in it (a file name may hold one) written as ``\n``."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", MUJOCO_GL)
     try:
@@ -138,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         with _terminating_as_interrupts():
             return int(args._run(args) or 0)
     except InputError as e:
-        print(f"fourbar {args.command}: error: {e}", file=sys.stderr)
+        print(f"fourbar {args.command}: error: {_one_line(str(e))}", file=sys.stderr)
         return 2
     except Terminated as e:
         print(f"fourbar {args.command}: terminated ({e})", file=sys.stderr)
@@ -154,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
         if not about_storage(e):  # a fault of the program: its traceback
             raise
         where = f": {e.filename}" if e.filename else ""
-        print(f"fourbar {args.command}: error: {e.strerror or e}{where}", file=sys.stderr)
+        print(f"fourbar {args.command}: error: {_one_line(f'{e.strerror or e}{where}')}", file=sys.stderr)
         return 2
 
 
