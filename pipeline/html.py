@@ -69,6 +69,9 @@ PIVOT_FRACTION = 0.022
 JOINT_FRACTION = 0.009
 #: Font size of the labels (target numbers, pivot names), as a fraction of the drawing's extent.
 LABEL_FRACTION = 0.03
+#: At most about this many targets are numbered in the drawing (every k-th of more, and the last);
+#: the table numbers them all, from 0 like the report and the reasons.
+MAX_LABELS = 30
 #: Slack (radians) when mapping an angle into the slider's range, so an end maps onto itself.
 ANGLE_SLACK = 1e-9
 #: Significant digits of the numbers of the static SVG (the moving parts are written at full
@@ -328,15 +331,19 @@ def _scene(prefix: str, view: Mapping[str, Any], fbj: Mapping[str, Any] | None, 
         out.append(_sector(fbj, pivot, work))
     for j, q in enumerate(np.asarray(view["targets"], dtype=float)):
         out.append(f'<polygon class="target" data-target="{j}" points="{_pts(apply(q, shape))}">'
-                   f'<title>target {j + 1}</title></polygon>')
+                   f'<title>target {j}</title></polygon>')
     if closest is not None:
         for j, p in enumerate(closest):
             out.append(f'<polygon class="closest" data-target="{j}" points="{_pts(apply(p, shape))}">'
-                       f'<title>closest pose {j + 1}</title></polygon>')
+                       f'<title>closest pose {j}</title></polygon>')
     font = _n(LABEL_FRACTION * extent)
-    for j, q in enumerate(np.asarray(view["targets"], dtype=float)):
+    labelled = np.asarray(view["targets"], dtype=float)
+    every = max(1, math.ceil(len(labelled) / MAX_LABELS))  # (many targets: every k-th is numbered)
+    for j, q in enumerate(labelled):
+        if j % every and j != len(labelled) - 1:
+            continue
         out.append(f'<text class="label" data-target="{j}" transform="translate({_n(q[0])},{_n(q[1])}) '
-                   f'scale(1,-1)" font-size="{font}" dx="0.4em">{j + 1}</text>')
+                   f'scale(1,-1)" font-size="{font}" dx="0.4em">{j}</text>')
     if fbj:
         ground = np.asarray(fbj["ground"], dtype=float)
         r = JOINT_FRACTION * extent
@@ -549,7 +556,7 @@ def _target_rows(report: Mapping[str, Any], view: Mapping[str, Any]) -> tuple[li
         branch = c.get("branch")
         branch_txt = _fmt(branch) if branch is not None else ("dead point " + escape(str(c.get("branches")))
                                                                if c.get("branches") else "—")
-        rows.append([str(j + 1), _fmt(c.get("position_error"), ".3g"), _fmt(c.get("angle_error_deg"),
+        rows.append([str(j), _fmt(c.get("position_error"), ".3g"), _fmt(c.get("angle_error_deg"),
                      ".3g", "°"), _fmt(c.get("transmission_angle_deg"), ".1f", "°"),
                      _fmt(driven_angle[j] if j < len(driven_angle) else None, ".2f", "°"),
                      _fmt(c.get("circuit")), branch_txt, mark,

@@ -149,7 +149,7 @@ def _panel(ax: Axes, fb: FourBar, task: Task, closest: ClosestPoses, at: int, ti
         _shapes(ax, closest.pose, shape, CLOSEST_STYLE, "closest poses")
         i = int(np.clip(at, 0, len(task.poses) - 1))
         draw_fourbar(ax, fb, closest.pose[i])
-        ax.annotate(f"at target {i + 1}", xy=(float(closest.pose[i, 0]), float(closest.pose[i, 1])),
+        ax.annotate(f"at target {i}", xy=(float(closest.pose[i, 0]), float(closest.pose[i, 1])),
                     fontsize=7, xytext=(4, 4), textcoords="offset points")
     ax.autoscale_view()
     _labels(ax, task)
@@ -188,7 +188,7 @@ def plot_coupler_curve(path: str | os.PathLike[str], fourbar: FourBar, task: Tas
         ax.plot(xy[:, 0], xy[:, 1], "-", color=colors[k % 2], lw=1.2, label=f"circuit {k}")
     ax.plot(task.poses[:, 0], task.poses[:, 1], "ks", ms=5, label="targets")
     for i, p in enumerate(task.poses):
-        ax.annotate(str(i + 1), xy=p[:2], fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.annotate(str(i), xy=p[:2], fontsize=7, xytext=(3, 3), textcoords="offset points")
     if closest is not None and closest.assembled:
         ax.plot(closest.pose[:, 0], closest.pose[:, 1], "o", mfc="none", color="tab:red", ms=7,
                 label="closest poses")

@@ -764,7 +764,7 @@ def test_the_torque_cursor_follows_the_crank(dynamics_run, opened):
     c = report["closest"][0]
     o.set_crank(lo + (c["crank_angle_deg"] - lo) % 360.0, -c["sigma"])
     assert o.page.get_attribute("#torque-marker", "visibility") == "hidden"
-    assert "off the driven range" in o.page.inner_text("#torque-readout")
+    assert "the other assembly sign" in o.page.inner_text("#torque-readout")
     # playing moves the cursor along the curve
     o.page.click("#play")
     first = o.page.get_attribute("#torque-marker", "data-sample")
@@ -773,3 +773,64 @@ def test_the_torque_cursor_follows_the_crank(dynamics_run, opened):
         timeout=5000)
     o.page.click("#play")
     assert o.errors == []
+
+
+@pytest.mark.parametrize("width", [375, 920, 1280])
+def test_the_page_fits_its_window_and_its_panels_do_not_overlap(runs, dynamics_run, opened, width):
+    """A phone-wide window showed the page 640 px wide (the one-column grid grew to the targets
+    table), and from 901 to 1100 px the targets table ran under the Linkage panel: now the page is
+    as wide as the window, a wide table scrolls inside its own panel, and no two panels overlap."""
+    for run in (runs["hsieh2017-9"], dynamics_run):
+        o = opened(Path(run.run_dir) / PAGE_FILE)
+        o.page.set_viewport_size({"width": width, "height": 900})
+        assert o.page.evaluate("document.documentElement.scrollWidth") <= width
+        boxes = o.page.evaluate("""() => Array.from(document.querySelectorAll('main > section')).map(s => {
+            const r = s.getBoundingClientRect(); return [s.id, r.left, r.top, r.right, r.bottom]; })""")
+        for i, (a, *ra) in enumerate(boxes):
+            assert ra[2] <= width + 0.5, (a, ra)
+            for b, *rb in boxes[i + 1:]:
+                apart = (ra[2] <= rb[0] + 0.5 or rb[2] <= ra[0] + 0.5
+                         or ra[3] <= rb[1] + 0.5 or rb[3] <= ra[1] + 0.5)
+                assert apart, (width, a, ra, b, rb)
+        # what a panel cannot show it scrolls: its content never spills over the panel's edge
+        spill = o.page.evaluate("""() => Array.from(document.querySelectorAll('main > section')).filter(s => {
+            const r = s.getBoundingClientRect();
+            return Array.from(s.querySelectorAll('table, svg')).some(t => {
+              const q = t.getBoundingClientRect();
+              return getComputedStyle(s).overflowX === 'visible' && q.right > r.right + 0.5; });
+          }).map(s => s.id)""")
+        assert spill == [], (width, spill)
+        assert o.errors == []
+
+
+def test_space_on_a_target_row_selects_it_without_scrolling_the_page(runs, opened):
+    o = opened(Path(runs["hsieh2017-9"].run_dir) / PAGE_FILE)
+    row = o.page.locator('#targets tbody tr[data-target="2"]')
+    row.focus()
+    before = o.page.evaluate("window.scrollY")
+    o.page.keyboard.press(" ")
+    assert o.page.evaluate("window.scrollY") == before
+    assert "target 2" in o.page.inner_text("#frame-readout")
+    assert row.inner_text().split()[0] == "2"  # (numbered from 0, as the report and its reasons are)
+
+
+def test_play_keeps_the_pace_of_its_seconds_whatever_the_display_rate(runs, opened):
+    """Each tick advanced by whole frames and dropped the rest of a frame, so at 60 Hz the 720 frames
+    took 12 s where the page means 8 (:data:`pipeline.html.PLAY_SECONDS`), and another display rate
+    gave another pace; the remainder now carries over."""
+    from pipeline.html import PLAY_SECONDS
+
+    o = opened(Path(runs["hsieh2017-9"].run_dir) / PAGE_FILE)
+    n = o.page.evaluate("JSON.parse(document.getElementById('fourbar-data').textContent)"
+                        ".view.frames.pose.length")
+    o.page.click("#play")
+    o.page.wait_for_function("Number(document.getElementById('scene').getAttribute('data-frame')) > 0")
+    k0, t0 = o.page.evaluate("[Number(document.getElementById('scene').getAttribute('data-frame')), "
+                             "performance.now()]")
+    o.page.wait_for_timeout(1500)
+    k1, t1 = o.page.evaluate("[Number(document.getElementById('scene').getAttribute('data-frame')), "
+                             "performance.now()]")
+    o.page.click("#play")
+    expected = (t1 - t0) / 1000.0 * n / PLAY_SECONDS
+    advanced = (k1 - k0) % n
+    assert abs(advanced - expected) <= 0.1 * expected + 10, (advanced, expected)

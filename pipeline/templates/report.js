@@ -98,8 +98,10 @@
     if (best < 0 || gap > dyn.tolerance) {
       marker.setAttribute("visibility", "hidden");
       marker.removeAttribute("data-sample");
-      readout.textContent = "torque: the crank is off the driven range here (σ = " +
-        (dyn.sigma < 0 ? "−1" : "+1") + ", " + dyn.rpm + " rpm)";
+      var swept = dyn.sigma < 0 ? "−1" : "+1";
+      readout.textContent = !assembled ? "torque: the linkage does not assemble here" :
+        sign * dyn.sigma > 0 ? "torque: the crank is off the driven range here (swept at " + dyn.rpm + " rpm)" :
+        "torque: the other assembly sign (the sweep drove σ = " + swept + ")";
       return;
     }
     $("torque-cursor").setAttribute("x1", dyn.x[best]);
@@ -159,7 +161,7 @@
     pause();
     select(j);
     showPose(c.pose, c.angle, c.sign);
-    $("frame-readout").textContent = "closest pose of target " + (j + 1);
+    $("frame-readout").textContent = "closest pose of target " + j;
     if (view.published && view.published.closest) {
       drawLinkage("pub-", view.published.fourbar, view.published.closest[j]);
     }
@@ -173,7 +175,9 @@
       if (el.tagName !== "TR" && rows[j]) { rows[j].scrollIntoView({ block: "nearest" }); }
     });
     if (el.tagName === "TR") {
-      el.addEventListener("keydown", function (ev) { if (ev.key === "Enter" || ev.key === " ") { goToTarget(j); } });
+      el.addEventListener("keydown", function (ev) {
+        if (ev.key === "Enter" || ev.key === " ") { ev.preventDefault(); goToTarget(j); }  // (Space: no page scroll)
+      });
     }
   });
 
@@ -182,10 +186,11 @@
   function tick(now) {
     if (!state.playing) { return; }
     if (last === null) { last = now; }
-    var n = frames.pose.length, step = (now - last) / 1000 * n / view.play_seconds;
+    var n = frames.pose.length, perFrame = 1000 * view.play_seconds / n;
+    var step = Math.floor((now - last) / perFrame);
     if (step >= 1) {
-      last = now;
-      showFrame((state.frame + Math.floor(step)) % n);
+      last += step * perFrame;  // (the rest of a frame carries over: the pace is the display's own)
+      showFrame((state.frame + step) % n);
     }
     requestAnimationFrame(tick);
   }
