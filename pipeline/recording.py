@@ -611,14 +611,15 @@ def write_motion(
             rec.add_metadata("fourbar.results", results)
         if mjcf is not None:
             rec.add_attachment(MJCF_ATTACHMENT, "application/xml", mjcf)
-        rec.log_scene(fourbar, t0)
-        rec.log_poses(TOPIC_TARGETS, tgt, t0)
-        rec.log_poses(TOPIC_CLOSEST, cls, t0)
-        rec.checkpoint()  # schemas, channels and the once-only messages in their own first chunk
         # the dynamics sweep's steps (their own clock from 0) merged with the motion's by log time, so
         # that the file is in log-time order for streaming readers (a message at the same time as a
-        # step follows it)
+        # step follows it); the once-only messages come first, at the earlier of the two clocks' starts
         pending = _dynamics_rows(rec, dynamics) if dynamics is not None else []
+        t_once = min(t0, pending[0][1]) if pending else t0
+        rec.log_scene(fourbar, t_once)
+        rec.log_poses(TOPIC_TARGETS, tgt, t_once)
+        rec.log_poses(TOPIC_CLOSEST, cls, t_once)
+        rec.checkpoint()  # schemas, channels and the once-only messages in their own first chunk
         log_step, log_dynamics, j = rec.log_step, rec.log_dynamics, 0
         for k, (step, t_ns, time, phi, q, pose, gap, pos, quat) in enumerate(zip(*cols, strict=True)):
             if k >= n_ok:

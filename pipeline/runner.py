@@ -565,7 +565,7 @@ def _record(mcap_path: str, task: Task, fb: FourBar, closest: Any, verification:
     recording.write_motion(
         mcap_path, verification.trajectory, fourbar=fb, targets=task.poses, closest=closest,
         mjcf=getattr(verification, "mjcf", None), reached=reached, tolerance=tolerance, metric=task.metric,
-        metadata={"task": task.name, "starts": n_starts, "seed": seed,
+        metadata={"task": task.name, "units": task.units, "starts": n_starts, "seed": seed,
                   "penalties": settings.to_json(), "version": __version__},
         results={"errors": errors, "defects": (analysis or {}).get("defects"),
                  "verdict": sim.get("verdict"), "max_gap": sim.get("max_gap")},

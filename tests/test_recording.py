@@ -322,3 +322,22 @@ def test_bad_arguments_raise_before_the_file_is_opened(tmp_path, bad, field):
         write_motion(tmp_path / "m.mcap", traj, **kw)
     assert e.value.field == field
     assert not (tmp_path / "m.mcap").exists()
+
+
+def test_a_motion_starting_late_with_a_dynamics_sweep_stays_in_log_time_order(tmp_path):
+    """The once-only messages (scene, targets, closest poses) were written at the motion's first step,
+    and a dynamics sweep's steps (its own clock from 0) after them: a motion that starts after 0
+    broke the file's log-time order, which streaming readers rely on."""
+    import types
+
+    traj = motion(steps=200, first_step=50)  # the motion starts at 0.1 s
+    n = 100
+    dyn = types.SimpleNamespace(time=np.arange(n) * 1e-3, crank_angle=np.zeros(n), crank_speed=np.ones(n),
+                                torque=np.zeros(n), power=np.zeros(n), pin_forces=np.zeros((n, 4, 2)),
+                                timestep=1e-3, to_json=lambda: {"status": "ok"})
+    tg, cl = targets_and_closest()
+    path = tmp_path / "late.mcap"
+    write_motion(path, traj, fourbar=FB, targets=tg, closest=cl, dynamics=dyn)
+    with open(path, "rb") as fh:
+        times = [m.log_time for _s, _c, m in make_reader(fh).iter_messages(log_time_order=False)]
+    assert times == sorted(times) and times[0] == 0

@@ -196,6 +196,8 @@ def test_mcap_reads_back(run: dict[str, Any]) -> None:
             counts[topics["/fourbar/state"]] == report["simulation"]["steps"]
         states = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/fourbar/state"])]
         attachments = list(reader.iter_attachments())
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert meta["fourbar.run"]["units"] == "m"  # (what the positions are in: Foxglove reads metres)
     assert len(states) == counts[topics["/fourbar/state"]]
     assert all(np.isfinite(s["crank_angle"]) for s in states)
     xml = (run["dir"] / "model.xml").read_text()
