@@ -269,10 +269,16 @@ ROW_PENALTIES: dict[str, Any] = {
 
 def default_settings(task_penalties: dict[str, Any] | None, enabled: bool = True) -> PenaltySettings:
     """The penalties of a synthesis: :data:`DEFAULT_PENALTIES` overridden group by group by a task's
-    ``penalties`` object, or none at all (``enabled=False``: the plain evolution of the seed paper)."""
+    ``penalties`` object (one that turns drivable mode off overrides :data:`ROW_PENALTIES` instead: the
+    penalty-row mode with its folding, branch and transmission rows), or none at all (``enabled=False``:
+    the plain evolution of the seed paper)."""
     if not enabled:
         return PenaltySettings.off()
-    return PenaltySettings.from_json({**DEFAULT_PENALTIES, **(task_penalties or {})})
+    given = task_penalties or {}
+    settings = PenaltySettings.from_json({**DEFAULT_PENALTIES, **given})
+    if settings.enabled and not settings.drivable:
+        settings = PenaltySettings.from_json({**ROW_PENALTIES, **given})
+    return settings
 
 
 @dataclass(frozen=True, eq=False)

@@ -259,3 +259,15 @@ def test_following_gradients_match_recomputed_closest_poses(kind):
     num_sa = _fd(lambda f: values(f)[1], fb.params)
     assert np.allclose(dmu, num_mu, atol=1e-4 * max(1.0, np.abs(num_mu).max()))
     assert np.allclose(dsa, num_sa, atol=1e-4 * max(1.0, np.abs(num_sa).max()))
+
+
+def test_a_task_that_turns_drivable_mode_off_gets_the_penalty_row_mode():
+    """``"drivable": false`` is the documented penalty-row mode (folding, branch and transmission rows,
+    :data:`pipeline.penalties.ROW_PENALTIES`): it got the folding and transmission rows but no branch
+    row, the task's override being laid over the drivable defaults. The task's own groups still win."""
+    from pipeline.penalties import default_settings
+
+    rows = default_settings({"drivable": False})
+    assert not rows.drivable and all(rows.on(g) for g in ("folding", "branch", "transmission"))
+    assert not default_settings({"drivable": False, "branch": False}).on("branch")
+    assert default_settings(None).drivable and not default_settings({"enabled": False}).enabled
