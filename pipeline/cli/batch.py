@@ -44,7 +44,7 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-penalties", action="store_true",
                    help="the plain evolution, without defect penalties")
     p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout, nothing else")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--quiet", action="store_true", help="no progress lines and no summary table")
     add_executor_arguments(p)
     return p
 
