@@ -347,7 +347,10 @@ def verify(
     def tolerance(dev_max: float, gap_max: float, chord: float) -> float:
         return TOL_FACTOR * max(dev_max, sqrt_m * gap_max) + CHORD_FACTOR * chord + TOL_FLOOR * size_m
 
-    tol = tolerance(dev_max, traj.max_gap, chord)
+    # the deviation at the simulated angle counts up to the health limit: a lag beyond it is a lag along
+    # the motion (health bounds the distance from it), and left unbounded it would widen the tolerance
+    # until closest poses on another circuit counted as reached
+    tol = tolerance(min(dev_max, DEVIATION_LIMIT * size_m), traj.max_gap, chord)
     delta = float(np.min(folding_distance(fourbar, traj.crank_angle)))
     flips = int(np.count_nonzero(np.diff(np.sign(sig_ref)) != 0))
     target_end = float(traj.info["waypoints"][-1])

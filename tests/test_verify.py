@@ -244,3 +244,29 @@ def test_an_inconclusive_verdict_outside_the_models_sizes_says_to_change_the_uni
     bad = verify(CRANK_ROCKER, _task(configuration(CRANK_ROCKER, np.array([0.3, 1.4, 2.9]), 1.0).pose),
                  steps=3)  # (inconclusive within the sizes: no such note)
     assert "length units" not in bad.reason
+
+
+@pytest.mark.parametrize("lag", [0.05, 0.3])
+def test_a_crank_lag_does_not_widen_the_tolerance_over_another_circuit(monkeypatch, lag):
+    """The health check bounds the distance from the motion, which a crank lag along the motion does
+    not change; the tolerance came from the deviation at the simulated angle, which the lag inflates,
+    and with no bound on it the closest poses on the other circuit counted as reached ("verified").
+    A lag added to the simulated crank angles (zero at both ends: no stall) keeps the defect found."""
+    import dataclasses
+
+    import pipeline.verify as verify_module
+
+    real = verify_module.simulate
+
+    def lagging(*args, **kwargs):
+        t = real(*args, **kwargs)
+        k = np.arange(len(t.crank_angle))
+        bump = lag * np.sin(np.pi * k / max(len(k) - 1, 1))
+        return dataclasses.replace(t, crank_angle=t.crank_angle + bump)
+
+    monkeypatch.setattr(verify_module, "simulate", lagging)
+    p1 = configuration(CRANK_ROCKER, np.array([0.3, 2.0, 4.0]), 1.0).pose
+    p2 = configuration(CRANK_ROCKER, np.array([1.0, 3.0]), -1.0).pose
+    v = verify(CRANK_ROCKER, _task(np.vstack([p1, p2])))
+    assert v.verdict == "defect", v.reason
+    assert not v.per_target[3]["reached"] and not v.per_target[4]["reached"]
