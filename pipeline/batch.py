@@ -44,7 +44,7 @@ from .executors import (
     get_executor,
 )
 from .html import INDEX_FILE, write_index
-from .paths import make_folder, missing_folders, output_file, remove_empty, writable_folder
+from .paths import make_folder, nearest_existing, output_file, writable_folder
 from .task import Task, load_task
 
 Progress = Callable[[str], None]
@@ -251,6 +251,11 @@ def check_batch_options(tasks: Sequence[str], out: str, starts: int | None, seed
     if os.path.isdir(os.path.join(folder, INDEX_FILE)):  # found after every run otherwise
         raise InputError("out", f"{os.path.join(folder, INDEX_FILE)} is a folder; the batch's index "
                          "goes there")
+    # what the access test cannot tell (/proc, a read-only mount, an index linked nowhere), found by
+    # trying, without making anything yet: files in the folder (or the ancestor it will be made in)
+    writable_folder(nearest_existing(os.path.abspath(folder)), "out")
+    if os.path.lexists(os.path.join(folder, INDEX_FILE)):
+        output_file(os.path.join(folder, INDEX_FILE), "out")
     return folder
 
 
@@ -266,14 +271,7 @@ def run_batch(tasks: Sequence[str], *, out: str = "runs", starts: int | None = N
     """
     t0 = time.perf_counter()
     out = check_batch_options(tasks, out, starts, seed)
-    made = missing_folders(out)
     make_folder(out, "--out")
-    try:  # what the access test cannot tell (/proc, a read-only mount, an index linked nowhere)
-        writable_folder(out, "out")
-        output_file(os.path.join(out, INDEX_FILE), "out")
-    except InputError:
-        remove_empty(made)
-        raise
     own = executor is None
     ex = get_executor("processes") if own else executor
     assert ex is not None

@@ -24,7 +24,7 @@ from typing import BinaryIO
 from .errors import InputError
 
 
-def _nearest_existing(path: str) -> str:
+def nearest_existing(path: str) -> str:
     """``path`` or its nearest ancestor that exists (as any kind of file)."""
     while not os.path.lexists(path):
         up = os.path.dirname(path)
@@ -41,7 +41,7 @@ def output_folder(path: str | os.PathLike[str], field: str) -> str:
     p = os.fspath(path)
     if not p:
         raise InputError(field, "must name a folder")
-    base = _nearest_existing(os.path.abspath(p))
+    base = nearest_existing(os.path.abspath(p))
     if not os.path.isdir(base):
         what = "exists and is not a folder" if base == os.path.abspath(p) else "is a file, not a folder"
         raise InputError(field, f"cannot make the folder {p}: {base} {what}")
@@ -63,16 +63,20 @@ def make_folder(path: str, field: str, temporary: str | None = None) -> str:
 
 
 def missing_folders(path: str) -> list[str]:
-    """The folders of ``path`` (itself and its ancestors) that do not exist yet, deepest first: what
-    :func:`make_folder` will make, and :func:`remove_empty` removes again after a failure."""
+    """The folders of ``path`` (itself and its ancestors) that do not exist yet, deepest first, named
+    as :func:`os.makedirs` walks them (``x/../y`` makes ``x`` too; a ``..`` or ``.`` step is no folder
+    of its own): what :func:`make_folder` will make, and :func:`remove_empty` removes after a failure."""
     missing = []
-    p = os.path.abspath(path)
-    while not os.path.lexists(p):
-        missing.append(p)
-        parent = os.path.dirname(p)
-        if parent == p:
+    p = os.fspath(path)
+    while p and not os.path.exists(p):
+        head, tail = os.path.split(p)
+        if not tail:
+            head, tail = os.path.split(head)
+        if tail not in (os.curdir, os.pardir):
+            missing.append(p)
+        if not head or head == p:
             break
-        p = parent
+        p = head
     return missing
 
 
@@ -96,7 +100,7 @@ def output_file(path: str | os.PathLike[str], field: str) -> str:
         raise InputError(field, f"{p} is a folder; give a file name")
     folder = os.path.dirname(os.path.abspath(p))
     if not os.path.isdir(folder):
-        base = _nearest_existing(folder)
+        base = nearest_existing(folder)
         why = f"{base} is a file, not a folder" if os.path.lexists(base) and not os.path.isdir(base) \
             else f"the folder {folder} does not exist"
         raise InputError(field, f"cannot write {p}: {why}")
@@ -109,11 +113,11 @@ def output_file(path: str | os.PathLike[str], field: str) -> str:
 def writable_folder(folder: str, field: str) -> None:
     """:class:`InputError` naming ``field`` unless a new file can be made in the existing ``folder``
     (a file of a name of its own made and removed again)."""
-    path = os.path.join(folder, f".fourbar-probe-{os.getpid()}-{threading.get_ident()}")
     try:
-        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        fd, path = tempfile.mkstemp(prefix=".fourbar-probe-", dir=folder)
     except OSError as e:
         raise InputError(field, f"cannot make files in {folder}: {e.strerror or e}") from None
+    os.close(fd)
     with contextlib.suppress(OSError):
         os.unlink(path)
 

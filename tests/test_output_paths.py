@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -104,7 +105,10 @@ def test_a_folder_the_checks_pass_but_the_system_refuses_is_exit_2(command, caps
     code = main([*command, "--out", "/proc/fourbar-test"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and "Traceback" not in "".join(err)
-    assert "out: cannot make a folder in /proc/fourbar-test" in err[-1]
+    # (the batch finds it before it starts anything: one line, no header)
+    assert len(err) == 1 if command[0] == "batch" else True
+    assert ("out: cannot make files in /proc:" if command[0] == "batch"
+            else "out: cannot make a folder in /proc/fourbar-test") in err[-1]
 
 
 def test_a_full_disk_while_the_run_writes_is_exit_2_and_leaves_nothing(tmp_path, capsys, monkeypatch):
@@ -354,3 +358,26 @@ def test_signals_are_deferred_while_a_temporary_is_made_and_raised_after():
         assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGHUP, before)
+
+
+def test_the_folders_a_failed_run_made_are_found_as_makedirs_makes_them(tmp_path, monkeypatch):
+    """``x/../y/z`` makes ``x`` too, and a folder made through a link lies where the link points: the
+    clean-up removed the normalised names and left ``x`` (or the folder behind the link) behind."""
+    from pipeline.paths import make_folder, missing_folders, remove_empty
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "real").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "real")
+    for path in ("x/../y/z", "link/new/deep", str(tmp_path / "a" / "b")):
+        made = missing_folders(path)
+        make_folder(path, "out")
+        remove_empty(made)
+    assert sorted(os.listdir(tmp_path)) == ["link", "real"] and os.listdir(tmp_path / "real") == []
+
+
+def test_a_probe_file_left_by_a_killed_process_does_not_block_the_folder(tmp_path):
+    from pipeline.paths import writable_folder
+
+    (tmp_path / f".fourbar-probe-{os.getpid()}-{threading.get_ident()}").write_text("")
+    writable_folder(str(tmp_path), "out")  # (a name of its own each time)
+    assert len(os.listdir(tmp_path)) == 1
