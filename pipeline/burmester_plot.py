@@ -34,7 +34,9 @@ def plot_burmester(path: str | os.PathLike[str], task: Task, exact: ExactSynthes
     circle = np.array([d.circle_point for d in res.dyads]).reshape(-1, 2)
     centre = np.array([d.centre_point for d in res.dyads]).reshape(-1, 2)
     inverse_q = se2.inverse(q)  # the centre points are the circle points of the inverse motion
-    styles = (("tab:blue", "poses 1–4"), ("tab:orange", "poses 1, 2, 3, 5"))
+    used = [int(i) for i in exact.indices]  # (the task's own indices of the five poses, from 0)
+    styles = (("tab:blue", f"poses {used[0]}, {used[1]}, {used[2]}, {used[3]}"),
+              ("tab:orange", f"poses {used[0]}, {used[1]}, {used[2]}, {used[4]}"))
     for ax, poses, pts, what in ((ax_m, q, circle, "circle"), (ax_c, inverse_q, centre, "centre")):
         mid = pts.mean(axis=0) if len(pts) else (np.zeros(2) if what == "circle" else q[:, :2].mean(axis=0))
         seen = pts if what == "circle" else np.concatenate([pts, q[:, :2]])

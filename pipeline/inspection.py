@@ -1054,7 +1054,7 @@ def plot_motion(c: Contents, out: str | Path) -> None:
         ax2.set_ylabel("y")
         if off_chart:
             listed = ", ".join(map(str, off_chart[:8])) + (", …" if len(off_chart) > 8 else "")
-            ax2.set_title(f"coupler path and targets\n(not drawn, beyond ±{PLOT_LIMIT:.0e}: "
+            ax2.set_title(f"coupler path and targets\n(not drawn, non-finite or beyond ±{PLOT_LIMIT:.0e}: "
                           f"target{'s' if len(off_chart) > 1 else ''} {listed})", fontsize=10)
         else:
             ax2.set_title("coupler path and targets")

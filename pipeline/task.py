@@ -156,10 +156,10 @@ class Task:
         return out
 
 
-#: What a document of each kind holds (the message for an empty file).
 #: How deep the lists and objects of a task or four-bar file may nest (the formats need 3; a ``source``
 #: or ``published`` note may add a few).
 MAX_NESTING = 64
+#: What a document of each kind holds (the message for an empty file).
 EXPECTED = {"task": "a JSON object with a 'poses' list",
             "fourbar": "a JSON object with ground, coupler, crank and follower (or a report.json)"}
 
@@ -222,13 +222,12 @@ def _check_text(obj: Any, what: str) -> Any:
     """``obj`` if every string in it (keys too) is Unicode text that UTF-8 can write (JSON's ``\ud800``
     escapes decode to lone surrogates, which no output file can hold) and it is nested at most
     :data:`MAX_NESTING` levels deep (the run copies the document into its own files)."""
-    stack = [(obj, what, 0)]
+    stack: list[tuple[Any, str, int, str]] = [(obj, what, 0, what)]  # (value, path, depth, top key)
     while stack:
-        v, path, depth = stack.pop()
+        v, path, depth, top = stack.pop()
         if depth > MAX_NESTING:
-            top = path.removeprefix(f"{what}.").split("[", 1)[0].split(".", 1)[0]  # the key at the top
-            raise InputError(top if path != what else what, f"is nested more than {MAX_NESTING} levels "
-                             f"deep; at most {MAX_NESTING} are allowed")
+            raise InputError(top, f"is nested more than {MAX_NESTING} levels deep; at most {MAX_NESTING} "
+                             "are allowed")
         items: Any = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, list) else ()
         for k, x in items:
             where = f"{path}.{k}" if isinstance(k, str) else f"{path}[{k}]"
@@ -240,7 +239,7 @@ def _check_text(obj: Any, what: str) -> Any:
                         raise InputError(name.removeprefix(f"{what}."), "must be valid Unicode text (it "
                                          "holds a lone surrogate such as \\ud800)") from None
             if isinstance(x, (dict, list)):
-                stack.append((x, where, depth + 1))
+                stack.append((x, where, depth + 1, (str(k) if depth == 0 and isinstance(v, dict) else top)))
     return obj
 
 

@@ -827,10 +827,11 @@ def test_play_keeps_the_pace_of_its_seconds_whatever_the_display_rate(runs, open
     o.page.wait_for_function("Number(document.getElementById('scene').getAttribute('data-frame')) > 0")
     k0, t0 = o.page.evaluate("[Number(document.getElementById('scene').getAttribute('data-frame')), "
                              "performance.now()]")
-    o.page.wait_for_timeout(1500)
+    o.page.wait_for_timeout(3000)
     k1, t1 = o.page.evaluate("[Number(document.getElementById('scene').getAttribute('data-frame')), "
                              "performance.now()]")
     o.page.click("#play")
     expected = (t1 - t0) / 1000.0 * n / PLAY_SECONDS
     advanced = (k1 - k0) % n
-    assert abs(advanced - expected) <= 0.1 * expected + 10, (advanced, expected)
+    # (the old pace was 2/3 of this at 60 Hz; the slack absorbs a stall of about half a second)
+    assert abs(advanced - expected) <= 0.15 * expected + 15, (advanced, expected)

@@ -178,7 +178,7 @@ def test_a_document_nested_as_deep_as_allowed_is_read(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("argv", [["run", "--starts", "abc"], ["batch"], ["frob"], ["check", "t.json"],
-                                  ["run", "--no-such-option"]])
+                                  ["run", "--no-such-option"], ["run", "x.json", "a\nb"]])
 def test_a_bad_command_line_is_one_line_and_exit_2(argv: list[str],
                                                     capsys: pytest.CaptureFixture[str]) -> None:
     """argparse's own errors printed the usage block above the error: one line now, as for every
@@ -188,6 +188,8 @@ def test_a_bad_command_line_is_one_line_and_exit_2(argv: list[str],
     err = capsys.readouterr().err
     assert e.value.code == 2 and len(err.splitlines()) == 1, err
     assert "error:" in err and "--help" in err and "Traceback" not in err
+    if argv[0] == "run":  # (a stray argument of a command points at the command's own help)
+        assert "see fourbar run --help" in err
 
 
 @pytest.mark.parametrize("suffix", [".json", ".toml"])

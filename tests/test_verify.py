@@ -55,15 +55,16 @@ def test_poses_on_one_circuit_are_verified_and_the_json_has_the_interface_keys(t
 
 @pytest.mark.parametrize("factor", [1e-100, 1e-120, 1e-150])
 def test_a_linkage_too_small_for_a_model_is_inconclusive(tmp_path, factor):
-    """Scaled down far enough, MuJoCo cannot model the linkage: the verdict says so (inconclusive),
-    no model file is left half made. Below about 1e-103 the links' density overflowed in the MJCF
-    builder and the run ended in a traceback (OverflowError)."""
+    """Scaled down far enough, MuJoCo cannot model the linkage: the verdict says so (inconclusive).
+    Below about 1e-103 the links' density overflowed in the MJCF builder and the run ended in a
+    traceback (OverflowError); there no model is written, above it the one MuJoCo refused is."""
     p = CRANK_ROCKER.params * factor
     tiny = FourBar.from_params(p)
     poses = configuration(tiny, np.array([0.3, 1.4, 2.9]), 1.0).pose
     path = tmp_path / "model.xml"
     v = verify(tiny, _task(poses), mjcf_path=path)
     assert v.verdict == "inconclusive" and "cannot build a model" in v.reason
+    assert path.exists() == (factor > 1e-103)
     json.dumps(v.to_json(), allow_nan=False)
 
 

@@ -27,8 +27,12 @@ class _Parser(argparse.ArgumentParser):
     """argparse's parser (its subcommands' too), whose errors are one line, as every bad input is
     here: the message and where to read more instead of the usage block above it."""
 
+    #: The subcommands' parsers by name (on the top parser; :func:`main` sends their stray
+    #: arguments to them, so that the message points at their own help).
+    commands: dict[str, argparse.ArgumentParser]
+
     def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+        self.exit(2, f"{self.prog}: error: {_one_line(message)} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         p = mod.add_parser(sub)
         p.set_defaults(_run=mod.run)
+    parser.commands = dict(sub.choices)
     return parser
 
 
@@ -135,7 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("fourbar: interrupted", file=sys.stderr)
         return 130
-    args = parser.parse_args(argv)
+    args, stray = parser.parse_known_args(argv)
+    if stray:  # (argparse would name the top parser, whose help does not list the command's options)
+        where = getattr(parser, "commands", {}).get(getattr(args, "command", None) or "", parser)
+        where.error(f"unrecognized arguments: {' '.join(stray)}")
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
