@@ -265,10 +265,10 @@ class _Fixed:
     def __init__(self, parser, fn):
         self.parser, self.fn = parser, fn
 
-    def parse_args(self, argv):
-        args = self.parser.parse_args(argv)
+    def parse_known_args(self, argv):
+        args, stray = self.parser.parse_known_args(argv)
         args._run = self.fn
-        return args
+        return args, stray
 
     def print_help(self):
         self.parser.print_help()
