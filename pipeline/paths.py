@@ -110,6 +110,17 @@ def output_file(path: str | os.PathLike[str], field: str) -> str:
     return p
 
 
+def same_file(a: str, b: str) -> bool:
+    """Whether the paths ``a`` and ``b`` name one file (through links, or as hard links of it): an
+    output that would be written over an input."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # (one of them does not exist yet)
+        return False
+
+
 def writable_folder(folder: str, field: str) -> None:
     """:class:`InputError` naming ``field`` unless a new file can be made in the existing ``folder``
     (a file of a name of its own made and removed again)."""

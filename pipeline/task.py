@@ -185,20 +185,18 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
         raise
     except OSError as e:
         raise InputError(what, f"cannot read {p}: {e.strerror or e}") from None
-    if not raw.strip():
-        raise InputError(what, f"{p} is empty; expected {EXPECTED.get(what, 'a JSON or TOML document')}")
     try:
         text = raw.decode("utf-8-sig")  # (a byte-order mark first, as some editors write, is dropped)
     except UnicodeDecodeError:
         raise InputError(what, f"{p} is not UTF-8 text") from None
     if not text.strip():
         raise InputError(what, f"{p} is empty; expected {EXPECTED.get(what, 'a JSON or TOML document')}")
+    too_deep = InputError(what, f"{p} is nested too deeply to read; at most {MAX_NESTING} levels are allowed")
     if p.lower().endswith(".toml"):
         try:
             doc = tomllib.loads(text)
         except RecursionError:
-            raise InputError(what, f"{p} is nested too deeply to read; at most {MAX_NESTING} levels are "
-                             "allowed") from None
+            raise too_deep from None
         except (tomllib.TOMLDecodeError, ValueError) as e:  # ValueError: a huge integer
             raise InputError(what, f"{p} is not valid TOML ({e})") from None
         return _check_text(doc, what)
@@ -207,11 +205,10 @@ def read_document(path: str | os.PathLike[str], what: str = "task") -> Any:
                          object_pairs_hook=lambda pairs: _unique_keys(pairs, what))
     except InputError:
         raise
-    except (ValueError, RecursionError) as e:  # (JSONDecodeError is a ValueError; so is an integer
-        # of more digits than Python converts)
-        if isinstance(e, RecursionError):
-            raise InputError(what, f"{p} is nested too deeply to read; at most {MAX_NESTING} levels are "
-                             "allowed") from None
+    except RecursionError:
+        raise too_deep from None
+    except ValueError as e:  # (JSONDecodeError is a ValueError; so is an integer of more digits than
+        # Python converts)
         msg = (f"line {e.lineno} column {e.colno}: {e.msg}" if isinstance(e, json.JSONDecodeError)
                else "an integer of more than 4300 digits")
         raise InputError(what, f"{p} is not valid JSON ({msg})") from None

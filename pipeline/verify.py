@@ -339,7 +339,8 @@ def verify(
     # angle). Near a dead point the pose is a steep function of the crank angle, and the deviation at
     # the simulated angle magnifies the loop's small crank lag into a pose error the motion does not
     # have: a rocking crank swept to its dead-point stop deviated 1.1e-3 of the size there (over the
-    # limit, inconclusive) while on the motion to 1.7e-5. The reach tolerance keeps the deviation.
+    # limit, inconclusive) while on the motion to 1.7e-5. The reach tolerance keeps the deviation, up
+    # to that limit (below).
     off = closest_poses(fourbar, traj.coupler_pose, metric).distance if finite else dev
     off_max = float(np.nanmax(off)) if np.any(np.isfinite(off)) else math.inf
     sqrt_m = math.sqrt(metric.mass)

@@ -18,7 +18,6 @@ bad input.
 from __future__ import annotations
 
 import argparse
-import os
 from typing import Any
 
 import numpy as np
@@ -27,7 +26,7 @@ from ..circuits import analyse, assembly_text, defects
 from ..closest import closest_poses
 from ..drivable import PIVOTS, arc_closest, driven, fit_summary
 from ..errors import InputError
-from ..paths import output_file
+from ..paths import output_file, same_file
 from ..penalties import default_settings, requirements
 from ..report import dumps
 from ..task import load_fourbar, load_task
@@ -85,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
     if args.mjcf is not None:
         output_file(args.mjcf, "--mjcf")
         for option, path in (("--fourbar", args.fourbar), ("TASK", task_path(args.task))):
-            if os.path.exists(path) and os.path.exists(args.mjcf) and os.path.samefile(path, args.mjcf):
+            if same_file(path, args.mjcf):
                 raise InputError("--mjcf", f"{args.mjcf} is the {option} file; give another file name")
     task = load_task(task_path(args.task))
     given = load_fourbar(args.fourbar)

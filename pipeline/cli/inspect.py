@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from typing import Any
 
 from ..errors import InputError
-from ..paths import output_file
+from ..paths import output_file, same_file
 from ..report import dumps
 
 
@@ -45,16 +44,6 @@ def plot_file(path: str) -> str:
     return path
 
 
-def _same_file(a: str, b: str) -> bool:
-    """Whether the paths ``a`` and ``b`` name one file (through links, or as hard links of it)."""
-    if os.path.realpath(a) == os.path.realpath(b):
-        return True
-    try:
-        return os.path.samefile(a, b)
-    except OSError:  # (one of them does not exist yet)
-        return False
-
-
 def run(args: argparse.Namespace) -> int:
     from ..inspection import format_report, inspect_mcap, plot_motion, recover
 
@@ -62,9 +51,9 @@ def run(args: argparse.Namespace) -> int:
         output_file(args.recover, "--recover")
     if args.plot is not None:
         plot_file(args.plot)
-        if _same_file(args.plot, args.file):
+        if same_file(args.plot, args.file):
             raise InputError("--plot", "must name a new file, not the input")
-        if args.recover is not None and _same_file(args.plot, args.recover):
+        if args.recover is not None and same_file(args.plot, args.recover):
             raise InputError("--plot", f"names the same file as --recover ({args.recover}); give each "
                              "its own file")
     rep, contents = inspect_mcap(args.file)
